@@ -1,0 +1,59 @@
+"""Shared helpers of the benchmarks: device and version stamp, timing, JSON output."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy")
+
+
+def environment_stamp() -> dict:
+    """Device name, package versions and the exact command, for every result file."""
+    versions = {}
+    for p in PACKAGES:
+        try:
+            versions[p] = importlib.metadata.version(p)
+        except importlib.metadata.PackageNotFoundError:
+            versions[p] = None
+    dev = jax.devices()[0]
+    return {
+        "device": getattr(dev, "device_kind", str(dev)),
+        "platform": dev.platform,
+        "device_count": jax.device_count(),
+        "python": platform.python_version(),
+        "versions": versions,
+        "command": " ".join(shlex.quote(a) for a in [os.path.relpath(sys.executable) if False else "python"] + sys.argv),
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def timed(fn, *args, repeats: int = 3):
+    """Runs fn(*args) once to compile, then `repeats` times; returns (compile_s, [run_s...], last output)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    return compile_s, runs, out
+
+
+def write_result(name: str, payload: dict, out_dir: str | None = None) -> Path:
+    out = Path(out_dir) if out_dir else RESULTS_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.json"
+    path.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+    print(f"wrote {path}")
+    return path

@@ -1,0 +1,459 @@
+"""Continual Ant Maze (CAM) as a brax env on MJX: one compiled step, many mazes per batch.
+
+Every env of a batch sits in its own maze: the maze index lives in the env
+state (``info['maze_index']``), and the walls reach the physics through
+per-env model fields (the wall *slots* of `cdan_jax.scene`, refilled from the
+env's maze at every control step). A stage of the curriculum is data
+(``info['maze_weights']``, the sampling weights of each new episode's maze), so
+all stages run the same compiled program.
+
+Shapes below are for one env; the trainer vmaps over envs.
+  obs       [obs_size]  = [proprio (27), torso xy * xy_scale (2), wall rays (R), context (C)]
+  disc obs  [disc_size] = the first 29 + R numbers: what a discriminator may see (no context)
+  context   [C]         = [one-hot maze (num_mazes), random part (context_random_size)]
+
+Reward (paper section 4.1, ``r = d(p_t, g) - d(p_t+1, g) - eta``; the defaults
+are the authors' code, CAM.md): ``progress_scale * (d_prev - d) - time_penalty
+- ctrl_cost * |a|^2 - contact_cost * sum(clip(cfrc_ext)^2) + goal_bonus *
+success``. Each term is in ``metrics['reward/<term>']``.
+
+Episode end: ``terminated`` on goal (torso inside the goal cell), fall (torso
+height outside ``healthy_z_range``) or a NaN in the physics state (the step is
+undone, so no NaN is passed on, and counted in ``metrics['nan']``);
+``truncated`` at ``episode_length`` (``info['truncation']``, kept apart from
+termination so the trainer bootstraps through it). ``info['final_obs']`` is
+the true next observation of each step, before any auto-reset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from cdan_jax import mazes as mazes_lib
+from cdan_jax.scene import PARK_Z, PhysicsConfig, Scene, build_scene
+
+PROPRIO_SIZE = 27  # qpos[2:] (13) + qvel (14): the standard Ant numbers MJX provides
+XY_SIZE = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static settings of the CAM env (hashable: a field change is a new program)."""
+
+    cell_size: float = 4.0
+    wall_height: float = 1.0
+    distance_metric: str = "grid"  # "grid" (Table 1) | "euclidean"
+    samples_per_cell: int = 9
+    wall_mode: str = "nearest"  # "nearest" | "union" | "none" (see scene.py)
+    slots_per_sphere: int = 2
+    physics: PhysicsConfig = PhysicsConfig()
+    n_frames: int = 5  # physics steps per control step
+    episode_length: int = 1000  # 0 disables the time limit (for brax's EpisodeWrapper)
+    auto_reset: bool = True
+    # reward: the authors' 66 per 2 m unit is 33 per metre
+    progress_scale: float = 33.0
+    time_penalty: float = 0.0033
+    ctrl_cost: float = 0.5
+    contact_cost: float = 0.0  # >0 runs mjx.rne_postconstraint for cfrc_ext (slower)
+    goal_bonus: float = 1.0
+    healthy_z_range: tuple[float, float] = (0.2, 1.0)
+    # reset pose
+    random_yaw: bool = True
+    reset_joint_noise: float = 0.1
+    reset_vel_noise: float = 0.1
+    # observation
+    xy_scale: float = 0.1
+    wall_rays: int = 0  # 0 = off; authors: 20 rays over a span of pi
+    ray_range: float = 10.0
+    context_random_size: int = 4
+    # "nearest" slots: a sphere within this distance of more boxes than it has slots is an overflow
+    overflow_margin: float = 0.6
+
+    def __post_init__(self):
+        if self.distance_metric not in ("grid", "euclidean"):
+            raise ValueError(f"distance_metric must be 'grid' or 'euclidean', got {self.distance_metric!r}")
+        if self.n_frames < 1:
+            raise ValueError("n_frames must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class MazeTables:
+    """Per-maze constants stacked over the batch's mazes (host numpy; device copies live in the env)."""
+
+    names: tuple[str, ...]
+    box_centre: np.ndarray  # [n_mazes, K, 3]; padded boxes parked at PARK_Z
+    box_half: np.ndarray  # [n_mazes, K, 3]
+    box_valid: np.ndarray  # bool [n_mazes, K]
+    start_xy: np.ndarray  # [n_mazes, 2]
+    goal_lo: np.ndarray  # [n_mazes, 2] goal cell's lower-left corner
+    goal_hi: np.ndarray  # [n_mazes, 2]
+    start_distance: np.ndarray  # [n_mazes] metres from the start cell centre
+    field: np.ndarray  # [n_mazes, H_max, W_max] metres to the goal, padded with the maze's max
+    field_spacing: float
+
+
+def build_maze_tables(maze_list: Sequence[mazes_lib.Maze], cfg: EnvConfig) -> MazeTables:
+    boxes = [mazes_lib.wall_boxes(m, cfg.cell_size, cfg.wall_height) for m in maze_list]
+    k_max = max(1, max(len(c) for c, _ in boxes))
+    n = len(maze_list)
+    centre = np.zeros((n, k_max, 3), np.float32)
+    centre[..., 2] = PARK_Z
+    half = np.full((n, k_max, 3), 0.1, np.float32)
+    valid = np.zeros((n, k_max), bool)
+    fields = [
+        mazes_lib.distance_field(m, cfg.cell_size, cfg.samples_per_cell, cfg.distance_metric)
+        for m in maze_list
+    ]
+    h_max = max(f.values.shape[0] for f in fields)
+    w_max = max(f.values.shape[1] for f in fields)
+    field = np.zeros((n, h_max, w_max), np.float32)
+    start_xy, goal_lo, goal_hi, start_d = [], [], [], []
+    for i, (m, (c, h), f) in enumerate(zip(maze_list, boxes, fields)):
+        centre[i, : len(c)] = c
+        half[i, : len(c)] = h
+        valid[i, : len(c)] = True
+        hh, ww = f.values.shape
+        field[i] = f.values.max()
+        field[i, :hh, :ww] = f.values
+        start_xy.append(m.cell_center(m.start, cfg.cell_size))
+        g = m.cell_center(m.goal, cfg.cell_size)
+        goal_lo.append(g - cfg.cell_size / 2)
+        goal_hi.append(g + cfg.cell_size / 2)
+        start_d.append(mazes_lib.start_goal_distance(m, cfg.cell_size, cfg.distance_metric))
+    return MazeTables(
+        names=tuple(m.name for m in maze_list),
+        box_centre=centre,
+        box_half=half,
+        box_valid=valid,
+        start_xy=np.array(start_xy, np.float32),
+        goal_lo=np.array(goal_lo, np.float32),
+        goal_hi=np.array(goal_hi, np.float32),
+        start_distance=np.array(start_d, np.float32),
+        field=field,
+        field_spacing=float(fields[0].spacing),
+    )
+
+
+def _point_box_distance_xy(p: jax.Array, centre: jax.Array, half: jax.Array) -> jax.Array:
+    """Distance in the x-y plane from points p [..., 2] to boxes [K, 3] -> [..., K]."""
+    d = jnp.maximum(jnp.abs(p[..., None, :] - centre[:, :2]) - half[:, :2], 0.0)
+    return jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-12)
+
+
+def ray_box_distances(origin: jax.Array, dirs: jax.Array, lo: jax.Array, hi: jax.Array,
+                      valid: jax.Array, max_range: float) -> jax.Array:
+    """2-D ray casting against axis-aligned boxes (slab method).
+
+    origin [2], dirs [R, 2] (unit), lo/hi [K, 2], valid [K] -> distance [R], max_range when no hit.
+    A ray starting inside a box reads 0.
+    """
+    safe = jnp.where(jnp.abs(dirs) < 1e-9, 1e-9, dirs)[:, None, :]  # [R, 1, 2]
+    t1 = (lo[None] - origin) / safe
+    t2 = (hi[None] - origin) / safe
+    t_near = jnp.max(jnp.minimum(t1, t2), axis=-1)  # [R, K]
+    t_far = jnp.min(jnp.maximum(t1, t2), axis=-1)
+    hit = (t_far >= jnp.maximum(t_near, 0.0)) & valid[None]
+    t = jnp.where(hit, jnp.maximum(t_near, 0.0), max_range)
+    return jnp.minimum(jnp.min(t, axis=-1), max_range)
+
+
+class ContinualAntMaze(Env):
+    """The CAM env: brax `Env` API (`reset`, `step`, `State`) on `mujoco.mjx`.
+
+    Args:
+      maze_list: the mazes of the batch (maze index = position in this list, which is
+        also the one-hot of the context). Default: the paper's curriculum.
+      config: `EnvConfig`.
+      maze_weights: default sampling weights of a new episode's maze ([n_mazes]);
+        default uniform. The trainer overrides them per stage in ``info['maze_weights']``.
+    """
+
+    def __init__(self, maze_list: Sequence[mazes_lib.Maze] | None = None,
+                 config: EnvConfig = EnvConfig(), maze_weights: Sequence[float] | None = None,
+                 **overrides):
+        if overrides:
+            config = dataclasses.replace(config, **overrides)
+        if maze_list is None:
+            maze_list = mazes_lib.load_curriculum()
+        if len(maze_list) == 0:
+            raise ValueError("ContinualAntMaze needs at least one maze")
+        self.config = config
+        self.maze_list = tuple(maze_list)
+        self.tables = build_maze_tables(self.maze_list, config)
+        k_max = self.tables.box_centre.shape[1]
+        self.scene: Scene = build_scene(
+            config.wall_mode, num_boxes=k_max, slots_per_sphere=config.slots_per_sphere,
+            physics=config.physics)
+        self.mj_model = self.scene.mj_model
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mjx_model)
+        self.num_mazes = len(self.maze_list)
+        self.context_size = self.num_mazes + config.context_random_size
+        self.disc_observation_size = PROPRIO_SIZE + XY_SIZE + config.wall_rays
+        self._obs_size = self.disc_observation_size + self.context_size
+        w = np.ones(self.num_mazes) if maze_weights is None else np.asarray(maze_weights, float)
+        if w.shape != (self.num_mazes,) or (w < 0).any() or w.sum() <= 0:
+            raise ValueError(f"maze_weights must be {self.num_mazes} non-negative numbers with a positive sum")
+        self.default_maze_weights = jnp.asarray(w / w.sum(), jnp.float32)
+        t = self.tables
+        self._box_centre = jnp.asarray(t.box_centre)
+        self._box_half = jnp.asarray(t.box_half)
+        self._box_valid = jnp.asarray(t.box_valid)
+        self._start_xy = jnp.asarray(t.start_xy)
+        self._goal_lo = jnp.asarray(t.goal_lo)
+        self._goal_hi = jnp.asarray(t.goal_hi)
+        self.start_distance = jnp.asarray(t.start_distance)
+        self._field = jnp.asarray(t.field)
+        self._init_joints = jnp.asarray(self.scene.init_qpos[7:], jnp.float32)
+        self._slot_ids = jnp.asarray(self.scene.slot_geom_ids)
+        self._sphere_ids = jnp.asarray(self.scene.sphere_geom_ids)
+
+    # ------------------------------------------------------------------ brax API
+    @property
+    def observation_size(self) -> int:
+        return self._obs_size
+
+    @property
+    def action_size(self) -> int:
+        return int(self.mj_model.nu)
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        return self.config.physics.timestep * self.config.n_frames
+
+    def reset(self, rng: jax.Array) -> State:
+        """A new episode in a maze drawn from the default weights."""
+        return self.reset_with_weights(rng, self.default_maze_weights)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step; with ``auto_reset`` a finished episode restarts in a new maze."""
+        next_state = self.step_no_reset(state, action)
+        if not self.config.auto_reset:
+            return next_state
+        rng, key = jax.random.split(next_state.info["rng"])
+        fresh = self.reset_with_weights(key, next_state.info["maze_weights"])
+        done = next_state.done > 0
+        pick = lambda a, b: jnp.where(done, a, b)  # per env: done is a scalar under vmap
+        keep = dict(next_state.info)
+        merged_info = dict(keep)
+        for k in ("maze_index", "context", "steps", "distance"):
+            merged_info[k] = pick(fresh.info[k], keep[k])
+        merged_info["rng"] = rng
+        return next_state.replace(
+            pipeline_state=jax.tree.map(pick, fresh.pipeline_state, next_state.pipeline_state),
+            obs=pick(fresh.obs, next_state.obs),
+            info=merged_info,
+        )
+
+    # ------------------------------------------------------------------ resets
+    def reset_with_weights(self, rng: jax.Array, maze_weights: jax.Array) -> State:
+        k_maze, k_rest = jax.random.split(rng)
+        logits = jnp.where(maze_weights > 0, jnp.log(jnp.maximum(maze_weights, 1e-30)), -jnp.inf)
+        maze_index = jax.random.categorical(k_maze, logits).astype(jnp.int32)
+        return self.reset_to_maze(k_rest, maze_index, maze_weights)
+
+    def sample_context(self, rng: jax.Array, maze_index: jax.Array) -> jax.Array:
+        """[C]: one-hot of the maze and a fresh random part drawn at each episode start."""
+        one_hot = jax.nn.one_hot(maze_index, self.num_mazes, dtype=jnp.float32)
+        noise = jax.random.uniform(rng, (self.config.context_random_size,), minval=-1.0, maxval=1.0)
+        return jnp.concatenate([one_hot, noise])
+
+    def random_start_physics(self, rng: jax.Array, maze_index: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(qpos [nq], qvel [nv]): torso at the start cell's centre, random yaw, small joint noise."""
+        cfg = self.config
+        k_yaw, k_q, k_v = jax.random.split(rng, 3)
+        yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi) if cfg.random_yaw else 0.0
+        quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+        joints = self._init_joints + jax.random.uniform(
+            k_q, self._init_joints.shape, minval=-cfg.reset_joint_noise, maxval=cfg.reset_joint_noise)
+        qpos = jnp.concatenate([self._start_xy[maze_index], jnp.array([self.scene.init_qpos[2]]), quat, joints])
+        qvel = cfg.reset_vel_noise * jax.random.normal(k_v, (self.mj_model.nv,))
+        return qpos.astype(jnp.float32), qvel.astype(jnp.float32)
+
+    def reset_to_maze(self, rng: jax.Array, maze_index: jax.Array,
+                      maze_weights: jax.Array | None = None) -> State:
+        """A new episode in the given maze, random pose and fresh context."""
+        k_pose, k_ctx, k_next = jax.random.split(rng, 3)
+        maze_index = jnp.asarray(maze_index, jnp.int32)
+        qpos, qvel = self.random_start_physics(k_pose, maze_index)
+        context = self.sample_context(k_ctx, maze_index)
+        return self.reset_from_physics(qpos, qvel, maze_index, context, rng=k_next,
+                                       maze_weights=maze_weights)
+
+    def reset_from_physics(self, qpos: jax.Array, qvel: jax.Array, maze_index: jax.Array,
+                           context: jax.Array, rng: jax.Array, steps: jax.Array | int = 0,
+                           qacc_warmstart: jax.Array | None = None,
+                           maze_weights: jax.Array | None = None) -> State:
+        """A state from a stored physics state, maze and context (self-correction's replay).
+
+        With the same (qpos, qvel, qacc_warmstart) and the same actions, `step`
+        reproduces the same states: the solver's warm start is part of the state
+        because with 1 Newton iteration the result depends on it.
+        """
+        maze_index = jnp.asarray(maze_index, jnp.int32)
+        data = self._data0.replace(
+            qpos=qpos, qvel=qvel,
+            qacc_warmstart=jnp.zeros_like(self._data0.qacc_warmstart) if qacc_warmstart is None else qacc_warmstart)
+        # kinematics places the wall-touching spheres, which the slot filling reads
+        data = mjx.kinematics(self.mjx_model, data)
+        weights = self.default_maze_weights if maze_weights is None else maze_weights
+        info = {
+            "rng": rng,
+            "maze_index": maze_index,
+            "context": context,
+            "maze_weights": weights,
+            "steps": jnp.asarray(steps, jnp.int32),
+            "distance": self.distance_to_goal(maze_index, qpos[:2]),
+            "truncation": jnp.zeros(()),
+            "final_obs": jnp.zeros(self._obs_size),
+        }
+        obs = self._observation(data, context, maze_index)
+        info["final_obs"] = obs
+        zero = jnp.zeros(())
+        return State(pipeline_state=data, obs=obs, reward=zero, done=zero,
+                     metrics=self._zero_metrics(), info=info)
+
+    # ------------------------------------------------------------------ dynamics
+    def step_no_reset(self, state: State, action: jax.Array) -> State:
+        cfg = self.config
+        data0 = state.pipeline_state
+        maze = state.info["maze_index"]
+        model, overflow = self.model_for(maze, data0)
+        action = jnp.clip(action, -1.0, 1.0)
+        data = data0.replace(ctrl=action)
+        data = jax.lax.fori_loop(0, cfg.n_frames, lambda _, d: mjx.step(model, d), data)
+        if cfg.contact_cost > 0:
+            data = mjx.rne_postconstraint(model, data)
+        nan = jnp.any(jnp.isnan(data.qpos)) | jnp.any(jnp.isnan(data.qvel))
+        # undo a diverged step: NaN never reaches observations, rewards or later steps
+        data = jax.tree.map(lambda new, old: jnp.where(nan, old, new), data, data0)
+
+        xy, z = data.qpos[:2], data.qpos[2]
+        distance = self.distance_to_goal(maze, xy)
+        success = jnp.all((xy >= self._goal_lo[maze]) & (xy <= self._goal_hi[maze]))
+        fell = (z < cfg.healthy_z_range[0]) | (z > cfg.healthy_z_range[1])
+        terms = {
+            "progress": cfg.progress_scale * (state.info["distance"] - distance),
+            "time": -cfg.time_penalty * jnp.ones(()),
+            "ctrl": -cfg.ctrl_cost * jnp.sum(action * action),
+            "contact": self._contact_term(data),
+            "goal": cfg.goal_bonus * success.astype(jnp.float32),
+        }
+        terms = {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
+        reward = sum(terms.values())
+        terminated = success | fell | nan
+        steps = state.info["steps"] + 1
+        if cfg.episode_length > 0:
+            truncated = (steps >= cfg.episode_length) & ~terminated
+        else:
+            truncated = jnp.zeros((), bool)
+        done = terminated | truncated
+        obs = self._observation(data, state.info["context"], maze)
+        info = dict(state.info)
+        info.update(steps=steps, distance=distance, truncation=truncated.astype(jnp.float32),
+                    final_obs=obs)
+        metrics = {f"reward/{k}": v for k, v in terms.items()}
+        metrics.update(
+            distance=distance,
+            success=success.astype(jnp.float32),
+            fell=(fell & ~nan).astype(jnp.float32),
+            nan=nan.astype(jnp.float32),
+            truncated=truncated.astype(jnp.float32),
+            x=xy[0], y=xy[1],
+        )
+        metrics["wall/slot_overflow"] = overflow
+        return state.replace(pipeline_state=data, obs=obs, reward=reward,
+                             done=done.astype(jnp.float32), metrics=metrics, info=info)
+
+    def model_for(self, maze_index: jax.Array, data: mjx.Data) -> tuple[mjx.Model, jax.Array]:
+        """The MJX model with this env's wall slots filled; and the overflow flag (float [])."""
+        mode = self.config.wall_mode
+        if mode == "none":
+            return self.mjx_model, jnp.zeros(())
+        centre, half = self._box_centre[maze_index], self._box_half[maze_index]
+        if mode == "union":
+            slot_c, slot_h, overflow = centre, half, jnp.zeros(())
+        else:
+            m = self.config.slots_per_sphere
+            spheres = data.geom_xpos[self._sphere_ids, :2]  # [5, 2]
+            dist = _point_box_distance_xy(spheres, centre, half)  # [5, K]
+            dist = jnp.where(self._box_valid[maze_index][None], dist, jnp.inf)
+            k = dist.shape[1]
+            if k <= m:  # fewer boxes than slots: every sphere gets them all (+ parked fillers)
+                idx = jnp.broadcast_to(jnp.arange(m) % k, (5, m))
+                valid = jnp.broadcast_to(jnp.arange(m) < k, (5, m)) & jnp.isfinite(
+                    jnp.take_along_axis(dist, idx, axis=1))
+                overflow = jnp.zeros(())
+            else:
+                neg, idx = jax.lax.top_k(-dist, m + 1)
+                overflow = jnp.any(-neg[:, m] < self.config.overflow_margin).astype(jnp.float32)
+                idx, valid = idx[:, :m], jnp.isfinite(neg[:, :m])
+            slot_c = jnp.where(valid[..., None], centre[idx], jnp.array([0.0, 0.0, PARK_Z])).reshape(-1, 3)
+            slot_h = jnp.where(valid[..., None], half[idx], 0.1).reshape(-1, 3)
+        geom_pos = self.mjx_model.geom_pos.at[self._slot_ids].set(slot_c)
+        geom_size = self.mjx_model.geom_size.at[self._slot_ids].set(slot_h)
+        return self.mjx_model.tree_replace({"geom_pos": geom_pos, "geom_size": geom_size}), overflow
+
+    # ------------------------------------------------------------------ helpers
+    def distance_to_goal(self, maze_index: jax.Array, xy: jax.Array) -> jax.Array:
+        """Geodesic distance (metres) from torso xy [2] to the maze's goal, bilinear on the fine field."""
+        return mazes_lib.lookup_distance(self._field[maze_index], self.tables.field_spacing, xy)
+
+    def disc_observation(self, obs: jax.Array) -> jax.Array:
+        """[..., obs_size] -> [..., disc_size]: the observation without the context (no task id)."""
+        return obs[..., : self.disc_observation_size]
+
+    def context_of(self, obs: jax.Array) -> jax.Array:
+        return obs[..., self.disc_observation_size:]
+
+    def wall_rays(self, data: mjx.Data, maze_index: jax.Array) -> jax.Array:
+        """[R] wall ranges / ray_range in [0, 1], rays over a span of pi around the torso's heading."""
+        cfg = self.config
+        quat = data.qpos[3:7]
+        yaw = jnp.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2))
+        angles = yaw + jnp.linspace(-jnp.pi / 2, jnp.pi / 2, cfg.wall_rays)
+        dirs = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
+        c, h = self._box_centre[maze_index], self._box_half[maze_index]
+        d = ray_box_distances(data.qpos[:2], dirs, c[:, :2] - h[:, :2], c[:, :2] + h[:, :2],
+                              self._box_valid[maze_index], cfg.ray_range)
+        return d / cfg.ray_range
+
+    def _observation(self, data: mjx.Data, context: jax.Array, maze_index: jax.Array) -> jax.Array:
+        parts = [data.qpos[2:], data.qvel, data.qpos[:2] * self.config.xy_scale]
+        if self.config.wall_rays > 0:
+            parts.append(self.wall_rays(data, maze_index))
+        parts.append(context)
+        return jnp.concatenate(parts).astype(jnp.float32)
+
+    def _contact_term(self, data: mjx.Data) -> jax.Array:
+        if self.config.contact_cost <= 0:
+            return jnp.zeros(())
+        f = jnp.clip(data.cfrc_ext, -1.0, 1.0)
+        return -self.config.contact_cost * jnp.sum(f * f)
+
+    def _zero_metrics(self) -> dict[str, jax.Array]:
+        z = jnp.zeros(())
+        keys = [f"reward/{k}" for k in ("progress", "time", "ctrl", "contact", "goal")]
+        keys += ["distance", "success", "fell", "nan", "truncated", "x", "y", "wall/slot_overflow"]
+        return {k: z for k in keys}
+
+
+def register() -> None:
+    """Registers the env with brax as ``continual_ant_maze`` (idempotent)."""
+    from brax import envs
+
+    envs.register_environment("continual_ant_maze", ContinualAntMaze)
+
+
+register()

@@ -15,6 +15,9 @@ and steps with the torso centre inside a wall box.
 
 from __future__ import annotations
 
+import sys, pathlib  # noqa: E401  (lets `python benchmarks/env_throughput.py` find `benchmarks._common`)
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
 import argparse
 import statistics
 

@@ -12,6 +12,8 @@ branching on array values, so every function can be called inside the trainer's 
 from __future__ import annotations
 
 import flax.struct
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 
@@ -36,6 +38,9 @@ class Window:
             including the step where it ended), 0 after. See :func:`window_mask`.
         discounted_return: ``[]`` ``sum_t gamma^t * rewards[t] * mask[t]``.
         window_id: ``[]`` int32, a unique id (global counter in the trainer).
+        qacc_warmstart: ``[nv]`` or None: the solver's warm start at the window's first step.
+            With one Newton iteration the next state depends on it, so an exact replay
+            needs it (``ContinualAntMaze.reset_from_physics``).
     """
 
     qpos: jax.Array
@@ -50,6 +55,7 @@ class Window:
     mask: jax.Array
     discounted_return: jax.Array
     window_id: jax.Array
+    qacc_warmstart: Optional[jax.Array] = None
 
 
 @flax.struct.dataclass

@@ -1,0 +1,167 @@
+"""Env steps per second of full training against env-only rollouts, in one process on one device.
+
+For each env count: `env-only` (the trainer's own vmapped CAM env, random actions,
+the same unroll, no learning) and the fused trainer in each `--algos` mode
+(rollout + GAE + PPO, plus the discriminator, DE and self-correction for the
+CDAN modes; their R replay envs are overhead, not counted as steps). Speeds are
+training env steps (num_envs x unroll_length per iteration) over wall time of
+`--calls` timed calls of `iterations_per_call` iterations each, after one
+compile call; the ratio column is against env-only at the same env count.
+
+`--brax` adds brax's own PPO trainer on brax's `ant` (mjx backend; a shim
+restores `jax.device_put_replicated`, removed in jax 0.11) and our trainer on the
+plain ant (`--wall-mode none`, one open maze) at the same env count, epochs and
+minibatches. The two differ in env (brax's ant obs/reward vs CAM's) and in batch
+layout (brax: unroll 5, batch 2048 x 32 minibatches; ours: unroll 100), so that
+row is a reference point, not a like-for-like race.
+
+    python benchmarks/train_throughput.py --sizes 4096,16384 --algos baseline,de+sc --brax
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks._common import environment_stamp, write_result
+from cdan_jax.config import apply_preset
+from cdan_jax.trainer import Trainer
+
+
+def time_trainer(cfg, calls: int, maze_list=None) -> dict:
+    tr = Trainer(cfg, maze_list=maze_list)
+    ts = tr.init()
+    stage = tr.stage_data(min(3, tr.num_stages - 1))  # a middle stage: several mazes in the batch
+    t0 = time.perf_counter()
+    ts, m = tr.run_chunk(ts, stage)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        ts, m = tr.run_chunk(ts, stage)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t0
+    steps = calls * cfg.iterations_per_call * cfg.steps_per_iteration
+    return {"env_steps_per_s": steps / dt, "compile_s": compile_s, "timed_s": dt, "env_steps": steps,
+            "nan_steps": float(jnp.sum(m["env/nan_steps"])),
+            "episode_return": float(jnp.nanmean(m["episode/return"]))}, tr
+
+
+def time_env_only(tr: Trainer, calls: int) -> dict:
+    cfg = tr.config
+    rollout = tr.make_env_only_rollout()
+    ts = tr.init()
+    state = jax.tree.map(lambda x: x[0], ts.env_state)
+
+    @jax.jit
+    def many(state, key):
+        def body(s, k):
+            s, r = rollout(s, k)
+            return s, r.mean()
+        return jax.lax.scan(body, state, jax.random.split(key, cfg.iterations_per_call))
+
+    t0 = time.perf_counter()
+    state, r = many(state, jax.random.PRNGKey(0))
+    jax.block_until_ready(r)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(calls):
+        state, r = many(state, jax.random.PRNGKey(i + 1))
+    jax.block_until_ready(r)
+    dt = time.perf_counter() - t0
+    steps = calls * cfg.iterations_per_call * cfg.steps_per_iteration
+    return {"env_steps_per_s": steps / dt, "compile_s": compile_s, "timed_s": dt, "env_steps": steps}
+
+
+def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
+    """brax's PPO on brax's ant (CAM.md's settings), timed after its first evaluation."""
+    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14 still calls it
+        jax.device_put_replicated = lambda x, devices: jax.device_put(
+            jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x), devices[0])
+    from brax import envs
+    from brax.training.agents.ppo import train as ppo
+
+    env = envs.get_environment("ant", backend="mjx")
+    times = []
+
+    def progress(step, metrics):
+        times.append((step, time.perf_counter(), float(metrics.get("eval/episode_reward", float("nan")))))
+
+    t0 = time.perf_counter()
+    ppo.train(environment=env, num_timesteps=num_timesteps, num_evals=3, reward_scaling=10,
+              episode_length=1000, normalize_observations=True, action_repeat=1, unroll_length=5,
+              num_minibatches=32, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
+              entropy_cost=1e-2, num_envs=num_envs, batch_size=2048, seed=0, progress_fn=progress)
+    total = time.perf_counter() - t0
+    (s1, t1, _), (s2, t2, r2) = times[1], times[-1]
+    return {"env_steps_per_s_after_first_eval": (s2 - s1) / (t2 - t1), "total_s": total,
+            "num_timesteps": num_timesteps, "final_eval_return": r2,
+            "settings": "unroll 5, batch 2048, 32 minibatches, 4 updates/batch (CAM.md)"}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", default="4096,16384")
+    p.add_argument("--algos", default="baseline,de+sc")
+    p.add_argument("--preset", default="gpu")
+    p.add_argument("--iterations-per-call", type=int, default=4)
+    p.add_argument("--calls", type=int, default=2)
+    p.add_argument("--brax", action="store_true")
+    p.add_argument("--brax-envs", type=int, default=4096)
+    p.add_argument("--brax-steps", type=int, default=10_000_000)
+    p.add_argument("--out-dir", default=None)
+    p.add_argument("--name", default="train_throughput")
+    args = p.parse_args(argv)
+    base = dataclasses.replace(apply_preset(args.preset), iterations_per_call=args.iterations_per_call)
+    rows = []
+    for n in [int(s) for s in args.sizes.split(",")]:
+        env_row = None
+        for algo in args.algos.split(","):
+            cfg = dataclasses.replace(base, algo=algo, num_envs=n, stage_steps=10 * n * base.unroll_length)
+            r, tr = time_trainer(cfg, args.calls)
+            if env_row is None:
+                env_row = {"mode": "env-only", "num_envs": n, **time_env_only(tr, args.calls)}
+                rows.append(env_row)
+                print(f"env-only  envs={n:6d} {env_row['env_steps_per_s']:12,.0f} steps/s", flush=True)
+            r.update(mode=algo, num_envs=n, ratio_vs_env_only=r["env_steps_per_s"] / env_row["env_steps_per_s"])
+            rows.append(r)
+            print(f"{algo:9s} envs={n:6d} {r['env_steps_per_s']:12,.0f} steps/s  x{r['ratio_vs_env_only']:.3f} "
+                  f"of env-only (compile {r['compile_s']:.0f}s)", flush=True)
+    for algo in args.algos.split(","):
+        b = [r for r in rows if r["mode"] == "baseline"]
+        if algo != "baseline" and b:
+            for r in rows:
+                if r["mode"] == algo:
+                    r["ratio_vs_baseline"] = r["env_steps_per_s"] / next(
+                        x for x in b if x["num_envs"] == r["num_envs"])["env_steps_per_s"]
+    brax_rows = {}
+    if args.brax:
+        from cdan_jax import mazes as mazes_lib
+
+        open_room = mazes_lib.parse_maze("#####\n#S..#\n#...#\n#..G#\n#####", name="open")
+        cfg = dataclasses.replace(base, algo="baseline", num_envs=args.brax_envs, wall_mode="none",
+                                  stage_steps=10 * args.brax_envs * base.unroll_length)
+        ours, _ = time_trainer(cfg, args.calls, maze_list=[open_room])
+        brax_rows["ours_plain_ant"] = ours
+        print(f"ours (plain ant, {args.brax_envs} envs): {ours['env_steps_per_s']:,.0f} steps/s", flush=True)
+        brax_rows["brax_ppo_ant"] = run_brax_ppo(args.brax_envs, args.brax_steps)
+        print(f"brax PPO (ant, {args.brax_envs} envs): "
+              f"{brax_rows['brax_ppo_ant']['env_steps_per_s_after_first_eval']:,.0f} steps/s", flush=True)
+    print("\nmode       envs     env steps/s   vs env-only")
+    for r in rows:
+        print(f"{r['mode']:9s} {r['num_envs']:6d} {r['env_steps_per_s']:14,.0f}   {r.get('ratio_vs_env_only', 1.0):.3f}")
+    write_result(args.name, {**environment_stamp(), "preset": args.preset, "unroll_length": base.unroll_length,
+                             "iterations_per_call": args.iterations_per_call, "calls": args.calls,
+                             "results": rows, "brax_comparison": brax_rows}, args.out_dir)
+
+
+if __name__ == "__main__":
+    main()

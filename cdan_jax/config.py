@@ -1,0 +1,189 @@
+"""Training configuration: one frozen dataclass, presets, and validation before any compile.
+
+Static fields (shapes, switches) are part of the compiled program; coefficients
+that a stage or sweep may change (learning rate, loss weights, maze weights)
+enter the jitted step as traced values (rejax's split), so every curriculum
+stage reuses one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+ALGOS = ("baseline", "de", "sc", "de+sc")
+TASK_DISTRIBUTIONS = ("current", "seen", "mix")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message is one line naming the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    # --- what to train
+    algo: str = "baseline"  # baseline | de | sc | de+sc
+    curriculum: str = ""  # curriculum file; "" = the shipped mazes/cam.curriculum
+    task_distribution: str = "seen"  # p(T_i): current (maze i) | seen (uniform 1..i, authors) | mix
+    mix_weight: float = 0.5  # "mix": weight on the current maze, the rest spread over earlier ones
+    stage_steps: int = 1_000_000  # env steps per curriculum stage (authors: 1e6 per stage)
+    seeds: tuple[int, ...] = (0,)  # several seeds are vmapped in one program
+    # --- environment (see cdan_jax.env.EnvConfig)
+    wall_mode: str = "nearest"
+    episode_length: int = 1000
+    context_random_size: int = 4
+    wall_rays: int = 0
+    progress_scale: float = 33.0
+    time_penalty: float = 0.0033
+    ctrl_cost: float = 0.5
+    goal_bonus: float = 1.0
+    # --- PPO
+    num_envs: int = 2048
+    unroll_length: int = 100  # also the discriminator / self-correction window length L
+    num_minibatches: int = 32
+    update_epochs: int = 4
+    learning_rate: float = 3e-4
+    lr_decay: bool = True  # linear to 0 over each stage (baselines' annealing, per stage as the authors)
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    entropy_coef: float = 0.0
+    value_coef: float = 0.5
+    normalize_observations: bool = True
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    # --- diversity exploration (DE)
+    state_loss_weight: float = 10.0  # equation 4, L1 (authors: 10)
+    de_weight: float = 1.0  # equation 3 weight on the policy side
+    disc_hidden: int = 128
+    disc_learning_rate: float = 1e-3
+    disc_grad_clip: float = 1.5
+    disc_loss_clip: float = 5.0
+    de_windows: int = 32  # windows per discriminator update (authors: 32)
+    de_updates: int = 4  # discriminator / DE updates per iteration
+    # --- adversarial self-correction (ASC)
+    sc_weight: float = 0.0033  # policy side of equation 5 (authors: 0.0033)
+    sc_disc_weight: float = 0.0033  # discriminator side (it maximises the soft cross-entropy)
+    buffer_capacity: int = 10_000  # windows (authors: 10000)
+    replay_batch: int = 64  # stored windows replayed per iteration (authors: 64)
+    buffer_insert: int = 256  # windows inserted per iteration
+    # --- evaluation, logging, checkpoints
+    eval_episodes: int = 50  # per maze (paper: 50)
+    eval_steps: int = 0  # 0 = episode_length
+    iterations_per_call: int = 10  # host syncs once per this many iterations
+    checkpoint_every: int = 50  # iterations; and at every stage end
+    run_dir: str = ""
+    preset: str = ""
+
+    # ------------------------------------------------------------------
+    @property
+    def uses_state_head(self) -> bool:
+        return self.algo != "baseline"
+
+    @property
+    def uses_de(self) -> bool:
+        return self.algo in ("de", "de+sc")
+
+    @property
+    def uses_sc(self) -> bool:
+        return self.algo in ("sc", "de+sc")
+
+    @property
+    def uses_discriminator(self) -> bool:
+        return self.algo != "baseline"
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def iterations_per_stage(self) -> int:
+        return self.stage_steps // self.steps_per_iteration
+
+    @property
+    def minibatch_windows(self) -> int:
+        """Envs (whole unrolls) per PPO minibatch: minibatches split the env axis."""
+        return self.num_envs // self.num_minibatches
+
+    def validate(self) -> "TrainConfig":
+        """Raises ConfigError (one line) for a configuration that cannot run."""
+        def bad(msg):
+            raise ConfigError(msg)
+
+        if self.algo not in ALGOS:
+            bad(f"--algo must be one of {', '.join(ALGOS)}; got {self.algo!r}")
+        if self.task_distribution not in TASK_DISTRIBUTIONS:
+            bad(f"--task-distribution must be one of {', '.join(TASK_DISTRIBUTIONS)}; got {self.task_distribution!r}")
+        if not 0.0 <= self.mix_weight <= 1.0:
+            bad(f"--mix-weight must be in [0, 1]; got {self.mix_weight}")
+        for name in ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "stage_steps",
+                     "eval_episodes", "iterations_per_call", "checkpoint_every", "disc_hidden",
+                     "de_windows", "de_updates", "buffer_capacity", "replay_batch", "buffer_insert"):
+            if getattr(self, name) < 1:
+                bad(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
+        if self.num_envs % self.num_minibatches:
+            bad(f"--num-envs {self.num_envs} is not divisible by --num-minibatches {self.num_minibatches}")
+        if self.iterations_per_stage < 1:
+            bad(f"--stage-steps {self.stage_steps} is below one iteration "
+                f"(num_envs x unroll_length = {self.steps_per_iteration} env steps)")
+        if self.buffer_insert > self.num_envs:
+            bad(f"--buffer-insert {self.buffer_insert} exceeds --num-envs {self.num_envs}")
+        if self.uses_sc and self.replay_batch > self.num_envs:
+            bad(f"--replay-batch {self.replay_batch} exceeds --num-envs {self.num_envs}")
+        if self.de_windows > self.num_envs:
+            bad(f"--de-windows {self.de_windows} exceeds --num-envs {self.num_envs}")
+        if not self.seeds:
+            bad("--seeds needs at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            bad(f"--seeds has duplicates: {self.seeds}")
+        if self.wall_mode not in ("nearest", "union", "none"):
+            bad(f"--wall-mode must be nearest, union or none; got {self.wall_mode!r}")
+        if self.curriculum and not Path(self.curriculum).is_file():
+            bad(f"--curriculum: no such file: {self.curriculum}")
+        if self.activation not in ("tanh", "relu", "swish", "elu"):
+            bad(f"--activation must be tanh, relu, swish or elu; got {self.activation!r}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(d) - set(fields)
+        if unknown:
+            raise ConfigError(f"unknown config fields: {', '.join(sorted(unknown))}")
+        d = dict(d)
+        for k in ("seeds", "hidden_sizes"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+# Presets: a name -> the fields it changes from the defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    # CPU, a few minutes: tiny batch, short episodes, two mazes' worth of steps per stage
+    "smoke": dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
+                  episode_length=100, eval_episodes=2, eval_steps=60, iterations_per_call=2,
+                  checkpoint_every=2, hidden_sizes=(32, 32), disc_hidden=16, de_windows=4, de_updates=1,
+                  buffer_capacity=64, replay_batch=4, buffer_insert=8),
+    # the paper: 2048-step trajectories, batch 32, lr 1e-3, 1e6 steps per stage (authors' 8 envs x 2048)
+    "paper": dict(num_envs=8, unroll_length=100, num_minibatches=4, update_epochs=10, learning_rate=1e-3,
+                  stage_steps=1_000_000, iterations_per_call=50, checkpoint_every=250,
+                  de_windows=8, buffer_insert=8),
+    # one GPU: thousands of envs, the same per-stage budget semantics scaled up
+    "gpu": dict(num_envs=4096, unroll_length=100, num_minibatches=32, update_epochs=4, learning_rate=3e-4,
+                stage_steps=20_480_000, iterations_per_call=10, checkpoint_every=50),
+}
+
+
+def apply_preset(name: str, base: TrainConfig | None = None) -> TrainConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"--preset must be one of {', '.join(PRESETS)}; got {name!r}")
+    return dataclasses.replace(base or TrainConfig(), preset=name, **PRESETS[name])

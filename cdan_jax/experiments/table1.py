@@ -1,0 +1,125 @@
+"""Table 1 of the paper: baseline, DE, SC and DE+SC over several seeds, in Table 1's layout.
+
+    python -m cdan_jax.experiments.table1 --preset smoke --seeds 0,1 --out runs/table1-smoke
+    python -m cdan_jax.experiments.table1 --preset paper-gpu --seeds 0,1,2,3 --out runs/table1
+    python -m cdan_jax.experiments.table1 --preset paper-gpu --stage-steps 10000000 ...   # a larger budget
+
+Each model is one `train.py`-equivalent run (seeds vmapped in one program) in
+``OUT/<algo>/``; ``OUT/table1.md`` and ``OUT/table1.json`` gather SD per maze
+(Table 1's 2 m units), % NSD and reward with the spread over seeds, the paper's
+rows beside them, and each model's NSD[stage, maze] matrix.
+
+Presets: those of train.py, plus ``paper-gpu``: the paper's budget (1e6 env steps
+per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset
+
+PAPER = {  # Table 1 of the paper: SD per maze (2 m units), % NSD, reward
+    "baseline": ([5.38, 5.13, 10.42, 5.83, 9.68, 2.55, 4.27], 57.87, 1.16),
+    "de": ([6.16, 6.24, 9.28, 5.99, 9.55, 3.84, 3.26], 61.50, 1.44),
+    "sc": ([6.03, 7.03, 11.85, 6.99, 9.85, 2.61, 4.66], 66.41, 1.57),
+    "de+sc": ([6.64, 6.98, 12.04, 7.21, 10.36, 4.00, 10.74], 76.22, 1.77),
+}
+EXTRA_PRESETS = {"paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9,
+                                           checkpoint_every=1000))}
+
+
+def resolve(preset: str, **overrides):
+    if preset in EXTRA_PRESETS:
+        base, extra = EXTRA_PRESETS[preset]
+        cfg = dataclasses.replace(apply_preset(base), preset=preset, **extra)
+    else:
+        cfg = apply_preset(preset)
+    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None}).validate()
+
+
+def write_table(out: Path, results: dict[str, dict]) -> dict:
+    names = next(iter(results.values()))["mazes"]
+    lines = ["# Table 1 (reproduction)", "",
+             "Shortened distance (SD) per maze in 2 m units, % NSD and mean episode return; "
+             "ours: mean over seeds (± std of the per-seed average NSD). Paper rows from Table 1.", "",
+             "| model | " + " | ".join(names) + " | % NSD | reward |", "|---" * (len(names) + 3) + "|"]
+    dist = None
+    try:
+        from cdan_jax import mazes as mazes_lib
+        cur = {m.name: mazes_lib.start_goal_distance(m) / 2 for m in mazes_lib.load_curriculum()}
+        dist = [cur.get(n) for n in names]
+    except Exception:
+        pass
+    if dist and all(d is not None for d in dist):
+        lines.append("| distance | " + " | ".join(f"{d:.2f}" for d in dist) + " | - | - |")
+    table = {}
+    for algo, res in results.items():
+        sds = [res["final"][n]["sd_units"] for n in names]
+        lines.append(f"| {algo} (ours) | " + " | ".join(f"{v:.2f}" for v in sds) +
+                     f" | {res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f} | {res['mean_return']:.2f} |")
+        table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
+                       "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
+                       "nsd_percent_std": res["average_nsd_percent_std"], "reward": res["mean_return"],
+                       "nsd_matrix": res["nsd_matrix"]}
+    if len(names) == 7:
+        for algo in results:
+            if algo in PAPER:
+                sd, nsd, rew = PAPER[algo]
+                lines.append(f"| {algo} (paper) | " + " | ".join(f"{v:.2f}" for v in sd) + f" | {nsd:.2f} | {rew:.2f} |")
+    for algo, res in results.items():
+        lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
+                  "| after stage | " + " | ".join(names) + " | avg |", "|---" * (len(names) + 2) + "|"]
+        for s, row in enumerate(res["nsd_matrix"]):
+            lines.append(f"| {s} | " + " | ".join(f"{100 * v:.1f}" for v in row) + f" | {100 * np.mean(row):.1f} |")
+    (out / "table1.md").write_text("\n".join(lines) + "\n")
+    payload = {"mazes": names, "models": table, "paper": {k: {"sd_units": v[0], "nsd_percent": v[1], "reward": v[2]}
+                                                         for k, v in PAPER.items()}}
+    (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
+    return payload
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS) + sorted(EXTRA_PRESETS))
+    p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated subset of " + ", ".join(ALGOS))
+    p.add_argument("--seeds", default="0,1", help="comma-separated seeds (vmapped within each model)")
+    p.add_argument("--stage-steps", type=int, default=None, help="env steps per stage (a larger budget)")
+    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--out", default="runs/table1", help="output directory (one subdirectory per model)")
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    from cdan_jax.experiment import prepare_run_dir, run_training
+
+    out = Path(args.out)
+    algos = [a for a in args.algos.split(",") if a]
+    try:
+        seeds = tuple(int(s) for s in args.seeds.split(","))
+        cfgs = {a: resolve(args.preset, algo=a, seeds=seeds, stage_steps=args.stage_steps, num_envs=args.num_envs,
+                           eval_episodes=args.eval_episodes, run_dir=str(out / a.replace("+", "_"))) for a in algos}
+        for a in algos:
+            d = Path(cfgs[a].run_dir)
+            if d.exists() and any(d.iterdir()) and not args.overwrite:
+                raise ConfigError(f"{d} exists; pass --overwrite")
+    except (ConfigError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for a in algos:
+        print(f"=== {a}: {cfgs[a].num_envs} envs x {len(seeds)} seeds, {cfgs[a].stage_steps:,} steps per stage", flush=True)
+        results[a] = run_training(cfgs[a], Path(cfgs[a].run_dir), overwrite=args.overwrite)
+        write_table(out, results)
+    print((out / "table1.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

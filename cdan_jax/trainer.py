@@ -1,0 +1,489 @@
+"""The fused trainer: rollout, GAE, PPO, diversity exploration and self-correction in one jitted step.
+
+`Trainer.run_chunk` is ONE compiled program for every curriculum stage: it runs
+``iterations_per_call`` training iterations under `lax.scan`, vmapped over seeds,
+with the stage entering as data (`StageData`: maze sampling weights, learning
+rate schedule, loss weights). The host calls it, then syncs to log, evaluate and
+checkpoint.
+
+One iteration (shapes for one seed; B envs, R replay envs, L = unroll_length):
+ 1. (sc) sample R stored windows from the ring buffer; reset R *replay envs* to
+    their stored physics states (same maze and context). The replay envs step in
+    the SAME vmapped batch as the B training envs, so self-correction adds R/B
+    of env work and no sequential latency.
+ 2. rollout L steps of B + R envs (`lax.scan`, auto-reset): obs [L, B, O] ...
+ 3. GAE on the B training envs (truncation bootstraps from the pre-reset obs).
+ 4. PPO: ``update_epochs`` x ``num_minibatches``; a minibatch is B / num_minibatches
+    whole envs ([L, M] transitions). With a state head the L1 loss of equation 4
+    joins each minibatch loss.
+ 5. (de / sc) ``de_updates`` discriminator updates on ``de_windows`` rollout
+    windows [W, L, S] of predicted states: the discriminator minimises the cross
+    entropy of the maze label; with DE the policy minimises it too through its
+    predicted states (equation 3). With SC, equation 5 on the replayed windows
+    where the stored return beats the new one: the policy minimises the soft
+    cross-entropy to D(stored real states), the discriminator maximises it.
+ 6. (sc) replace the stored windows that the new rollout beat; insert
+    ``buffer_insert`` new windows from the training envs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.training.acme import running_statistics
+
+from cdan_jax import buffer as buffer_lib
+from cdan_jax import cdan_losses, mazes as mazes_lib
+from cdan_jax.config import TrainConfig
+from cdan_jax.discriminator import TrajectoryDiscriminator
+from cdan_jax.env import ContinualAntMaze, EnvConfig
+from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
+from cdan_jax.networks import gaussian_log_prob, make_networks, sample_action
+
+
+@flax.struct.dataclass
+class StageData:
+    """Everything a stage changes, as traced values (no recompilation between stages)."""
+
+    maze_weights: jax.Array  # [n_mazes] p(T_i): sampling weights of each new episode's maze
+    stage_iteration: jax.Array  # [] int32, iterations already done in this stage
+    stage_iterations: jax.Array  # [] int32, iterations in this stage (learning-rate schedule)
+    active_iterations: jax.Array  # [] int32, how many of this call's iterations run (the rest are skipped)
+    learning_rate: jax.Array  # [] base learning rate
+    entropy_coef: jax.Array
+    state_loss_weight: jax.Array
+    de_weight: jax.Array
+    sc_weight: jax.Array
+    sc_disc_weight: jax.Array
+
+
+@flax.struct.dataclass
+class TrainState:
+    """One seed's whole training state (the trainer stacks seeds on a leading axis)."""
+
+    params: Any  # {"policy": ..., "value": ...}
+    opt_state: Any
+    disc_params: Any
+    disc_opt_state: Any
+    obs_stats: running_statistics.RunningStatisticsState
+    env_state: Any  # brax State [B]
+    buffer: buffer_lib.WindowBuffer
+    episode_return: jax.Array  # [B] running undiscounted return of each env's episode
+    key: jax.Array
+    iteration: jax.Array  # [] int32, iterations done in total
+    window_counter: jax.Array  # [] int32, ids of inserted windows
+
+
+def stage_weights(num_mazes: int, stage: int, distribution: str, mix_weight: float = 0.5) -> np.ndarray:
+    """p(T_i) for stage ``stage`` (0-based) over the curriculum's mazes -> [num_mazes]."""
+    w = np.zeros(num_mazes, np.float32)
+    if distribution == "current" or stage == 0:
+        w[stage] = 1.0
+    elif distribution == "seen":
+        w[: stage + 1] = 1.0 / (stage + 1)
+    elif distribution == "mix":
+        w[stage] = mix_weight
+        w[:stage] = (1.0 - mix_weight) / stage
+    else:
+        raise ValueError(f"unknown task distribution {distribution!r}")
+    return w
+
+
+def _adam(clip: float):
+    return optax.chain(optax.clip_by_global_norm(clip),
+                       optax.inject_hyperparams(optax.adam)(learning_rate=1e-3))
+
+
+def _set_lr(opt_state, lr):
+    """optax.inject_hyperparams keeps the learning rate in the state: set it as traced data."""
+    inner = opt_state[1]
+    hp = dict(inner.hyperparams)
+    hp["learning_rate"] = jnp.asarray(lr, jnp.float32)
+    return (opt_state[0], inner._replace(hyperparams=hp)) + tuple(opt_state[2:])
+
+
+def _scale_grad(x, scale):
+    """Forward value x; gradient scaled by `scale` (stop-gradient split)."""
+    return jax.lax.stop_gradient(x) + scale * (x - jax.lax.stop_gradient(x))
+
+
+class Trainer:
+    """Builds the env, networks and the compiled per-stage step for one `TrainConfig`.
+
+    Nothing is compiled at construction; `run_chunk` and `evaluate` compile on
+    first call (once for all stages).
+    """
+
+    def __init__(self, config: TrainConfig, maze_list: Sequence[mazes_lib.Maze] | None = None):
+        self.config = cfg = config.validate()
+        if maze_list is None:
+            maze_list = mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
+        self.maze_list = tuple(maze_list)
+        self.env_config = EnvConfig(
+            wall_mode=cfg.wall_mode, episode_length=cfg.episode_length,
+            context_random_size=cfg.context_random_size, wall_rays=cfg.wall_rays,
+            progress_scale=cfg.progress_scale, time_penalty=cfg.time_penalty,
+            ctrl_cost=cfg.ctrl_cost, goal_bonus=cfg.goal_bonus, auto_reset=True)
+        self.env = ContinualAntMaze(self.maze_list, self.env_config)
+        self.num_mazes = self.env.num_mazes
+        self.num_stages = self.num_mazes
+        self.state_size = self.env.disc_observation_size
+        self.networks = make_networks(
+            self.env.observation_size, self.env.action_size,
+            state_pred_size=self.state_size if cfg.uses_state_head else 0,
+            hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
+        self.discriminator = TrajectoryDiscriminator(num_classes=self.num_mazes, hidden_size=cfg.disc_hidden)
+        self.optimizer = _adam(cfg.max_grad_norm)
+        self.disc_optimizer = _adam(cfg.disc_grad_clip)
+        self.num_replay = cfg.replay_batch if cfg.uses_sc else 0
+        self._eval_steps = cfg.eval_steps or cfg.episode_length
+        self._evaluate = None  # built on first use
+        self.run_chunk = jax.jit(jax.vmap(self._chunk, in_axes=(0, None)), donate_argnums=0)
+
+    # ------------------------------------------------------------------ set-up
+    def stage_data(self, stage: int, stage_iteration: int = 0, active: int | None = None) -> StageData:
+        cfg = self.config
+        k = cfg.iterations_per_call
+        return StageData(
+            maze_weights=jnp.asarray(stage_weights(self.num_mazes, stage, cfg.task_distribution, cfg.mix_weight)),
+            stage_iteration=jnp.int32(stage_iteration),
+            stage_iterations=jnp.int32(cfg.iterations_per_stage),
+            active_iterations=jnp.int32(k if active is None else active),
+            learning_rate=jnp.float32(cfg.learning_rate),
+            entropy_coef=jnp.float32(cfg.entropy_coef),
+            state_loss_weight=jnp.float32(cfg.state_loss_weight),
+            de_weight=jnp.float32(cfg.de_weight),
+            sc_weight=jnp.float32(cfg.sc_weight),
+            sc_disc_weight=jnp.float32(cfg.sc_disc_weight),
+        )
+
+    def init(self, seeds: Sequence[int] | None = None) -> TrainState:
+        """A fresh TrainState per seed, stacked on a leading [S] axis."""
+        seeds = tuple(self.config.seeds if seeds is None else seeds)
+        return jax.jit(jax.vmap(self._init_one))(jnp.asarray(seeds, jnp.uint32))
+
+    def _example_window(self) -> buffer_lib.Window:
+        L, S, A = self.config.unroll_length, self.state_size, self.env.action_size
+        nq, nv = self.env.mj_model.nq, self.env.mj_model.nv
+        z = jnp.zeros
+        return buffer_lib.Window(
+            qpos=z(nq), qvel=z(nv), maze_index=jnp.int32(0), context=z(self.env.context_size),
+            step_count=jnp.int32(0), real_states=z((L, S)), pred_states=z((L, S)), actions=z((L, A)),
+            rewards=z(L), mask=z(L), discounted_return=z(()), window_id=jnp.int32(0),
+            qacc_warmstart=z(nv))
+
+    def _init_one(self, seed) -> TrainState:
+        cfg = self.config
+        key = jax.random.PRNGKey(seed)
+        k_net, k_disc, k_env, key = jax.random.split(key, 4)
+        params = self.networks.init(k_net)
+        disc_params = self.discriminator.init(
+            k_disc, jnp.zeros((1, cfg.unroll_length, self.state_size)), jnp.ones((1, cfg.unroll_length)))
+        weights = jnp.asarray(stage_weights(self.num_mazes, 0, cfg.task_distribution, cfg.mix_weight))
+        env_state = jax.vmap(self.env.reset_with_weights, in_axes=(0, None))(
+            jax.random.split(k_env, cfg.num_envs), weights)
+        capacity = cfg.buffer_capacity if cfg.uses_sc else 1
+        return TrainState(
+            params=params, opt_state=self.optimizer.init(params),
+            disc_params=disc_params, disc_opt_state=self.disc_optimizer.init(disc_params),
+            obs_stats=running_statistics.init_state(jnp.zeros(self.env.observation_size)),
+            env_state=env_state,
+            buffer=buffer_lib.buffer_init(self._example_window(), capacity),
+            episode_return=jnp.zeros(cfg.num_envs), key=key,
+            iteration=jnp.int32(0), window_counter=jnp.int32(0))
+
+    # ------------------------------------------------------------------ policy
+    def _normalize(self, stats, obs):
+        if not self.config.normalize_observations:
+            return obs
+        return running_statistics.normalize(obs, stats)
+
+    def _eval_policy(self, eval_params, obs, key):
+        """Deterministic evaluation policy: the Gaussian's mean, clipped by the env."""
+        policy_params, stats = eval_params
+        return self.networks.policy_apply(policy_params, self._normalize(stats, obs)).mean
+
+    def eval_params(self, ts: TrainState):
+        return (ts.params["policy"], ts.obs_stats)
+
+    def evaluate(self, ts: TrainState, key: jax.Array):
+        """EvalResult with a leading [S] seed axis: every maze of the curriculum."""
+        if self._evaluate is None:
+            from cdan_jax.evaluation import make_evaluate
+
+            self._evaluate = jax.jit(jax.vmap(
+                make_evaluate(self.env, self._eval_policy, self.config.eval_episodes, self._eval_steps),
+                in_axes=(0, 0)))
+        keys = jax.random.split(key, ts.iteration.shape[0])
+        return self._evaluate(self.eval_params(ts), keys)
+
+    # ------------------------------------------------------------------ one iteration
+    def _chunk(self, ts: TrainState, stage: StageData):
+        """`iterations_per_call` iterations (the inactive tail is skipped by an unbatched cond)."""
+
+        def body(ts, k):
+            return jax.lax.cond(
+                k < stage.active_iterations,
+                lambda t: self._iteration(t, stage.replace(stage_iteration=stage.stage_iteration + k)),
+                lambda t: (t, self._zero_metrics(t, stage)),
+                ts)
+
+        return jax.lax.scan(body, ts, jnp.arange(self.config.iterations_per_call))
+
+    def _zero_metrics(self, ts, stage):
+        shapes = jax.eval_shape(lambda t: self._iteration(t, stage)[1], ts)
+        return jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
+
+    def _rollout(self, ts: TrainState, env_state, key):
+        """L steps of the (B + R) envs -> final env state and a time-major trajectory dict."""
+        net, env = self.networks, self.env
+
+        def step(carry, k):
+            state = carry
+            obs_n = self._normalize(ts.obs_stats, state.obs)
+            out = net.policy_apply(ts.params["policy"], obs_n)
+            action = sample_action(k, out)
+            log_prob = gaussian_log_prob(out.mean, out.log_std, action)
+            value = net.value_apply(ts.params["value"], obs_n)
+            nxt = jax.vmap(env.step)(state, action)
+            tr = dict(
+                obs=state.obs, action=action, log_prob=log_prob, value=value,
+                reward=nxt.reward, done=nxt.done, truncation=nxt.info["truncation"],
+                final_obs=nxt.info["final_obs"],
+                success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
+                overflow=nxt.metrics["wall/slot_overflow"],
+                progress=nxt.metrics["reward/progress"], ctrl=nxt.metrics["reward/ctrl"],
+            )
+            if out.state_pred is not None:
+                tr["state_pred"] = out.state_pred
+            return nxt, tr
+
+        keys = jax.random.split(key, self.config.unroll_length)
+        return jax.lax.scan(step, env_state, keys)
+
+    def _iteration(self, ts: TrainState, stage: StageData):
+        cfg, net, env = self.config, self.networks, self.env
+        B, R, L = cfg.num_envs, self.num_replay, cfg.unroll_length
+        key, k_roll, k_perm, k_de, k_ins, k_rep, k_rep_env = jax.random.split(ts.key, 7)
+        frac = jnp.clip(stage.stage_iteration / jnp.maximum(stage.stage_iterations, 1), 0.0, 1.0)
+        lr = stage.learning_rate * jnp.where(cfg.lr_decay, 1.0 - frac, 1.0)
+
+        # ---- training envs sample new episodes from this stage's p(T_i)
+        env_state = ts.env_state
+        env_state = env_state.replace(info={**env_state.info, "maze_weights": jnp.broadcast_to(
+            stage.maze_weights, env_state.info["maze_weights"].shape)})
+        start = env_state  # the windows' start states
+        if R:
+            rep_idx, stored, rep_valid = buffer_lib.buffer_sample(ts.buffer, k_rep, R)
+            # an empty buffer returns zero rows (qpos with a zero quaternion): replay a
+            # training env's start instead, and keep those rows out of every loss (rep_valid)
+            ps0, info0 = start.pipeline_state, start.info
+            fill = lambda a, b: jnp.where(rep_valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+            stored = stored.replace(
+                qpos=fill(stored.qpos, ps0.qpos[:R]), qvel=fill(stored.qvel, ps0.qvel[:R]),
+                maze_index=fill(stored.maze_index, info0["maze_index"][:R]),
+                context=fill(stored.context, info0["context"][:R]),
+                step_count=fill(stored.step_count, info0["steps"][:R]),
+                qacc_warmstart=fill(stored.qacc_warmstart, ps0.qacc_warmstart[:R]))
+            replay_state = jax.vmap(env.reset_from_physics)(
+                stored.qpos, stored.qvel, stored.maze_index, stored.context,
+                jax.random.split(k_rep_env, R), stored.step_count, stored.qacc_warmstart,
+                jnp.broadcast_to(stage.maze_weights, (R, self.num_mazes)))
+            env_state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), env_state, replay_state)
+        final_state, tr = self._rollout(ts, env_state, k_roll)
+        main = jax.tree.map(lambda x: x[:, :B], tr)
+        new_env_state = jax.tree.map(lambda x: x[:B], final_state) if R else final_state
+
+        # ---- values, GAE (rollout-time normalisation, as the log-probs were)
+        obs_n = self._normalize(ts.obs_stats, main["obs"])
+        next_obs_n = self._normalize(ts.obs_stats, main["final_obs"])
+        next_values = net.value_apply(ts.params["value"], next_obs_n)
+        terminations = main["done"] * (1.0 - main["truncation"])
+        advantages, returns = compute_gae(main["reward"], main["value"], next_values, terminations,
+                                          main["done"], cfg.gamma, cfg.gae_lambda)
+        state_target = next_obs_n[..., : self.state_size]  # s_t, the real next state (eq. 4)
+        obs_stats = running_statistics.update(ts.obs_stats, main["obs"].reshape(-1, main["obs"].shape[-1])) \
+            if cfg.normalize_observations else ts.obs_stats
+
+        # ---- PPO epochs x minibatches over whole envs
+        params, opt_state = ts.params, _set_lr(ts.opt_state, lr)
+        M = cfg.minibatch_windows
+
+        def minibatch_loss(p, mb):
+            batch = PPOBatch(obs=mb["obs"].reshape(-1, mb["obs"].shape[-1]),
+                             actions=mb["action"].reshape(-1, mb["action"].shape[-1]),
+                             log_probs=mb["log_prob"].reshape(-1), values=mb["value"].reshape(-1),
+                             advantages=mb["adv"].reshape(-1), returns=mb["ret"].reshape(-1))
+            loss, metrics = ppo_loss(p["policy"], p["value"], net, batch, clip_eps=cfg.clip_eps,
+                                     value_coef=cfg.value_coef, entropy_coef=stage.entropy_coef)
+            if cfg.uses_state_head:
+                pred = net.policy_apply(p["policy"], mb["obs"]).state_pred
+                l1 = cdan_losses.state_prediction_loss(pred, mb["target"], jnp.ones(pred.shape[:-1]))
+                loss = loss + stage.state_loss_weight * l1
+                metrics = {**metrics, "state_l1": l1}
+            return loss, metrics
+
+        data = dict(obs=obs_n, action=main["action"], log_prob=main["log_prob"], value=main["value"],
+                    adv=advantages, ret=returns, target=state_target)
+
+        def epoch(carry, k):
+            params, opt_state = carry
+            perm = jax.random.permutation(k, B).reshape(cfg.num_minibatches, M)
+
+            def mb_step(carry, idx):
+                params, opt_state = carry
+                mb = jax.tree.map(lambda x: x[:, idx], data)
+                grads, metrics = jax.grad(minibatch_loss, has_aux=True)(params, mb)
+                updates, opt_state = self.optimizer.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), metrics
+
+            return jax.lax.scan(mb_step, (params, opt_state), perm)
+
+        (params, opt_state), ppo_metrics = jax.lax.scan(
+            epoch, (params, opt_state), jax.random.split(k_perm, cfg.update_epochs))
+        metrics = {f"ppo/{k}": v.mean() for k, v in ppo_metrics.items()}
+
+        # ---- discriminator, DE (eq. 3) and self-correction (eq. 5)
+        disc_params, disc_opt_state, buf = ts.disc_params, ts.disc_opt_state, ts.buffer
+        window_mask_main = buffer_lib.window_mask(main["done"].T)  # [B, L]
+        labels_main = start.info["maze_index"]  # [B]
+        if R:
+            rep = jax.tree.map(lambda x: jnp.swapaxes(x[:, B:], 0, 1), tr)  # [R, L, ...]
+            rep_mask = buffer_lib.window_mask(rep["done"])
+            new_return = buffer_lib.discounted_return(rep["reward"], rep_mask, cfg.gamma)
+            better = cdan_losses.self_correction_mask(stored.discounted_return, new_return, rep_valid)
+            rep_obs_n = self._normalize(ts.obs_stats, rep["obs"])
+            stored_real_n = self._normalize_states(ts.obs_stats, stored.real_states)
+        if cfg.uses_discriminator:
+            disc_opt_state = _set_lr(disc_opt_state, cfg.disc_learning_rate)
+
+            def de_losses(p, dp, idx):
+                # predicted states of W windows under the current policy: [W, L, S]
+                pred = net.policy_apply(p["policy"], jnp.swapaxes(obs_n[:, idx], 0, 1)).state_pred
+                mask, labels = window_mask_main[idx], labels_main[idx]
+                # the discriminator's own loss: its gradient only (predicted states held fixed)
+                d_loss, d_metrics = cdan_losses.diversity_loss(
+                    self.discriminator.apply(dp, jax.lax.stop_gradient(pred), mask), labels,
+                    clip=cfg.disc_loss_clip)
+                pol_loss = jnp.zeros(())
+                if cfg.uses_de:  # the policy maximises log D too, through its predicted states
+                    pol_de, _ = cdan_losses.diversity_loss(
+                        self.discriminator.apply(jax.lax.stop_gradient(dp), pred, mask), labels,
+                        clip=cfg.disc_loss_clip)
+                    pol_loss = pol_loss + stage.de_weight * pol_de
+                sc_metrics = {}
+                if R:
+                    p_label = self.discriminator.apply(jax.lax.stop_gradient(dp), stored_real_n, stored.mask)
+                    new_pred = net.policy_apply(p["policy"], rep_obs_n).state_pred  # [R, L, S]
+                    soft_pol, sc_metrics = cdan_losses.self_correction_loss(
+                        p_label, self.discriminator.apply(jax.lax.stop_gradient(dp), new_pred, rep_mask),
+                        better, rep_valid)
+                    soft_disc, _ = cdan_losses.self_correction_loss(
+                        p_label, self.discriminator.apply(dp, jax.lax.stop_gradient(new_pred), rep_mask),
+                        better, rep_valid)
+                    pol_loss = pol_loss + stage.sc_weight * soft_pol
+                    d_loss = d_loss - stage.sc_disc_weight * soft_disc  # min over phi of eq. 5
+                return pol_loss + d_loss, {**d_metrics, **sc_metrics}
+
+            def de_step(carry, k):
+                params, opt_state, dp, dopt = carry
+                idx = jax.random.choice(k, B, (cfg.de_windows,), replace=False)
+                (g_pol, g_disc), m = jax.grad(de_losses, argnums=(0, 1), has_aux=True)(params, dp, idx)
+                if cfg.uses_de or R:
+                    upd, opt_state = self.optimizer.update(g_pol, opt_state, params)
+                    params = optax.apply_updates(params, upd)
+                dupd, dopt = self.disc_optimizer.update(g_disc, dopt, dp)
+                return (params, opt_state, optax.apply_updates(dp, dupd), dopt), m
+
+            (params, opt_state, disc_params, disc_opt_state), de_metrics = jax.lax.scan(
+                de_step, (params, opt_state, disc_params, disc_opt_state),
+                jax.random.split(k_de, cfg.de_updates))
+            metrics.update({f"disc/{k}": v.mean() for k, v in de_metrics.items()})
+
+        # ---- ring buffer: replace beaten entries, insert new windows
+        counter = ts.window_counter
+        if R:
+            replaced = rep_valid & ~better
+            new_windows = stored.replace(
+                real_states=rep["final_obs"][..., : self.state_size],
+                pred_states=rep["state_pred"], actions=rep["action"], rewards=rep["reward"],
+                mask=rep_mask, discounted_return=new_return)
+            buf = buffer_lib.buffer_replace(buf, rep_idx, new_windows, replaced)
+            ins = jax.random.choice(k_ins, B, (cfg.buffer_insert,), replace=False)
+            ps = start.pipeline_state
+            fresh = buffer_lib.Window(
+                qpos=ps.qpos[ins], qvel=ps.qvel[ins], maze_index=start.info["maze_index"][ins],
+                context=start.info["context"][ins], step_count=start.info["steps"][ins],
+                real_states=jnp.swapaxes(main["final_obs"][:, ins, : self.state_size], 0, 1),
+                pred_states=jnp.swapaxes(main["state_pred"][:, ins], 0, 1),
+                actions=jnp.swapaxes(main["action"][:, ins], 0, 1),
+                rewards=jnp.swapaxes(main["reward"][:, ins], 0, 1),
+                mask=window_mask_main[ins],
+                discounted_return=buffer_lib.discounted_return(
+                    jnp.swapaxes(main["reward"][:, ins], 0, 1), window_mask_main[ins], cfg.gamma),
+                window_id=counter + jnp.arange(cfg.buffer_insert, dtype=jnp.int32),
+                qacc_warmstart=ps.qacc_warmstart[ins])
+            buf = buffer_lib.buffer_insert(buf, fresh)
+            counter = counter + cfg.buffer_insert
+            metrics.update({"sc/rate": jnp.sum(better) / jnp.maximum(jnp.sum(rep_valid), 1),
+                            "sc/replaced": jnp.sum(replaced).astype(jnp.float32),
+                            "sc/buffer_size": buf.size.astype(jnp.float32),
+                            "sc/new_return": jnp.mean(new_return),
+                            "sc/stored_return": jnp.mean(stored.discounted_return)})
+
+        # ---- episode statistics of the training envs
+        def ep_step(acc, x):
+            r, d = x
+            acc = acc + r
+            return acc * (1.0 - d), acc * d
+
+        ep_return, finished = jax.lax.scan(ep_step, ts.episode_return, (main["reward"], main["done"]))
+        n_done = jnp.sum(main["done"])
+        metrics.update({
+            "episode/return": jnp.sum(finished) / jnp.maximum(n_done, 1.0),
+            "episode/count": n_done,
+            "episode/success": jnp.sum(main["success"]) / jnp.maximum(n_done, 1.0),
+            "episode/fell": jnp.sum(main["fell"]) / jnp.maximum(n_done, 1.0),
+            "env/nan_steps": jnp.sum(main["nan"]),
+            "env/slot_overflow": jnp.mean(main["overflow"]),
+            "env/reward_per_step": jnp.mean(main["reward"]),
+            "env/progress_per_step": jnp.mean(main["progress"]),
+            "train/learning_rate": lr,
+            "train/policy_log_std": jnp.mean(params["policy"]["params"]["log_std"]),
+        })
+        ts = ts.replace(params=params, opt_state=opt_state, disc_params=disc_params,
+                        disc_opt_state=disc_opt_state, obs_stats=obs_stats, env_state=new_env_state,
+                        buffer=buf, episode_return=ep_return, key=key,
+                        iteration=ts.iteration + 1, window_counter=counter)
+        return ts, metrics
+
+    def _normalize_states(self, stats, states):
+        """Normalise raw discriminator states [..., S] with the obs statistics' first S entries."""
+        if not self.config.normalize_observations:
+            return states
+        S = self.state_size
+        sub = running_statistics.NestedMeanStd(mean=stats.mean[:S], std=stats.std[:S])
+        return running_statistics.normalize(states, sub)
+
+    # ------------------------------------------------------------------ env-only reference
+    def make_env_only_rollout(self):
+        """The same (B + R) vmapped env stepping with random actions, no learning: the
+        benchmark's reference for the trainer's overhead. Returns jitted f(env_state, key)."""
+        L = self.config.unroll_length
+
+        def f(env_state, key):
+            def step(s, k):
+                a = jax.random.normal(k, (s.obs.shape[0], self.env.action_size))
+                s = jax.vmap(self.env.step)(s, a)
+                return s, s.reward
+
+            return jax.lax.scan(step, env_state, jax.random.split(key, L))
+
+        return jax.jit(f)

@@ -1,0 +1,107 @@
+"""Shared fixtures: one CAM env over all eight shipped mazes and its compiled functions.
+
+MJX programs take 10-30 s to compile on a 2-core CPU, so every env test uses the same
+jitted, vmapped ``step`` / ``reset_from_physics`` on batches of the same size ``B`` with
+the same dtypes (`CamHarness.reset` pads and casts), and nothing recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cdan_jax import mazes as mazes_lib
+from cdan_jax.env import ContinualAntMaze, EnvConfig
+
+# The seven Table-1 mazes and the authors' U-maze: env i of a batch is in maze i by default.
+MAZE_NAMES = ("line", "corner1", "corner2", "square1", "square2", "maze1", "maze2", "umaze")
+B = 8  # every env-test batch has this many envs
+# One config for (almost) every env test: a short time limit so auto-resets happen within a
+# few hundred steps, and wall rays on so the ray code runs too.
+TEST_CONFIG = EnvConfig(episode_length=60, wall_rays=9)
+
+
+class CamHarness:
+    """An env, its jitted batched step/reset, and helpers that build [B] batches."""
+
+    def __init__(self, config: EnvConfig):
+        self.env = env = ContinualAntMaze(
+            maze_list=[mazes_lib.resolve_maze(n) for n in MAZE_NAMES], config=config)
+        self.nq, self.nv = int(env.mj_model.nq), int(env.mj_model.nv)
+        self.A = env.action_size
+        self.init_qpos = np.asarray(env.scene.init_qpos, np.float32)
+        self.start_xy = np.asarray(env.tables.start_xy)
+        self.goal_xy = (np.asarray(env.tables.goal_lo) + np.asarray(env.tables.goal_hi)) / 2
+        self.step = jax.jit(jax.vmap(env.step))
+        self._reset = jax.jit(jax.vmap(env.reset_from_physics))
+        # pure jnp (no physics): compiles in about a second
+        self._pose = jax.jit(jax.vmap(env.random_start_physics))
+
+    # --------------------------------------------------------------- batch builders
+    def standing_qpos(self, xy) -> np.ndarray:
+        """[B, nq]: brax's initial ant pose (upright, yaw 0) with the torso at xy ([2] or [B, 2])."""
+        q = np.tile(self.init_qpos, (B, 1))
+        q[:, :2] = np.broadcast_to(np.asarray(xy, np.float32), (B, 2))
+        return q
+
+    def random_pose(self, key, maze) -> tuple[jax.Array, jax.Array]:
+        """(qpos [B, nq], qvel [B, nv]): env.random_start_physics for each env's maze."""
+        return self._pose(jax.random.split(key, B), jnp.asarray(np.broadcast_to(maze, (B,)), jnp.int32))
+
+    def reset(self, qpos, qvel=None, maze=None, context=None, rng=None, steps=0,
+              qacc_warmstart=None, maze_weights=None):
+        """vmapped env.reset_from_physics with every argument given, broadcast to [B], fixed dtypes.
+
+        Defaults: zero qvel; env i in maze i; context = one-hot of the maze and a zero random
+        part; the same rng key (PRNGKey(0)) in every env; zero warm start; the env's default
+        (uniform) maze weights.
+        """
+        env = self.env
+        maze = np.arange(B) if maze is None else maze
+        maze = jnp.asarray(np.broadcast_to(np.asarray(maze), (B,)), jnp.int32)
+        if context is None:
+            context = jnp.concatenate(
+                [jax.nn.one_hot(maze, env.num_mazes), jnp.zeros((B, env.config.context_random_size))], -1)
+        if rng is None:
+            rng = jnp.stack([jax.random.PRNGKey(0)] * B)
+        if maze_weights is None:
+            maze_weights = env.default_maze_weights
+        args = (
+            jnp.broadcast_to(jnp.asarray(qpos, jnp.float32), (B, self.nq)),
+            jnp.zeros((B, self.nv), jnp.float32) if qvel is None
+            else jnp.broadcast_to(jnp.asarray(qvel, jnp.float32), (B, self.nv)),
+            maze,
+            jnp.broadcast_to(jnp.asarray(context, jnp.float32), (B, env.context_size)),
+            jnp.asarray(rng, jnp.uint32).reshape(B, 2),
+            jnp.broadcast_to(jnp.asarray(steps, jnp.int32), (B,)),
+            jnp.zeros((B, self.nv), jnp.float32) if qacc_warmstart is None
+            else jnp.broadcast_to(jnp.asarray(qacc_warmstart, jnp.float32), (B, self.nv)),
+            jnp.broadcast_to(jnp.asarray(maze_weights, jnp.float32), (B, env.num_mazes)),
+        )
+        return self._reset(*args)
+
+    def reset_like(self, state, qpos=None, qvel=None):
+        """A reset from `state`'s own physics, maze, context, rng, steps, warm start and weights."""
+        ps, info = state.pipeline_state, state.info
+        return self.reset(ps.qpos if qpos is None else qpos, ps.qvel if qvel is None else qvel,
+                          info["maze_index"], info["context"], info["rng"], info["steps"],
+                          ps.qacc_warmstart, info["maze_weights"])
+
+    def zeros_action(self) -> jax.Array:
+        return jnp.zeros((B, self.A), jnp.float32)
+
+
+@pytest.fixture(scope="session")
+def cam() -> CamHarness:
+    """The shared harness (nearest-slot walls, TEST_CONFIG)."""
+    return CamHarness(TEST_CONFIG)
+
+
+@pytest.fixture(scope="session")
+def cam_union() -> CamHarness:
+    """The same mazes with wall_mode='union' (its own compile: only the layout test uses it)."""
+    return CamHarness(dataclasses.replace(TEST_CONFIG, wall_mode="union"))

@@ -1,0 +1,271 @@
+"""cdan_jax.report on fake but schema-correct run directories (no training; CPU, seconds).
+
+The run directories are written by hand: config.json from TrainConfig (two mazes from a
+temporary curriculum that lists line and corner1 by path), ~10 metrics.jsonl rows,
+eval/stage_<i>.npz with random arrays of the trainer's shapes, results.json/.md from
+cdan_jax.experiment.write_results. One opt-in test (CDAN_SLOW_TESTS=1) trains the smoke
+preset for real and reports on it, video included.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from cdan_jax import mazes as mazes_lib
+from cdan_jax import report
+from cdan_jax.config import apply_preset
+from cdan_jax.experiment import write_results
+
+REPO = Path(__file__).resolve().parents[1]
+MAZES = ("line", "corner1")
+S, N, T = 2, 3, 8  # seeds, episodes per maze, recorded points per trajectory
+
+
+def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int = 5) -> Path:
+    """A fake run directory with `stages` finished stages."""
+    d.mkdir(parents=True)
+    cur = d.parent / f"{d.name}.curriculum"
+    cur.write_text("; test curriculum\n" + "".join(f"{mazes_lib.MAZES_DIR / n}.maze\n" for n in MAZES))
+    cfg = dataclasses.replace(apply_preset("smoke"), algo=algo, seeds=(0, 1), curriculum=str(cur), run_dir=str(d))
+    (d / "config.json").write_text(cfg.to_json() + "\n")
+    mazes = mazes_lib.load_curriculum(cur)
+    rng = np.random.default_rng(0)
+    with open(d / "metrics.jsonl", "w") as fh:
+        it = 0
+        for stage in range(stages):
+            for _ in range(rows_per_stage):
+                it += 1
+                row = {"stage": stage, "maze": MAZES[stage], "iteration": it,
+                       "env_steps": it * cfg.steps_per_iteration,
+                       "episode/return": float(rng.normal(it, 1.0)),
+                       "episode/return_per_seed": [float(v) for v in rng.normal(it, 1.0, S)],
+                       "ppo/entropy": float("nan") if it == 3 else float(11 - 0.1 * it),
+                       "train/learning_rate": 3e-4 * (1 - (it - 1) % rows_per_stage / rows_per_stage)}
+                if algo != "baseline":
+                    row["disc/disc_accuracy"] = float(rng.uniform(0.3, 1.0))
+                if algo in ("sc", "de+sc"):
+                    row["sc/rate"] = float(rng.uniform(0, 0.5))
+                fh.write(json.dumps(row) + "\n")  # NaN is written as NaN
+    (d / "eval").mkdir()
+    start = np.array([m.cell_center(m.start) for m in mazes])  # [n, 2]
+    evals = []
+    for stage in range(stages):
+        steps = rng.normal(0.0, 0.4, (S, len(MAZES), N, T - 1, 2))
+        steps[..., 0] += 0.8
+        traj = np.concatenate([np.zeros((S, len(MAZES), N, 1, 2)), np.cumsum(steps, axis=3)], axis=3)
+        traj = traj + start[None, :, None, None, :]
+        ev = {k: rng.uniform(0, 1, (S, len(MAZES))) for k in
+              ("sd_m", "nsd", "success_rate", "mean_return", "mean_length")}
+        ev["sd_units"] = ev["sd_m"] / 2
+        np.savez_compressed(d / "eval" / f"stage_{stage}.npz", trajectories=traj, final_xy=traj[..., -1, :],
+                            lengths=np.full((S, len(MAZES), N), 60), mazes=np.array(MAZES), **ev)
+        evals.append(ev)
+    write_results(d, MAZES, evals, cfg)
+    return d
+
+
+@pytest.fixture
+def run_dir(tmp_path) -> Path:
+    return write_run(tmp_path / "run")
+
+
+def px(figsize) -> tuple[int, int]:
+    """PIL (width, height) of a figure of `figsize` inches."""
+    return int(round(figsize[0] * report.DPI)), int(round(figsize[1] * report.DPI))
+
+
+def expected_figures(n_stages: int = 2) -> dict[str, tuple[int, int]]:
+    n = len(MAZES)
+    figs = {"trajectories_final.png": px(report.traj_figsize(n)),
+            "diversity.png": px(report.DIVERSITY_FIGSIZE),
+            "curves.png": px(report.CURVES_FIGSIZE),
+            "nsd_matrix.png": px(report.nsd_figsize(n_stages, n))}
+    for i in range(n_stages):
+        figs[f"trajectories_stage_{i}.png"] = px(report.traj_figsize(min(i, n - 1) + 1))
+    return figs
+
+
+def test_figure_sizes_are_whole_pixels():
+    assert px(report.traj_figsize(2)) == (700, 425)
+    assert px(report.traj_figsize(7)) == (1400, 775)  # 4 columns, 2 rows
+    assert px(report.nsd_figsize(2, 2)) == (625, 250)
+    for size in (report.traj_figsize(5), report.nsd_figsize(7, 7), report.CURVES_FIGSIZE):
+        assert all(float(v * report.DPI).is_integer() for v in size)
+
+
+def test_report_writes_every_figure(run_dir):
+    import matplotlib.image as mpimg
+
+    path = report.make_report(run_dir)
+    assert path == run_dir / "report.md"
+    md = path.read_text()
+    for name, (w, h) in expected_figures().items():
+        f = run_dir / name
+        assert f.is_file(), name
+        with Image.open(f) as im:
+            assert im.size == (w, h), name
+        assert mpimg.imread(f).shape[:2] == (h, w), name
+        assert f"]({name})" in md, f"report.md does not show {name}"
+    # results.md is embedded, headings demoted below the report's own
+    assert "Final shortened distance per maze" in md and "### Results: de+sc" in md
+    assert "uses the final maze evaluations" in md and "not an empty-square rollout" in md
+    assert md.startswith("# Report: de+sc")
+
+
+def test_out_dir_leaves_the_run_alone(run_dir, tmp_path):
+    out = tmp_path / "elsewhere"
+    path = report.make_report(run_dir, out_dir=out)
+    assert path == out / "report.md"
+    assert all((out / n).is_file() for n in expected_figures())
+    assert not (run_dir / "report.md").exists() and not (run_dir / "curves.png").exists()
+
+
+def test_baseline_panels_say_not_recorded(tmp_path):
+    d = write_run(tmp_path / "base", algo="baseline")
+    md = report.make_report(d).read_text()
+    assert "discriminator accuracy: not recorded for this algo" in md
+    assert "self-correction rate: not recorded for this algo" in md
+    assert "env steps / s: not recorded" in md
+    with Image.open(d / "curves.png") as im:
+        assert im.size == px(report.CURVES_FIGSIZE)
+
+
+def test_steps_per_second_from_metrics_or_tensorboard(tmp_path):
+    d = write_run(tmp_path / "sps", algo="baseline")
+    from tensorboardX import SummaryWriter
+
+    w = SummaryWriter(str(d))
+    for i in range(1, 4):
+        w.add_scalar("train/steps_per_second", 100.0 * i, i * 320)
+    w.close()
+    steps, vals = report.read_tensorboard_scalars(d, "train/steps_per_second")
+    np.testing.assert_allclose(steps, [320, 640, 960])
+    np.testing.assert_allclose(vals, [100, 200, 300])
+    md = report.make_report(d).read_text()
+    assert "TensorBoard events" in md and "env steps / s: not recorded" not in md
+
+
+def test_partial_run(tmp_path):
+    d = write_run(tmp_path / "partial", stages=1)
+    md = report.make_report(d).read_text()
+    assert "partial run" in md
+    assert (d / "trajectories_stage_0.png").is_file() and not (d / "trajectories_stage_1.png").exists()
+    for name, size in expected_figures(n_stages=1).items():
+        with Image.open(d / name) as im:
+            assert im.size == size, name
+
+
+def test_diversity_npz_is_used_when_present(run_dir):
+    rng = np.random.default_rng(1)
+    np.savez(run_dir / "eval" / "diversity.npz",
+             trajectories=np.cumsum(rng.normal(size=(S, 3, N, T, 2)), axis=3), labels=np.array(["a", "b", "c"]))
+    md = report.make_report(run_dir).read_text()
+    assert "empty square" in md and "eval/diversity.npz" in md
+    assert "uses the final maze evaluations" not in md
+
+
+def test_missing_pieces_are_named(run_dir, tmp_path):
+    with pytest.raises(report.ReportError, match="does not exist"):
+        report.make_report(tmp_path / "nope")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(report.ReportError, match="config.json"):
+        report.make_report(empty)
+    for f in (run_dir / "eval").iterdir():
+        f.unlink()
+    with pytest.raises(report.ReportError, match=r"eval/stage_\*\.npz"):
+        report.make_report(run_dir)
+    (run_dir / "eval").rmdir()
+    with pytest.raises(report.ReportError, match=r"no eval/stage_\*\.npz \(run not finished a stage\?\)"):
+        report.make_report(run_dir)
+
+
+def test_truncated_npz_is_a_report_error(run_dir):
+    p = run_dir / "eval" / "stage_1.npz"
+    p.write_bytes(p.read_bytes()[:100])
+    with pytest.raises(report.ReportError, match="stage_1.npz"):
+        report.make_report(run_dir)
+
+
+def test_main_exit_codes(run_dir, tmp_path, capsys):
+    assert report.main([str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("report: ") and "missing" in err and "Traceback" not in err
+    assert report.main([str(run_dir), "--out", str(tmp_path / "o")]) == 0
+    assert (tmp_path / "o" / "report.md").is_file()
+
+
+def test_video_without_gl_is_skipped(run_dir, monkeypatch, capsys):
+    def no_gl(*args, **kwargs):
+        raise RuntimeError("no OpenGL here")
+
+    monkeypatch.setattr(report, "_make_renderer", no_gl)
+    assert report.main([str(run_dir), "--video"]) == 0
+    out = capsys.readouterr().out
+    skip = [line for line in out.splitlines() if "video skipped" in line]
+    assert len(skip) == 1 and "no OpenGL here" in skip[0]
+    md = (run_dir / "report.md").read_text()
+    assert "## Videos" in md and "Skipped" in md
+    assert not list(run_dir.glob("video_*.gif"))
+
+
+def test_table1(tmp_path):
+    from cdan_jax.experiments.table1 import write_table
+
+    t1 = tmp_path / "table1"
+    t1.mkdir()
+    results = {}
+    for algo in ("baseline", "de+sc"):
+        d = write_run(t1 / algo.replace("+", "_"), algo=algo)
+        results[algo] = json.loads((d / "results.json").read_text())
+    write_table(t1, results)
+    # a Table 1 directory given as RUN_DIR is recognised
+    assert report.main([str(t1)]) == 0
+    md = (t1 / "report.md").read_text()
+    assert "](table1.png)" in md and "# Table 1" in md
+    with Image.open(t1 / "table1.png") as im:
+        assert im.size == px(report.TABLE1_FIGSIZE)
+    for sub in ("baseline", "de_sc"):
+        assert f"]({sub}/report.md)" in md
+        assert (t1 / sub / "report.md").is_file() and (t1 / sub / "curves.png").is_file()
+    # a run report plus a Table 1 section, written elsewhere
+    out = tmp_path / "combined"
+    path = report.make_report(t1 / "de_sc", out_dir=out, table1_dir=t1)
+    md = path.read_text()
+    assert "# Report: de+sc" in md and "# Table 1" in md and (out / "table1.png").is_file()
+    # without table1.json the numbers come from the models' results.json
+    (t1 / "table1.json").unlink()
+    t = report.load_table1(t1)
+    assert list(t.models) == ["baseline", "de+sc"] and t.models["de+sc"]["sd_units_per_seed"].shape == (S, 2)
+    with pytest.raises(report.ReportError, match="neither table1.json"):
+        report.load_table1(tmp_path / "combined")
+
+
+@pytest.mark.skipif(os.environ.get("CDAN_SLOW_TESTS") != "1", reason="set CDAN_SLOW_TESTS=1 (trains the smoke preset)")
+def test_real_smoke_run_and_video(tmp_path):
+    run = tmp_path / "smoke"
+    env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    r = subprocess.run([sys.executable, "train.py", "--preset", "smoke", "--run-dir", str(run),
+                        "--stage-steps", "320"], cwd=REPO, env=env, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
+    r = subprocess.run([sys.executable, "-m", "cdan_jax.report", str(run), "--video"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    md = (run / "report.md").read_text()
+    names = [m.name for m in mazes_lib.load_curriculum()]
+    for i in range(len(names)):
+        assert f"](trajectories_stage_{i}.png)" in md
+    if "video skipped" not in r.stdout:
+        for n in names:
+            with Image.open(run / f"video_{n}.gif") as im:
+                assert im.n_frames > 1

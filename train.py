@@ -1,0 +1,164 @@
+"""Train CDAN (or its ablations) on the Continual Ant Maze curriculum.
+
+    python train.py                       # the main job: preset "gpu" on a GPU, "smoke" on a CPU
+    python train.py --preset smoke        # CPU, a few minutes
+    python train.py --preset gpu --algo de+sc --seeds 0,1,2,3
+    python train.py --resume runs/XYZ     # continue a killed run where it stopped
+
+Every field of cdan_jax.config.TrainConfig is a flag (--num-envs 4096, --lr-decay false,
+--hidden-sizes 64,64, ...). Bad settings are refused before anything compiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import typing
+from pathlib import Path
+
+from cdan_jax.config import PRESETS, ConfigError, TrainConfig, apply_preset
+
+HELP = {
+    "algo": "baseline (PPO with context), de (diversity exploration), sc (self-correction), de+sc (CDAN)",
+    "curriculum": "curriculum file listing the mazes in stage order (default: mazes/cam.curriculum)",
+    "task_distribution": "p(T_i) of stage i: current (maze i only), seen (uniform over mazes 1..i, the authors'), mix",
+    "mix_weight": "for --task-distribution mix: weight on the current maze",
+    "stage_steps": "env steps per curriculum stage",
+    "seeds": "comma-separated seeds, vmapped in one program (e.g. 0,1,2,3)",
+    "wall_mode": "wall collision layout: nearest (fast, default), union, none (no walls)",
+    "episode_length": "time limit in control steps (truncation)",
+    "context_random_size": "size of the random part of the context c (the one-hot maze part is always there)",
+    "wall_rays": "number of wall-range rays in the observation (0 = off; authors: 20)",
+    "progress_scale": "reward per metre of geodesic progress (authors: 66 per 2 m unit = 33)",
+    "time_penalty": "eta, per-step time penalty",
+    "ctrl_cost": "weight of |a|^2",
+    "goal_bonus": "reward on reaching the goal cell",
+    "num_envs": "parallel training envs",
+    "unroll_length": "rollout length per iteration; also the discriminator / self-correction window",
+    "num_minibatches": "PPO minibatches per epoch (split over envs)",
+    "update_epochs": "PPO epochs per iteration",
+    "learning_rate": "Adam learning rate of policy and value",
+    "lr_decay": "linear learning-rate decay to 0 within each stage (true/false)",
+    "max_grad_norm": "global gradient-norm clip of policy and value",
+    "gamma": "discount", "gae_lambda": "GAE lambda", "clip_eps": "PPO clip range",
+    "entropy_coef": "entropy bonus weight", "value_coef": "value loss weight",
+    "normalize_observations": "running mean/std observation normalisation (true/false)",
+    "hidden_sizes": "policy/value MLP widths, comma-separated",
+    "activation": "tanh | relu | swish | elu",
+    "state_loss_weight": "weight of the L1 next-state loss (eq. 4; authors 10)",
+    "de_weight": "policy-side weight of the diversity objective (eq. 3)",
+    "disc_hidden": "discriminator LSTM units (authors 128)",
+    "disc_learning_rate": "discriminator Adam learning rate (authors 1e-3)",
+    "disc_grad_clip": "discriminator gradient-norm clip (authors 1.5)",
+    "disc_loss_clip": "per-example cross-entropy clip (authors 5)",
+    "de_windows": "windows per discriminator update (authors 32)",
+    "de_updates": "discriminator / DE updates per iteration",
+    "sc_weight": "policy-side weight of self-correction (eq. 5; authors 0.0033)",
+    "sc_disc_weight": "discriminator-side weight of self-correction",
+    "buffer_capacity": "ring-buffer capacity in windows (authors 10000)",
+    "replay_batch": "stored windows replayed per iteration (authors 64)",
+    "buffer_insert": "windows inserted into the buffer per iteration",
+    "eval_episodes": "evaluation episodes per maze at each stage end (paper 50)",
+    "eval_steps": "evaluation episode length (0 = --episode-length)",
+    "iterations_per_call": "iterations per compiled call (the host syncs once per call)",
+    "checkpoint_every": "checkpoint every N iterations (and at every stage end)",
+    "run_dir": "run directory (default: a fresh dated one under runs/)",
+    "preset": "smoke | paper | gpu",
+}
+
+
+def _parse_bool(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "yes", "on"):
+        return True
+    if v in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def _tuple_of(kind):
+    def parse(s: str):
+        try:
+            return tuple(kind(x) for x in s.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {kind.__name__}s, got {s!r}")
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="smoke (CPU, minutes), paper (the paper's settings), gpu (one GPU); default: gpu on a GPU, smoke on a CPU")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
+    p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
+    hints = typing.get_type_hints(TrainConfig)
+    defaults = TrainConfig()
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == "preset":
+            continue
+        hint = hints[f.name]
+        default = getattr(defaults, f.name)
+        if hint is bool:
+            kind = _parse_bool
+        elif isinstance(default, tuple):
+            kind = _tuple_of(int)
+        else:
+            kind = type(default)
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=None,
+                       help=f"{HELP.get(f.name, '')} (default {shown!r}; presets may change it)")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
+    """Resolves preset + overrides; returns (config, note about the preset choice)."""
+    note = ""
+    preset = args.preset
+    if preset is None:
+        import jax
+
+        on_gpu = jax.default_backend() in ("gpu", "cuda", "rocm")
+        preset = "gpu" if on_gpu else "smoke"
+        note = f"no --preset given: using '{preset}' ({'a GPU is present' if on_gpu else 'no GPU found, CPU smoke size'})"
+    cfg = apply_preset(preset)
+    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+                 if f.name != "preset" and getattr(args, f.name, None) is not None}
+    return dataclasses.replace(cfg, **overrides).validate(), note
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from cdan_jax.experiment import default_run_dir, prepare_run_dir, run_training
+
+    try:
+        if args.resume:
+            run_dir = Path(args.resume)
+            prepare_run_dir(run_dir, overwrite=False, resume=True)
+            cfg = TrainConfig.from_dict(__import__("json").loads((run_dir / "config.json").read_text()))
+            note = f"resuming {run_dir}"
+        else:
+            cfg, note = config_from_args(args)
+            run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+            cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
+            # refuse a bad run directory now, before any compilation
+            if run_dir.exists() and any(run_dir.iterdir()) and not args.overwrite:
+                raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it or --resume to continue it")
+            from cdan_jax import mazes as mazes_lib
+
+            mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
+    except (ConfigError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if note:
+        print(note)
+    print(f"run directory: {run_dir}  algo {cfg.algo}  seeds {list(cfg.seeds)}  "
+          f"{cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_stage} iterations per stage")
+    res = run_training(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite)
+    if res is not None:
+        print(f"results: {run_dir / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

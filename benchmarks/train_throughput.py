@@ -133,6 +133,7 @@ def main(argv=None):
                 print(f"env-only  envs={n:6d} {env_row['env_steps_per_s']:12,.0f} steps/s", flush=True)
             r.update(mode=algo, num_envs=n, ratio_vs_env_only=r["env_steps_per_s"] / env_row["env_steps_per_s"])
             rows.append(r)
+            write_result(args.name, {**environment_stamp(), "partial": True, "results": rows}, args.out_dir)
             print(f"{algo:9s} envs={n:6d} {r['env_steps_per_s']:12,.0f} steps/s  x{r['ratio_vs_env_only']:.3f} "
                   f"of env-only (compile {r['compile_s']:.0f}s)", flush=True)
     for algo in args.algos.split(","):
@@ -152,9 +153,13 @@ def main(argv=None):
         ours, _ = time_trainer(cfg, args.calls, maze_list=[open_room])
         brax_rows["ours_plain_ant"] = ours
         print(f"ours (plain ant, {args.brax_envs} envs): {ours['env_steps_per_s']:,.0f} steps/s", flush=True)
-        brax_rows["brax_ppo_ant"] = run_brax_ppo(args.brax_envs, args.brax_steps)
-        print(f"brax PPO (ant, {args.brax_envs} envs): "
-              f"{brax_rows['brax_ppo_ant']['env_steps_per_s_after_first_eval']:,.0f} steps/s", flush=True)
+        try:
+            brax_rows["brax_ppo_ant"] = run_brax_ppo(args.brax_envs, args.brax_steps)
+            print(f"brax PPO (ant, {args.brax_envs} envs): "
+                  f"{brax_rows['brax_ppo_ant']['env_steps_per_s_after_first_eval']:,.0f} steps/s", flush=True)
+        except Exception as e:  # record, don't lose the rows above
+            brax_rows["brax_ppo_ant"] = {"error": f"{type(e).__name__}: {e}"}
+            print(f"brax PPO failed: {e}", flush=True)
     print("\nmode       envs     env steps/s   vs env-only")
     for r in rows:
         print(f"{r['mode']:9s} {r['num_envs']:6d} {r['env_steps_per_s']:14,.0f}   {r.get('ratio_vs_env_only', 1.0):.3f}")

@@ -502,7 +502,7 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
         ax.plot(x, y, "-", color="tab:blue", linewidth=0.8, alpha=0.45 if window > 1 else 1.0,
                 marker="." if x.size < 30 else None, label=src)
         if window > 1:
-            ax.plot(x, _smooth(y, window), "-", color="tab:blue", linewidth=1.8, label=f"mean of {window}")
+            ax.plot(x, _smooth(y, window), "-", color="tab:blue", linewidth=1.8, label=f"moving mean, {window} iterations")
         for s, x0, x1, _ in bounds[1:]:
             prev = [b for b in bounds if b[0] == s - 1]
             xb = prev[0][2] if prev else x0
@@ -595,10 +595,9 @@ def _render_model(maze: mazes_lib.Maze, cell: float):
     return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
 
 
-def _rollout_final_policy(run: RunData, steps: int):
-    """qpos [steps+1, n_mazes, nq] and done [steps, n_mazes] of one episode per maze (seed 0)."""
+def _restore_state(run: RunData):
+    """(Trainer, TrainState [S seeds]) from the run's latest orbax checkpoint."""
     import jax
-    import jax.numpy as jnp
 
     from cdan_jax.config import TrainConfig
     from cdan_jax.experiment import Checkpoints
@@ -615,11 +614,20 @@ def _rollout_final_policy(run: RunData, steps: int):
         trainer = Trainer(TrainConfig.from_dict(run.config))
         if [m.name for m in trainer.maze_list] != list(run.maze_names):
             raise _Skip("the config's curriculum does not match the evaluated mazes")
-        abstract = jax.eval_shape(trainer.init)
+        abstract = jax.eval_shape(trainer.init)  # shapes only: nothing is compiled or allocated
         state, _ = ckpt.restore(step, abstract)
     finally:
         ckpt.close()
-    params = jax.tree.map(lambda x: x[0], trainer.eval_params(state))
+    return trainer, state
+
+
+def _rollout(trainer, state, steps: int, seed_index: int = 0):
+    """qpos [steps+1, n_mazes, nq] and done [steps, n_mazes]: one deterministic episode per maze
+    with the policy of seed ``seed_index`` (frozen after its first done, like the evaluation)."""
+    import jax
+    import jax.numpy as jnp
+
+    params = jax.tree.map(lambda x: x[seed_index], trainer.eval_params(state))
     env = trainer.env
     n = env.num_mazes
 
@@ -661,9 +669,10 @@ def make_videos(run: RunData, out: Path, steps: int = 200, every: int = 2,
     try:
         from PIL import Image
 
-        cfg_steps = int(run.config.get("eval_steps") or 0) or int(run.config.get("episode_length", steps))
-        steps = max(1, min(steps, cfg_steps))
-        qpos, done = _rollout_final_policy(run, steps)
+        limit = int(run.config.get("episode_length") or 0)  # the env's time limit ends the episode
+        steps = max(1, min(steps, limit) if limit > 0 else steps)
+        trainer, state = _restore_state(run)
+        qpos, done = _rollout(trainer, state, steps)
         paths = []
         for m, maze in enumerate(run.mazes):
             model = _render_model(maze, run.cell_size)
@@ -674,7 +683,7 @@ def make_videos(run: RunData, out: Path, steps: int = 200, every: int = 2,
             last = int(ended[0]) + 1 if ended.size else steps
             cam = mujoco.MjvCamera()
             cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-            cam.distance, cam.elevation, cam.azimuth = 10.0, -55.0, 90.0
+            cam.distance, cam.elevation, cam.azimuth = 12.0, -60.0, 90.0
             frames = []
             renderer = _make_renderer(model, *size)
             try:
@@ -755,7 +764,9 @@ def load_table1(directory) -> Table1Data:
                             "nsd_percent_std": r.get("average_nsd_percent_std"), "reward": r.get("mean_return")}
     if not models:
         raise ReportError(f"{d} has neither table1.json nor model subdirectories with results.json")
-    if not paper and len(names) == 7:
+    if len(names) != 7:
+        paper = {}  # the paper's numbers are for the seven Table 1 mazes only
+    elif not paper:
         try:
             from cdan_jax.experiments.table1 import PAPER
 
@@ -806,12 +817,16 @@ def plot_table1(t1: Table1Data, out: Path) -> Path:
         if per_seed:
             ax0.plot([x] * len(per_seed), per_seed, "k.", markersize=5, alpha=0.7,
                      label="per seed" if i == 0 else None)
-        ax0.text(x, float(m["nsd_percent"]) + std + 1, f"{float(m['nsd_percent']):.1f}", ha="center",
+        ax0.text(x, max([float(m["nsd_percent"]) + std] + per_seed) + 1, f"{float(m['nsd_percent']):.1f}", ha="center",
                  va="bottom", fontsize=7)
         if a in t1.paper:
             ax0.bar(xs[i] + w / 2, float(t1.paper[a]["nsd_percent"]), w, facecolor="none",
                     edgecolor=colours[a], hatch="//", linewidth=1.2,
                     label="paper (Table 1)" if a == next(b for b in algos if b in t1.paper) else None)
+    tops = [float(t1.models[a]["nsd_percent"]) + float(t1.models[a].get("nsd_percent_std") or 0) for a in algos]
+    tops += [float(v) for a in algos for v in (t1.models[a].get("nsd_percent_per_seed") or []) if v is not None]
+    tops += [float(t1.paper[a]["nsd_percent"]) for a in algos if a in t1.paper]
+    ax0.set_ylim(min(0.0, min(tops)), max(tops) * 1.3 + 1)
     ax0.set_xticks(xs)
     ax0.set_xticklabels(algos)
     ax0.set_ylabel("% NSD (final, mean over mazes)")
@@ -839,6 +854,8 @@ def plot_table1(t1: Table1Data, out: Path) -> Path:
                        label="start distance" if j == 0 else None)
     except Exception:
         pass
+    lo, hi = ax1.get_ylim()
+    ax1.set_ylim(lo, hi + 0.3 * (hi - lo))  # room for the legend
     ax1.axhline(0, color="black", linewidth=0.6)
     ax1.set_xticks(gx)
     ax1.set_xticklabels(t1.maze_names)
@@ -918,14 +935,16 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
         lines += ["Missing panels: " + "; ".join(missing) + ".", ""]
     lines += [_img(curves_path, out, "training curves"), ""]
     if video:
-        vids = make_videos(run, out, log=log)
+        said: list[str] = []
+        vids = make_videos(run, out, log=lambda m: (said.append(m), log(m)))
         lines += ["## Videos", ""]
         if vids:
             lines += ["The final policy (seed 0, deterministic) for up to 200 control steps per maze, every 2nd "
                       "step, MuJoCo's offscreen renderer.", ""]
             lines += [f"{p.stem[6:]}: {_img(p, out, p.stem)}" for p in vids] + [""]
         else:
-            lines += ["Skipped (see the command's output: no GL backend, or no checkpoint).", ""]
+            why = said[-1].split("video skipped: ", 1)[-1] if said else "see the command's output"
+            lines += [f"Skipped: {why}", ""]
     return lines
 
 

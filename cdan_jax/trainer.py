@@ -359,6 +359,7 @@ class Trainer:
             rep_mask = buffer_lib.window_mask(rep["done"])
             new_return = buffer_lib.discounted_return(rep["reward"], rep_mask, cfg.gamma)
             better = cdan_losses.self_correction_mask(stored.discounted_return, new_return, rep_valid)
+            replaced = rep_valid & ~better
             rep_obs_n = self._normalize(ts.obs_stats, rep["obs"])
             stored_real_n = self._normalize_states(ts.obs_stats, stored.real_states)
         if cfg.uses_discriminator:
@@ -410,7 +411,6 @@ class Trainer:
         # ---- ring buffer: replace beaten entries, insert new windows
         counter = ts.window_counter
         if R:
-            replaced = rep_valid & ~better
             new_windows = stored.replace(
                 real_states=rep["final_obs"][..., : self.state_size],
                 pred_states=rep["state_pred"], actions=rep["action"], rewards=rep["reward"],

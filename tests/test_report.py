@@ -214,7 +214,7 @@ def test_video_without_gl_is_skipped(run_dir, monkeypatch, capsys):
     skip = [line for line in out.splitlines() if "video skipped" in line]
     assert len(skip) == 1 and "no OpenGL here" in skip[0]
     md = (run_dir / "report.md").read_text()
-    assert "## Videos" in md and "Skipped" in md
+    assert "## Videos" in md and "Skipped: no working GL backend" in md
     assert not list(run_dir.glob("video_*.gif"))
 
 
@@ -269,3 +269,35 @@ def test_real_smoke_run_and_video(tmp_path):
         for n in names:
             with Image.open(run / f"video_{n}.gif") as im:
                 assert im.n_frames > 1
+
+
+VIDEO_SCRIPT = """
+import sys
+from pathlib import Path
+from cdan_jax import report
+from cdan_jax.config import TrainConfig
+from cdan_jax.trainer import Trainer
+
+def fresh(run):  # a freshly initialised policy instead of a checkpoint
+    t = Trainer(TrainConfig.from_dict(run.config))
+    return t, t.init()
+
+report._restore_state = fresh
+print(report.make_report(Path(sys.argv[1]), video=True))
+"""
+
+
+@pytest.mark.skipif(os.environ.get("CDAN_SLOW_TESTS") != "1", reason="set CDAN_SLOW_TESTS=1 (compiles an MJX rollout)")
+def test_video_renders_gifs(run_dir):
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    r = subprocess.run([sys.executable, "-c", VIDEO_SCRIPT, str(run_dir)], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    if "video skipped: no working GL backend" in r.stdout:
+        pytest.skip("no GL backend on this machine")
+    md = (run_dir / "report.md").read_text()
+    for n in MAZES:
+        assert f"](video_{n}.gif)" in md
+        with Image.open(run_dir / f"video_{n}.gif") as im:
+            assert im.size == (320, 240) and im.n_frames > 10

@@ -95,7 +95,19 @@ def main(argv=None) -> int:
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--out", default="runs/table1", help="output directory (one subdirectory per model)")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--collect", action="store_true",
+                   help="only rebuild table1.md/json from the models' results.json already in --out")
     args = p.parse_args(argv)
+    if args.collect:
+        out = Path(args.out)
+        found = {a: json.loads((out / a.replace("+", "_") / "results.json").read_text())
+                 for a in ALGOS if (out / a.replace("+", "_") / "results.json").is_file()}
+        if not found:
+            print(f"error: no <algo>/results.json under {out}", file=sys.stderr)
+            return 2
+        write_table(out, found)
+        print((out / "table1.md").read_text())
+        return 0
     from cdan_jax.experiment import prepare_run_dir, run_training
 
     out = Path(args.out)

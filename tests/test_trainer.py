@@ -1,0 +1,245 @@
+"""The fused trainer, the curriculum loop, resume and train.py's configuration errors.
+
+Compiles are the cost here (~30-50 s each on a 2-core CPU), so the tests share a
+few tiny trainers through module fixtures, on a two-maze curriculum.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import train as train_cli
+from cdan_jax import buffer as buffer_lib
+from cdan_jax import cdan_losses
+from cdan_jax.config import ConfigError, TrainConfig, apply_preset
+from cdan_jax.discriminator import TrajectoryDiscriminator
+from cdan_jax.experiment import Checkpoints, continual_metrics, run_training
+from cdan_jax.mazes import MAZES_DIR
+from cdan_jax.networks import make_networks
+from cdan_jax.trainer import Trainer, stage_weights
+
+
+@pytest.fixture(scope="module")
+def curriculum(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("cur")
+    p = d / "two.curriculum"
+    p.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    return p
+
+
+def tiny(curriculum, **kw) -> TrainConfig:
+    base = dataclasses.replace(
+        apply_preset("smoke"), curriculum=str(curriculum), num_envs=8, unroll_length=10,
+        num_minibatches=2, update_epochs=1, stage_steps=160, episode_length=40, eval_episodes=2,
+        eval_steps=15, iterations_per_call=1, checkpoint_every=1, hidden_sizes=(16,), disc_hidden=8,
+        de_windows=4, buffer_capacity=16, replay_batch=4, buffer_insert=4)
+    return dataclasses.replace(base, **kw).validate()
+
+
+# ---------------------------------------------------------------------- pure pieces
+def test_stage_weights():
+    np.testing.assert_allclose(stage_weights(4, 2, "current"), [0, 0, 1, 0])
+    np.testing.assert_allclose(stage_weights(4, 2, "seen"), [1 / 3, 1 / 3, 1 / 3, 0])
+    np.testing.assert_allclose(stage_weights(4, 2, "mix", 0.5), [0.25, 0.25, 0.5, 0])
+    np.testing.assert_allclose(stage_weights(4, 0, "mix", 0.5), [1, 0, 0, 0])
+
+
+def test_continual_metrics_by_hand():
+    # rows: after stage 0, 1, 2; cols: mazes 0, 1, 2
+    nsd = np.array([[0.5, 0.1, 0.0],
+                    [0.8, 0.6, 0.2],
+                    [0.3, 0.7, 0.9]])
+    cm = continual_metrics(nsd)
+    np.testing.assert_allclose(cm["final_nsd"], [0.3, 0.7, 0.9])
+    assert cm["average_nsd"] == pytest.approx(np.mean([0.3, 0.7, 0.9]))
+    # forgetting: best before the end (stages >= the maze's own, before the last) minus final
+    np.testing.assert_allclose(cm["forgetting"][:2], [0.8 - 0.3, 0.6 - 0.7])
+    assert np.isnan(cm["forgetting"][2])
+    # zero-shot: NSD on maze i just before stage i
+    np.testing.assert_allclose(cm["zero_shot"][1:], [0.1, 0.2])
+    assert np.isnan(cm["zero_shot"][0])
+
+
+def test_de_gradient_reaches_policy_through_predicted_states():
+    S, L, K = 5, 6, 3
+    net = make_networks(obs_size=7, action_size=2, state_pred_size=S, hidden_sizes=(8,))
+    disc = TrajectoryDiscriminator(num_classes=K, hidden_size=8)
+    p = net.init(jax.random.PRNGKey(0))["policy"]
+    dp = disc.init(jax.random.PRNGKey(1), jnp.zeros((1, L, S)))
+    obs = jax.random.normal(jax.random.PRNGKey(2), (4, L, 7))
+    labels = jnp.array([0, 1, 2, 0])
+
+    def de_loss(p, cut):
+        pred = net.policy_apply(p, obs).state_pred
+        if cut:  # the state head cut off from the policy
+            pred = jax.lax.stop_gradient(pred)
+        loss, _ = cdan_losses.diversity_loss(disc.apply(jax.lax.stop_gradient(dp), pred), labels)
+        return loss
+
+    g = jax.grad(de_loss)(p, False)["params"]
+    assert float(jnp.abs(g["state_pred"]["kernel"]).sum()) > 0
+    assert float(jnp.abs(g["trunk"]["hidden_0"]["kernel"]).sum()) > 0
+    assert float(jnp.abs(g["mean"]["kernel"]).sum()) == 0  # the action head does not feed D
+    g_cut = jax.grad(de_loss)(p, True)["params"]
+    assert all(float(jnp.abs(x).sum()) == 0 for x in jax.tree.leaves(g_cut))
+
+
+def test_self_correction_mask_and_replacement_on_hand_made_returns():
+    """Stored better -> keep and pull (mask); new better or equal -> replace; invalid -> untouched."""
+    L = 3
+    ex = buffer_lib.Window(
+        qpos=jnp.zeros(2), qvel=jnp.zeros(2), maze_index=jnp.int32(0), context=jnp.zeros(2),
+        step_count=jnp.int32(0), real_states=jnp.zeros((L, 1)), pred_states=jnp.zeros((L, 1)),
+        actions=jnp.zeros((L, 1)), rewards=jnp.zeros(L), mask=jnp.ones(L),
+        discounted_return=jnp.zeros(()), window_id=jnp.int32(0), qacc_warmstart=jnp.zeros(2))
+    buf = buffer_lib.buffer_init(ex, 4)
+    stored_ret = jnp.array([5.0, 1.0, 3.0, 2.0])
+    batch = jax.tree.map(lambda x: jnp.stack([x] * 4), ex).replace(
+        discounted_return=stored_ret, window_id=jnp.arange(4, dtype=jnp.int32))
+    buf = buffer_lib.buffer_insert(buf, batch)
+    new_ret = jnp.array([4.0, 2.0, 3.0, 9.0])
+    valid = jnp.array([True, True, True, False])
+    better = cdan_losses.self_correction_mask(stored_ret, new_ret, valid)
+    np.testing.assert_array_equal(better, [True, False, False, False])
+    replaced = valid & ~better
+    new = batch.replace(discounted_return=new_ret, window_id=jnp.arange(4, dtype=jnp.int32) + 100)
+    buf = buffer_lib.buffer_replace(buf, jnp.arange(4), new, replaced)
+    np.testing.assert_array_equal(buf.data.window_id, [0, 101, 102, 3])
+    np.testing.assert_allclose(buf.data.discounted_return, [5.0, 2.0, 3.0, 2.0])
+    # the policy-side loss only sees the "stored better" window
+    logits_new = jnp.array([[2.0, 0.0]] * 4)
+    stored_logits = jnp.array([[0.0, 3.0], [9.0, 0.0], [9.0, 0.0], [9.0, 0.0]])
+    loss, m = cdan_losses.self_correction_loss(stored_logits, logits_new, better, valid)
+    p = jax.nn.softmax(stored_logits[0])
+    expected = -jnp.sum(p * jax.nn.log_softmax(logits_new[0]))
+    assert float(loss) == pytest.approx(float(expected), rel=1e-5)
+    assert float(m["sc_rate"]) == pytest.approx(1 / 3)
+
+
+# ---------------------------------------------------------------------- configuration errors
+@pytest.mark.parametrize("args, message", [
+    (["--num-envs", "10", "--num-minibatches", "4"], "not divisible"),
+    (["--stage-steps", "10"], "below one iteration"),
+    (["--algo", "ppo"], "--algo must be one of"),
+    (["--curriculum", "/nonexistent/x.curriculum"], "no such file"),
+    (["--seeds", "1,1"], "duplicates"),
+])
+def test_config_errors_are_one_line_before_compiling(args, message, capsys, tmp_path):
+    rc = train_cli.main(["--preset", "smoke", "--run-dir", str(tmp_path / "r")] + args)
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_unknown_maze_in_curriculum_and_existing_run_dir(capsys, tmp_path):
+    bad = tmp_path / "bad.curriculum"
+    bad.write_text("line\nno_such_maze\n")
+    assert train_cli.main(["--preset", "smoke", "--curriculum", str(bad), "--run-dir", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_maze" in err and "line 2" in err
+    run = tmp_path / "exists"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    assert train_cli.main(["--preset", "smoke", "--run-dir", str(run)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def test_help_explains_every_field(capsys):
+    with pytest.raises(SystemExit):
+        train_cli.main(["--help"])
+    out = capsys.readouterr().out
+    for f in dataclasses.fields(TrainConfig):
+        if f.name != "preset":
+            assert "--" + f.name.replace("_", "-") in out
+
+
+# ---------------------------------------------------------------------- the compiled step
+@pytest.fixture(scope="module")
+def sc_run(curriculum):
+    """A de+sc trainer (two seeds) driven through two stages, two calls each."""
+    tr = Trainer(tiny(curriculum, algo="de+sc", seeds=(0, 1)))
+    ts = tr.init()
+    metrics = []
+    for stage, it in [(0, 0), (0, 1), (1, 0), (1, 1)]:
+        ts, m = tr.run_chunk(ts, tr.stage_data(stage, it))
+        metrics.append(jax.device_get(m))
+    return tr, ts, metrics
+
+
+def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
+    tr, ts, metrics = sc_run
+    assert tr.run_chunk._cache_size() == 1
+    last = metrics[-1]
+    assert last["episode/return"].shape == (2, 1)  # [seeds, iterations]
+    for k in ("disc/disc_loss", "disc/sc_loss", "sc/rate", "ppo/state_l1", "ppo/policy_loss"):
+        assert np.isfinite(last[k]).all(), k
+    assert float(last["sc/buffer_size"][0, 0]) == 16  # 4 inserts of 4 windows fill capacity 16
+    assert int(ts.window_counter[0]) == 16
+    # seeds are independent runs: different parameters
+    w = ts.params["policy"]["params"]["mean"]["kernel"]
+    assert not np.allclose(w[0], w[1])
+
+
+def test_replay_from_stored_window_reproduces_its_real_states(sc_run):
+    """Reset to a buffered window's physics state, re-apply its stored actions: same states."""
+    tr, ts, _ = sc_run
+    env = tr.env
+    data = jax.tree.map(lambda x: x[0], ts.buffer.data)  # seed 0: [capacity, ...]
+    j = int(np.argmax(np.asarray(data.mask).sum(-1)))  # the longest-lived window
+    w = jax.tree.map(lambda x: x[j], data)
+    state = env.reset_from_physics(w.qpos, w.qvel, w.maze_index, w.context, jax.random.PRNGKey(0),
+                                   w.step_count, w.qacc_warmstart)
+    step = jax.jit(env.step)
+    n = int(np.asarray(w.mask).sum())
+    replayed = []
+    for t in range(n):
+        state = step(state, w.actions[t])
+        replayed.append(env.disc_observation(state.info["final_obs"]))
+    # stored windows come from a batched rollout: allow float noise of a different batch shape
+    np.testing.assert_allclose(np.stack(replayed), np.asarray(w.real_states[:n]), atol=2e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("algo", ["de", "sc"])
+def test_ablation_modes_run(curriculum, algo):
+    tr = Trainer(tiny(curriculum, algo=algo))
+    ts, m = tr.run_chunk(tr.init(), tr.stage_data(1))
+    m = jax.device_get(m)
+    assert np.isfinite(m["ppo/total_loss"]).all() and np.isfinite(m["disc/disc_loss"]).all()
+    assert ("sc/rate" in m) == (algo == "sc")
+
+
+# ---------------------------------------------------------------------- end to end + resume
+def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_path):
+    args = ["--preset", "smoke", "--curriculum", str(curriculum), "--num-envs", "8", "--unroll-length", "10",
+            "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40", "--eval-episodes", "2",
+            "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
+            "--hidden-sizes", "16", "--seeds", "3"]
+    full = tmp_path / "full"
+    assert train_cli.main(args + ["--run-dir", str(full)]) == 0
+    for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",
+              "eval/stage_0.npz", "eval/stage_1.npz"):
+        assert (full / f).is_file(), f
+    res_full = json.loads((full / "results.json").read_text())
+    assert np.array(res_full["nsd_matrix"]).shape == (2, 2)
+    assert len((full / "metrics.jsonl").read_text().splitlines()) == 6  # 3 iterations x 2 stages
+
+    # a run killed after 4 iterations (mid stage 2), then resumed
+    part = tmp_path / "part"
+    cfg, _ = train_cli.config_from_args(train_cli.build_parser().parse_args(args + ["--run-dir", str(part)]))
+    assert run_training(cfg, part, stop_after_iterations=4, log=lambda s: None) is None
+    assert train_cli.main(["--resume", str(part)]) == 0
+    res_part = json.loads((part / "results.json").read_text())
+    np.testing.assert_allclose(res_part["nsd_matrix"], res_full["nsd_matrix"], atol=1e-6)
+    # and the final parameters are the same
+    tr = Trainer(cfg)
+    template = tr.init()
+    a, _ = Checkpoints(full / "checkpoints").restore(Checkpoints(full / "checkpoints").latest(), template)
+    b, _ = Checkpoints(part / "checkpoints").restore(Checkpoints(part / "checkpoints").latest(), template)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)

@@ -305,8 +305,10 @@ class ContinualAntMaze(Env):
         data = self._data0.replace(
             qpos=qpos, qvel=qvel,
             qacc_warmstart=jnp.zeros_like(self._data0.qacc_warmstart) if qacc_warmstart is None else qacc_warmstart)
-        # kinematics places the wall-touching spheres, which the slot filling reads
-        data = mjx.kinematics(self.mjx_model, data)
+        # kinematics places the spheres; keep the given qpos bit for bit (kinematics
+        # re-normalises the free joint's quaternion, which moves it by an ulp and breaks
+        # exact replay)
+        data = mjx.kinematics(self.mjx_model, data).replace(qpos=qpos)
         weights = self.default_maze_weights if maze_weights is None else maze_weights
         info = {
             "rng": rng,

@@ -46,7 +46,7 @@ import re
 import struct
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 

@@ -75,8 +75,11 @@ class Checkpoints:
         # non-empty leaves by position; restore fills the empty ones from the template.
         return {f"leaf_{i:05d}": x for i, x in enumerate(jax.tree.leaves(state)) if x.size > 0}
 
-    def save(self, step: int, state, progress: dict) -> None:
+    def save(self, state, progress: dict) -> None:
+        """Saves as the next checkpoint number (progress says where in the curriculum it is)."""
         ocp = self._ocp
+        latest = self.manager.latest_step()
+        step = 0 if latest is None else latest + 1
         self.manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(self._flat(state)), progress=ocp.args.JsonSave(progress)), force=True)
         self.manager.wait_until_finished()
@@ -247,10 +250,11 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     f"{sps:,.0f} steps/s return {np.nanmean(m['episode/return'][:, active - 1]):.2f} "
                     f"last NSD {last_nsd:.1f}% ETA {eta / 60:.1f} min")
                 metrics_file.flush()
-                if it < iters and progress["iteration"] % config.checkpoint_every < active:
-                    ckpt.save(progress["iteration"], state, progress)
-                if stop_after_iterations is not None and done_here >= stop_after_iterations:
-                    ckpt.save(progress["iteration"], state, progress)
+                periodic = it < iters and progress["iteration"] % config.checkpoint_every < active
+                stopping = stop_after_iterations is not None and done_here >= stop_after_iterations
+                if periodic or stopping:
+                    ckpt.save(state, progress)
+                if stopping:
                     return None
             # ---- stage end: evaluate every maze, checkpoint
             ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
@@ -267,7 +271,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
                         "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
             write_results(run_dir, names, evals, config)
-            ckpt.save(progress["iteration"], state, progress)
+            ckpt.save(state, progress)
     finally:
         metrics_file.close()
         if tb is not None:

@@ -139,7 +139,7 @@ def test_config_errors_are_one_line_before_compiling(args, message, capsys, tmp_
 
 def test_unknown_maze_in_curriculum_and_existing_run_dir(capsys, tmp_path):
     bad = tmp_path / "bad.curriculum"
-    bad.write_text("line\nno_such_maze\n")
+    bad.write_text(f"{MAZES_DIR / 'line.maze'}\nno_such_maze\n")
     assert train_cli.main(["--preset", "smoke", "--curriculum", str(bad), "--run-dir", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "no_such_maze" in err and "line 2" in err

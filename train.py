@@ -63,6 +63,7 @@ HELP = {
     "eval_steps": "evaluation episode length (0 = --episode-length)",
     "iterations_per_call": "iterations per compiled call (the host syncs once per call)",
     "checkpoint_every": "checkpoint every N iterations (and at every stage end)",
+    "devices": "local devices (GPUs) to spread the envs over; 0 = all of them",
     "run_dir": "run directory (default: a fresh dated one under runs/)",
     "preset": "smoke | paper | gpu",
 }

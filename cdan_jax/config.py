@@ -75,6 +75,7 @@ class TrainConfig:
     eval_steps: int = 0  # 0 = episode_length
     iterations_per_call: int = 10  # host syncs once per this many iterations
     checkpoint_every: int = 50  # iterations; and at every stage end
+    devices: int = 0  # GPUs (local devices) to spread the env batch over; 0 = all local devices
     run_dir: str = ""
     preset: str = ""
 
@@ -129,6 +130,10 @@ class TrainConfig:
         if self.iterations_per_stage < 1:
             bad(f"--stage-steps {self.stage_steps} is below one iteration "
                 f"(num_envs x unroll_length = {self.steps_per_iteration} env steps)")
+        if self.devices < 0:
+            bad(f"--devices must be >= 0 (0 = all local devices); got {self.devices}")
+        if self.devices > 1 and self.num_envs % self.devices:
+            bad(f"--num-envs {self.num_envs} is not divisible by --devices {self.devices}")
         if self.buffer_insert > self.num_envs:
             bad(f"--buffer-insert {self.buffer_insert} exceeds --num-envs {self.num_envs}")
         if self.uses_sc and self.replay_batch > self.num_envs:

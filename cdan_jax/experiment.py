@@ -204,6 +204,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
     if resume and ckpt.latest() is not None:
         state, progress = ckpt.restore(ckpt.latest(), state)
+        if trainer.num_devices > 1:
+            state = jax.device_put(state, trainer.state_shardings(state))
         log(f"resumed {run_dir} at stage {progress['stage']} iteration {progress['stage_iteration']}")
     evals = [{k: np.asarray(v) for k, v in e.items()} for e in progress["evals"]]
     S = len(config.seeds)

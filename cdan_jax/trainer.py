@@ -145,7 +145,46 @@ class Trainer:
         self.num_replay = cfg.replay_batch if cfg.uses_sc else 0
         self._eval_steps = cfg.eval_steps or cfg.episode_length
         self._evaluate = None  # built on first use
-        self.run_chunk = jax.jit(jax.vmap(self._chunk, in_axes=(0, None)), donate_argnums=0)
+        self._setup_devices()
+        self.run_chunk = jax.jit(self._chunk_all_seeds, donate_argnums=0)
+
+    # ------------------------------------------------------------------ devices
+    def _setup_devices(self):
+        """A 1-D `Mesh` over the local devices; the env axis of the state is sharded along it.
+
+        Everything else (parameters, optimiser and normaliser state, buffer) is
+        replicated. jit (GSPMD) partitions the step from these shardings: each device
+        steps its share of the envs, and the losses, being means over the global
+        batch, give the same gradients as on one device (up to float summation order).
+        """
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+        from cdan_jax.config import ConfigError
+
+        local = jax.local_devices()
+        n = self.config.devices or len(local)
+        if n > len(local):
+            raise ConfigError(f"--devices {n} but only {len(local)} local devices are present")
+        if self.config.num_envs % n:
+            raise ConfigError(f"--num-envs {self.config.num_envs} is not divisible by the {n} devices in use")
+        self.num_devices = n
+        self.mesh = Mesh(np.array(local[:n]), ("env",))
+        self._replicated = NamedSharding(self.mesh, P())
+        self._env_sharded = NamedSharding(self.mesh, P(None, "env"))  # [S, B, ...]
+
+    def state_shardings(self, ts: TrainState):
+        rep, env = self._replicated, self._env_sharded
+        shard = jax.tree.map(lambda _: rep, ts)
+        # zero-size leaves (mjx.Data's empty fields) come back replicated: give them that
+        # sharding from the start, or the second call would see new input shardings and recompile
+        return shard.replace(env_state=jax.tree.map(lambda x: env if x.size else rep, ts.env_state),
+                             episode_return=env)
+
+    def _chunk_all_seeds(self, ts: TrainState, stage: StageData):
+        ts, metrics = jax.vmap(self._chunk, in_axes=(0, None))(ts, stage)
+        if self.num_devices > 1:  # keep the env axis where it was, chunk after chunk
+            ts = jax.lax.with_sharding_constraint(ts, self.state_shardings(ts))
+        return ts, metrics
 
     # ------------------------------------------------------------------ set-up
     def stage_data(self, stage: int, stage_iteration: int = 0, active: int | None = None) -> StageData:
@@ -167,7 +206,10 @@ class Trainer:
     def init(self, seeds: Sequence[int] | None = None) -> TrainState:
         """A fresh TrainState per seed, stacked on a leading [S] axis."""
         seeds = tuple(self.config.seeds if seeds is None else seeds)
-        return jax.jit(jax.vmap(self._init_one))(jnp.asarray(seeds, jnp.uint32))
+        ts = jax.jit(jax.vmap(self._init_one))(jnp.asarray(seeds, jnp.uint32))
+        if self.num_devices > 1:
+            ts = jax.device_put(ts, self.state_shardings(ts))
+        return ts
 
     def _example_window(self) -> buffer_lib.Window:
         L, S, A = self.config.unroll_length, self.state_size, self.env.action_size

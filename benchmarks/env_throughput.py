@@ -47,7 +47,10 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
             a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
             s = jax.vmap(env.step)(s, a)
             xy = jnp.stack([s.metrics["x"], s.metrics["y"]], -1)
-            walls = jax.vmap(inside_wall)(s.info["maze_index"], xy) if env.config.wall_mode != "none" else jnp.zeros(num_envs, bool)
+            # the maze of the step is the pre-reset one: skip steps that ended an episode (their
+            # info already holds the next episode's maze)
+            walls = (jax.vmap(inside_wall)(s.info["maze_index"], xy) & (s.done == 0)
+                     if env.config.wall_mode != "none" else jnp.zeros(num_envs, bool))
             acc = acc + jnp.stack([s.metrics["nan"].sum(), s.metrics["wall/slot_overflow"].sum(),
                                    walls.sum().astype(jnp.float32), s.done.sum()])
             return (s, acc), None

@@ -61,6 +61,7 @@ HELP = {
     "buffer_insert": "windows inserted into the buffer per iteration",
     "eval_episodes": "evaluation episodes per maze at each stage end (paper 50)",
     "eval_steps": "evaluation episode length (0 = --episode-length)",
+    "diversity_episodes": "episodes per context in the open room after training, for the diversity plot (0 = skip)",
     "iterations_per_call": "iterations per compiled call (the host syncs once per call)",
     "checkpoint_every": "checkpoint every N iterations (and at every stage end)",
     "devices": "local devices (GPUs) to spread the envs over; 0 = all of them",

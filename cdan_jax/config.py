@@ -73,6 +73,7 @@ class TrainConfig:
     # --- evaluation, logging, checkpoints
     eval_episodes: int = 50  # per maze (paper: 50)
     eval_steps: int = 0  # 0 = episode_length
+    diversity_episodes: int = 10  # per context, in the open room at the end of training (0 = skip)
     iterations_per_call: int = 10  # host syncs once per this many iterations
     checkpoint_every: int = 50  # iterations; and at every stage end
     devices: int = 0  # GPUs (local devices) to spread the env batch over; 0 = all local devices
@@ -177,7 +178,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
                   episode_length=100, eval_episodes=2, eval_steps=60, iterations_per_call=2,
                   checkpoint_every=2, hidden_sizes=(32, 32), disc_hidden=16, de_windows=4, de_updates=1,
-                  buffer_capacity=64, replay_batch=4, buffer_insert=8),
+                  buffer_capacity=64, replay_batch=4, buffer_insert=8, diversity_episodes=2),
     # the paper: 2048-step trajectories, batch 32, lr 1e-3, 1e6 steps per stage (authors' 8 envs x 2048)
     "paper": dict(num_envs=8, unroll_length=100, num_minibatches=4, update_epochs=10, learning_rate=1e-3,
                   stage_steps=1_000_000, iterations_per_call=50, checkpoint_every=250,

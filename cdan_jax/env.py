@@ -441,7 +441,9 @@ class ContinualAntMaze(Env):
     def _contact_term(self, data: mjx.Data) -> jax.Array:
         if self.config.contact_cost <= 0:
             return jnp.zeros(())
-        f = jnp.clip(data.cfrc_ext, -1.0, 1.0)
+        impl = getattr(data, "_impl", None)  # newer MJX keeps cfrc_ext in the backend's data
+        cfrc_ext = getattr(impl, "cfrc_ext", None) if impl is not None else None
+        f = jnp.clip(data.cfrc_ext if cfrc_ext is None else cfrc_ext, -1.0, 1.0)
         return -self.config.contact_cost * jnp.sum(f * f)
 
     def _zero_metrics(self) -> dict[str, jax.Array]:

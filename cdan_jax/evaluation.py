@@ -79,7 +79,8 @@ def _select(mask: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Array],
-                  episodes_per_maze: int, max_steps: int | None = None, record_every: int = 10):
+                  episodes_per_maze: int, max_steps: int | None = None, record_every: int = 10,
+                  layout_maze: int | None = None):
     """Returns a jitted ``evaluate(params, key) -> EvalResult``.
 
     Args:
@@ -93,6 +94,10 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
         time limit still applies: an episode truncated by it is over.
       record_every: trajectory sampling period in steps; ``T_rec = max_steps // record_every + 1``
         points, the first being the start position.
+
+      layout_maze: if given, every env stands in this one maze (e.g. an open room) and only
+        its *context* is that of maze ``b // episodes_per_maze``: the paper's diversity plot
+        (trajectories by context in one open square). Per-"maze" numbers then describe contexts.
 
     Each episode starts from the centre of its maze's start cell with a random pose
     (``env.reset_to_maze``). Once an episode is done its state is frozen (``jnp.where``), so
@@ -108,16 +113,21 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
     if record_every < 1:
         raise ValueError("record_every must be >= 1")
     batch = n_mazes * n_eps
-    maze_index = jnp.repeat(jnp.arange(n_mazes, dtype=jnp.int32), n_eps)
+    context_index = jnp.repeat(jnp.arange(n_mazes, dtype=jnp.int32), n_eps)
+    maze_index = context_index if layout_maze is None else jnp.full(batch, layout_maze, jnp.int32)
     start_distance = env.start_distance  # [n_mazes]
 
     def per_maze(x):
         return x.reshape((n_mazes, n_eps) + x.shape[1:])
 
     def evaluate(params, key) -> EvalResult:
-        k_reset, k_policy = jax.random.split(key)
+        k_reset, k_policy, k_ctx = jax.random.split(key, 3)
         state = jax.vmap(env.reset_to_maze, in_axes=(0, 0, None))(
             jax.random.split(k_reset, batch), maze_index, env.default_maze_weights)
+        if layout_maze is not None:  # same room, the context of another maze
+            ctx = jax.vmap(env.sample_context)(jax.random.split(k_ctx, batch), context_index)
+            state = state.replace(obs=jnp.concatenate([env.disc_observation(state.obs), ctx], -1),
+                                  info={**state.info, "context": ctx})
         p0 = state.pipeline_state.qpos[:, :2]
 
         def body(carry, k):

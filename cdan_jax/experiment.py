@@ -279,6 +279,11 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
         if tb is not None:
             tb.close()
         ckpt.close()
+    if config.diversity_episodes > 0 and not (run_dir / "eval" / "diversity.npz").exists():
+        # the paper's diversity plot: every context in one open room
+        dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
+        np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
+                            labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
     res = json.loads((run_dir / "results.json").read_text())
     log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {PAPER_BASELINE_NSD}%)")
     return res

@@ -252,6 +252,22 @@ class Trainer:
         policy_params, stats = eval_params
         return self.networks.policy_apply(policy_params, self._normalize(stats, obs)).mean
 
+    def open_room_index(self) -> int:
+        """The curriculum maze with the most free cells (square2 in CAM): the diversity plot's room."""
+        return int(np.argmax([(~m.walls).sum() for m in self.maze_list]))
+
+    def diversity(self, ts: TrainState, key: jax.Array, episodes: int = 10, steps: int | None = None):
+        """Trajectories in the open room under each maze's context -> EvalResult [S, ...]
+        (its per-maze axis is the context's maze)."""
+        if getattr(self, "_diversity", None) is None:
+            from cdan_jax.evaluation import make_evaluate
+
+            self._diversity = jax.jit(jax.vmap(make_evaluate(
+                self.env, self._eval_policy, episodes, steps or self._eval_steps,
+                layout_maze=self.open_room_index()), in_axes=(0, 0)))
+        keys = jax.random.split(key, ts.iteration.shape[0])
+        return self._diversity(self.eval_params(ts), keys)
+
     def eval_params(self, ts: TrainState):
         return (ts.params["policy"], ts.obs_stats)
 

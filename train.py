@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="smoke (CPU, minutes), paper (the paper's settings), gpu (one GPU); default: gpu on a GPU, smoke on a CPU")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
     p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--distributed", action="store_true",
+                   help="several hosts: call jax.distributed.initialize() (coordinator, process count and id "
+                        "from the environment, e.g. a SLURM or TPU pod launch) and train on every device of every host")
     hints = typing.get_type_hints(TrainConfig)
     defaults = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
@@ -131,6 +134,10 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize()
     from cdan_jax.experiment import default_run_dir, prepare_run_dir, run_training
 
     try:

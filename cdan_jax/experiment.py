@@ -17,6 +17,7 @@ import csv
 import dataclasses
 import datetime as _dt
 import json
+import os
 import shutil
 import sys
 import time
@@ -188,17 +189,23 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     if resume:
         saved = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
         config = dataclasses.replace(saved, run_dir=str(run_dir))
-    prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
-    (run_dir / "config.json").write_text(config.to_json() + "\n")
+    # several hosts (train.py --distributed): every process computes, process 0 writes files
+    main_process = jax.process_index() == 0
+    if main_process:
+        prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
+        (run_dir / "config.json").write_text(config.to_json() + "\n")
     trainer = Trainer(config)
     names = [m.name for m in trainer.maze_list]
     ckpt = Checkpoints(run_dir / "checkpoints")
-    try:
-        from tensorboardX import SummaryWriter
-        tb = SummaryWriter(str(run_dir))
-    except Exception as e:  # tensorboardX is optional at run time
-        log(f"tensorboard disabled: {e}")
-        tb = None
+    tb = None
+    if main_process:
+        try:
+            from tensorboardX import SummaryWriter
+            tb = SummaryWriter(str(run_dir))
+        except Exception as e:  # tensorboardX is optional at run time
+            log(f"tensorboard disabled: {e}")
+    else:
+        log = lambda s: None  # noqa: E731
 
     state = trainer.init()
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
@@ -212,7 +219,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     iters, K = config.iterations_per_stage, config.iterations_per_call
     total_iters = iters * trainer.num_stages
     eval_key = jax.random.PRNGKey(10_000 + config.seeds[0])
-    metrics_file = open(run_dir / "metrics.jsonl", "a")
+    metrics_file = open(run_dir / "metrics.jsonl" if main_process else os.devnull, "a")
     t_start, steps_at_start = time.time(), progress["iteration"]
     done_here = 0
     last_nsd = evals[-1]["nsd"].mean() * 100 if evals else float("nan")
@@ -262,17 +269,19 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
             ev_d = {k: np.asarray(getattr(ev, k)) for k in
                     ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")}
-            (run_dir / "eval").mkdir(exist_ok=True)
-            np.savez_compressed(run_dir / "eval" / f"stage_{stage}.npz",
-                                trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
-                                lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
+            if main_process:
+                (run_dir / "eval").mkdir(exist_ok=True)
+                np.savez_compressed(run_dir / "eval" / f"stage_{stage}.npz",
+                                    trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
+                                    lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
             evals.append(ev_d)
             last_nsd = ev_d["nsd"].mean() * 100
             log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze " + ", ".join(
                 f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%")
             progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
                         "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
-            write_results(run_dir, names, evals, config)
+            if main_process:
+                write_results(run_dir, names, evals, config)
             ckpt.save(state, progress)
     finally:
         metrics_file.close()
@@ -282,8 +291,11 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     if config.diversity_episodes > 0 and not (run_dir / "eval" / "diversity.npz").exists():
         # the paper's diversity plot: every context in one open room
         dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
-        np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
-                            labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
+        if main_process:
+            np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
+                                labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
+    if not main_process:
+        return None
     res = json.loads((run_dir / "results.json").read_text())
     log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {PAPER_BASELINE_NSD}%)")
     return res

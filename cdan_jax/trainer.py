@@ -161,10 +161,12 @@ class Trainer:
 
         from cdan_jax.config import ConfigError
 
-        local = jax.local_devices()
+        # one process: its local devices; several processes (after jax.distributed.initialize,
+        # `train.py --distributed`): every device of every host, one global mesh
+        local = jax.devices() if jax.process_count() > 1 else jax.local_devices()
         n = self.config.devices or len(local)
         if n > len(local):
-            raise ConfigError(f"--devices {n} but only {len(local)} local devices are present")
+            raise ConfigError(f"--devices {n} but only {len(local)} devices are present")
         if self.config.num_envs % n:
             raise ConfigError(f"--num-envs {self.config.num_envs} is not divisible by the {n} devices in use")
         self.num_devices = n
@@ -206,10 +208,13 @@ class Trainer:
     def init(self, seeds: Sequence[int] | None = None) -> TrainState:
         """A fresh TrainState per seed, stacked on a leading [S] axis."""
         seeds = tuple(self.config.seeds if seeds is None else seeds)
-        ts = jax.jit(jax.vmap(self._init_one))(jnp.asarray(seeds, jnp.uint32))
-        if self.num_devices > 1:
-            ts = jax.device_put(ts, self.state_shardings(ts))
-        return ts
+        init = jax.vmap(self._init_one)
+        seeds = jnp.asarray(seeds, jnp.uint32)
+        if self.num_devices == 1:
+            return jax.jit(init)(seeds)
+        # created in place with its shardings (no host copy: works across hosts too)
+        shardings = self.state_shardings(jax.eval_shape(init, seeds))
+        return jax.jit(init, out_shardings=shardings)(seeds)
 
     def _example_window(self) -> buffer_lib.Window:
         L, S, A = self.config.unroll_length, self.state_size, self.env.action_size

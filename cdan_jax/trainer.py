@@ -72,6 +72,7 @@ class TrainState:
     opt_state: Any
     disc_params: Any
     disc_opt_state: Any
+    aux_opt_state: Any  # Adam state of the policy's DE / self-correction steps (kept apart from PPO's)
     obs_stats: running_statistics.RunningStatisticsState
     env_state: Any  # brax State [B]
     buffer: buffer_lib.WindowBuffer
@@ -142,6 +143,9 @@ class Trainer:
         self.discriminator = TrajectoryDiscriminator(num_classes=self.num_mazes, hidden_size=cfg.disc_hidden)
         self.optimizer = _adam(cfg.max_grad_norm)
         self.disc_optimizer = _adam(cfg.disc_grad_clip)
+        # DE / self-correction steps on the policy get their own Adam state: sharing PPO's would
+        # let its momentum move the value net and action head on steps whose gradient is zero
+        self.aux_optimizer = _adam(cfg.max_grad_norm)
         self.num_replay = cfg.replay_batch if cfg.uses_sc else 0
         self._eval_steps = cfg.eval_steps or cfg.episode_length
         self._evaluate = None  # built on first use
@@ -240,6 +244,7 @@ class Trainer:
         return TrainState(
             params=params, opt_state=self.optimizer.init(params),
             disc_params=disc_params, disc_opt_state=self.disc_optimizer.init(disc_params),
+            aux_opt_state=self.aux_optimizer.init(params["policy"]),
             obs_stats=running_statistics.init_state(jnp.zeros(self.env.observation_size)),
             env_state=env_state,
             buffer=buffer_lib.buffer_init(self._example_window(), capacity),
@@ -415,6 +420,7 @@ class Trainer:
 
         # ---- discriminator, DE (eq. 3) and self-correction (eq. 5)
         disc_params, disc_opt_state, buf = ts.disc_params, ts.disc_opt_state, ts.buffer
+        aux_opt_state = _set_lr(ts.aux_opt_state, lr)
         window_mask_main = buffer_lib.window_mask(main["done"].T)  # [B, L]
         labels_main = start.info["maze_index"]  # [B]
         if R:
@@ -457,17 +463,17 @@ class Trainer:
                 return pol_loss + d_loss, {**d_metrics, **sc_metrics}
 
             def de_step(carry, k):
-                params, opt_state, dp, dopt = carry
+                params, aux, dp, dopt = carry
                 idx = jax.random.choice(k, B, (cfg.de_windows,), replace=False)
                 (g_pol, g_disc), m = jax.grad(de_losses, argnums=(0, 1), has_aux=True)(params, dp, idx)
-                if cfg.uses_de or R:
-                    upd, opt_state = self.optimizer.update(g_pol, opt_state, params)
-                    params = optax.apply_updates(params, upd)
+                if cfg.uses_de or R:  # only the policy network is touched (value: no gradient here)
+                    upd, aux = self.aux_optimizer.update(g_pol["policy"], aux, params["policy"])
+                    params = {**params, "policy": optax.apply_updates(params["policy"], upd)}
                 dupd, dopt = self.disc_optimizer.update(g_disc, dopt, dp)
-                return (params, opt_state, optax.apply_updates(dp, dupd), dopt), m
+                return (params, aux, optax.apply_updates(dp, dupd), dopt), m
 
-            (params, opt_state, disc_params, disc_opt_state), de_metrics = jax.lax.scan(
-                de_step, (params, opt_state, disc_params, disc_opt_state),
+            (params, aux_opt_state, disc_params, disc_opt_state), de_metrics = jax.lax.scan(
+                de_step, (params, aux_opt_state, disc_params, disc_opt_state),
                 jax.random.split(k_de, cfg.de_updates))
             metrics.update({f"disc/{k}": v.mean() for k, v in de_metrics.items()})
 
@@ -522,7 +528,7 @@ class Trainer:
             "train/policy_log_std": jnp.mean(params["policy"]["params"]["log_std"]),
         })
         ts = ts.replace(params=params, opt_state=opt_state, disc_params=disc_params,
-                        disc_opt_state=disc_opt_state, obs_stats=obs_stats, env_state=new_env_state,
+                        disc_opt_state=disc_opt_state, aux_opt_state=aux_opt_state, obs_stats=obs_stats, env_state=new_env_state,
                         buffer=buf, episode_return=ep_return, key=key,
                         iteration=ts.iteration + 1, window_counter=counter)
         return ts, metrics

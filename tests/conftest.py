@@ -17,6 +17,15 @@ import pytest
 from cdan_jax import mazes as mazes_lib
 from cdan_jax.env import ContinualAntMaze, EnvConfig
 
+# Tests build several trainers with the same tiny config (a run, a killed run, its resume):
+# XLA's persistent compilation cache lets the later ones reuse the first one's programs.
+# A per-session directory keeps runs independent of each other.
+import tempfile as _tempfile
+
+jax.config.update("jax_compilation_cache_dir", _tempfile.mkdtemp(prefix="cdan-xla-cache-"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
 # The seven Table-1 mazes and the authors' U-maze: env i of a batch is in maze i by default.
 MAZE_NAMES = ("line", "corner1", "corner2", "square1", "square2", "maze1", "maze2", "umaze")
 B = 8  # every env-test batch has this many envs

@@ -137,8 +137,6 @@ class TrainConfig:
             bad(f"--num-envs {self.num_envs} is not divisible by --devices {self.devices}")
         if self.buffer_insert > self.num_envs:
             bad(f"--buffer-insert {self.buffer_insert} exceeds --num-envs {self.num_envs}")
-        if self.uses_sc and self.replay_batch > self.num_envs:
-            bad(f"--replay-batch {self.replay_batch} exceeds --num-envs {self.num_envs}")
         if self.de_windows > self.num_envs:
             bad(f"--de-windows {self.de_windows} exceeds --num-envs {self.num_envs}")
         if not self.seeds:

@@ -354,12 +354,13 @@ class Trainer:
             # training env's start instead, and keep those rows out of every loss (rep_valid)
             ps0, info0 = start.pipeline_state, start.info
             fill = lambda a, b: jnp.where(rep_valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+            src = jnp.arange(R) % B  # R may exceed B (e.g. the paper preset's 8 envs, 64 replays)
             stored = stored.replace(
-                qpos=fill(stored.qpos, ps0.qpos[:R]), qvel=fill(stored.qvel, ps0.qvel[:R]),
-                maze_index=fill(stored.maze_index, info0["maze_index"][:R]),
-                context=fill(stored.context, info0["context"][:R]),
-                step_count=fill(stored.step_count, info0["steps"][:R]),
-                qacc_warmstart=fill(stored.qacc_warmstart, ps0.qacc_warmstart[:R]))
+                qpos=fill(stored.qpos, ps0.qpos[src]), qvel=fill(stored.qvel, ps0.qvel[src]),
+                maze_index=fill(stored.maze_index, info0["maze_index"][src]),
+                context=fill(stored.context, info0["context"][src]),
+                step_count=fill(stored.step_count, info0["steps"][src]),
+                qacc_warmstart=fill(stored.qacc_warmstart, ps0.qacc_warmstart[src]))
             replay_state = jax.vmap(env.reset_from_physics)(
                 stored.qpos, stored.qvel, stored.maze_index, stored.context,
                 jax.random.split(k_rep_env, R), stored.step_count, stored.qacc_warmstart,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
-import os
 import platform
 import shlex
 import sys
@@ -32,7 +31,7 @@ def environment_stamp() -> dict:
         "device_count": jax.device_count(),
         "python": platform.python_version(),
         "versions": versions,
-        "command": " ".join(shlex.quote(a) for a in [os.path.relpath(sys.executable) if False else "python"] + sys.argv),
+        "command": " ".join(shlex.quote(a) for a in ["python"] + sys.argv),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 

@@ -245,10 +245,9 @@ class ContinualAntMaze(Env):
         fresh = self.reset_with_weights(key, next_state.info["maze_weights"])
         done = next_state.done > 0
         pick = lambda a, b: jnp.where(done, a, b)  # per env: done is a scalar under vmap
-        keep = dict(next_state.info)
-        merged_info = dict(keep)
+        merged_info = dict(next_state.info)  # final_obs and truncation stay those of the ended episode
         for k in ("maze_index", "context", "steps", "distance"):
-            merged_info[k] = pick(fresh.info[k], keep[k])
+            merged_info[k] = pick(fresh.info[k], next_state.info[k])
         merged_info["rng"] = rng
         return next_state.replace(
             pipeline_state=jax.tree.map(pick, fresh.pipeline_state, next_state.pipeline_state),

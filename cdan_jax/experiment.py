@@ -19,13 +19,11 @@ import datetime as _dt
 import json
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from cdan_jax.config import ConfigError, TrainConfig

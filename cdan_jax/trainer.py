@@ -28,8 +28,6 @@ One iteration (shapes for one seed; B envs, R replay envs, L = unroll_length):
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 from typing import Any, Sequence
 
 import flax.struct
@@ -338,7 +336,7 @@ class Trainer:
 
     def _iteration(self, ts: TrainState, stage: StageData):
         cfg, net, env = self.config, self.networks, self.env
-        B, R, L = cfg.num_envs, self.num_replay, cfg.unroll_length
+        B, R = cfg.num_envs, self.num_replay
         key, k_roll, k_perm, k_de, k_ins, k_rep, k_rep_env = jax.random.split(ts.key, 7)
         frac = jnp.clip(stage.stage_iteration / jnp.maximum(stage.stage_iterations, 1), 0.0, 1.0)
         lr = stage.learning_rate * jnp.where(cfg.lr_decay, 1.0 - frac, 1.0)

@@ -18,7 +18,7 @@ import pytest
 import train as train_cli
 from cdan_jax import buffer as buffer_lib
 from cdan_jax import cdan_losses
-from cdan_jax.config import ConfigError, TrainConfig, apply_preset
+from cdan_jax.config import TrainConfig, apply_preset
 from cdan_jax.discriminator import TrajectoryDiscriminator
 from cdan_jax.experiment import Checkpoints, continual_metrics, run_training
 from cdan_jax.mazes import MAZES_DIR

@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         write_table(out, found)
         print((out / "table1.md").read_text())
         return 0
-    from cdan_jax.experiment import prepare_run_dir, run_training
+    from cdan_jax.experiment import run_training
 
     out = Path(args.out)
     algos = [a for a in args.algos.split(",") if a]

@@ -146,7 +146,7 @@ class Trainer:
         self.aux_optimizer = _adam(cfg.max_grad_norm)
         self.num_replay = cfg.replay_batch if cfg.uses_sc else 0
         self._eval_steps = cfg.eval_steps or cfg.episode_length
-        self._evaluate = None  # built on first use
+        self._eval_programs = {}  # (episodes, steps, layout maze) -> jitted evaluation, built on first use
         self._setup_devices()
         self.run_chunk = jax.jit(self._chunk_all_seeds, donate_argnums=0)
 
@@ -264,31 +264,29 @@ class Trainer:
         """The curriculum maze with the most free cells (square2 in CAM): the diversity plot's room."""
         return int(np.argmax([(~m.walls).sum() for m in self.maze_list]))
 
+    def _rollout_eval(self, ts: TrainState, key: jax.Array, episodes: int, steps: int,
+                      layout_maze: int | None = None):
+        """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program."""
+        spec = (episodes, steps, layout_maze)
+        if spec not in self._eval_programs:
+            from cdan_jax.evaluation import make_evaluate
+
+            self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(
+                self.env, self._eval_policy, episodes, steps, layout_maze=layout_maze), in_axes=(0, 0)))
+        keys = jax.random.split(key, ts.iteration.shape[0])
+        return self._eval_programs[spec](self.eval_params(ts), keys)
+
     def diversity(self, ts: TrainState, key: jax.Array, episodes: int = 10, steps: int | None = None):
         """Trajectories in the open room under each maze's context -> EvalResult [S, ...]
         (its per-maze axis is the context's maze)."""
-        if getattr(self, "_diversity", None) is None:
-            from cdan_jax.evaluation import make_evaluate
-
-            self._diversity = jax.jit(jax.vmap(make_evaluate(
-                self.env, self._eval_policy, episodes, steps or self._eval_steps,
-                layout_maze=self.open_room_index()), in_axes=(0, 0)))
-        keys = jax.random.split(key, ts.iteration.shape[0])
-        return self._diversity(self.eval_params(ts), keys)
+        return self._rollout_eval(ts, key, episodes, steps or self._eval_steps, self.open_room_index())
 
     def eval_params(self, ts: TrainState):
         return (ts.params["policy"], ts.obs_stats)
 
     def evaluate(self, ts: TrainState, key: jax.Array):
         """EvalResult with a leading [S] seed axis: every maze of the curriculum."""
-        if self._evaluate is None:
-            from cdan_jax.evaluation import make_evaluate
-
-            self._evaluate = jax.jit(jax.vmap(
-                make_evaluate(self.env, self._eval_policy, self.config.eval_episodes, self._eval_steps),
-                in_axes=(0, 0)))
-        keys = jax.random.split(key, ts.iteration.shape[0])
-        return self._evaluate(self.eval_params(ts), keys)
+        return self._rollout_eval(ts, key, self.config.eval_episodes, self._eval_steps)
 
     # ------------------------------------------------------------------ one iteration
     def _chunk(self, ts: TrainState, stage: StageData):

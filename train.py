@@ -34,6 +34,8 @@ HELP = {
     "time_penalty": "eta, per-step time penalty",
     "ctrl_cost": "weight of |a|^2",
     "goal_bonus": "reward on reaching the goal cell",
+    "healthy_reward": "reward per step while the torso height is in the healthy range (gym/brax ant's bonus; authors: 0; see README)",
+    "init_log_std": "initial log std of the Gaussian policy (0 = std 1, the authors' baselines default; see README)",
     "num_envs": "parallel training envs",
     "unroll_length": "rollout length per iteration; also the discriminator / self-correction window",
     "num_minibatches": "PPO minibatches per epoch (split over envs)",

@@ -122,7 +122,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     base = dataclasses.replace(apply_preset(args.preset), iterations_per_call=args.iterations_per_call)
     rows = []
-    for n in [int(s) for s in args.sizes.split(",")]:
+    for n in [int(s) for s in args.sizes.split(",") if s]:  # --sizes '' runs only the --brax rows
         env_row = None
         for algo in args.algos.split(","):
             cfg = dataclasses.replace(base, algo=algo, num_envs=n, stage_steps=10 * n * base.unroll_length)
@@ -152,6 +152,8 @@ def main(argv=None):
                                   stage_steps=10 * args.brax_envs * base.unroll_length)
         ours, _ = time_trainer(cfg, args.calls, maze_list=[open_room])
         brax_rows["ours_plain_ant"] = ours
+        write_result(args.name, {**environment_stamp(), "partial": True, "results": rows,
+                                 "brax_comparison": brax_rows}, args.out_dir)
         print(f"ours (plain ant, {args.brax_envs} envs): {ours['env_steps_per_s']:,.0f} steps/s", flush=True)
         try:
             brax_rows["brax_ppo_ant"] = run_brax_ppo(args.brax_envs, args.brax_steps)

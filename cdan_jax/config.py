@@ -39,6 +39,12 @@ class TrainConfig:
     time_penalty: float = 0.0033
     ctrl_cost: float = 0.5
     goal_bonus: float = 1.0
+    # Two departures from the authors' settings (0.0 and 0.0 there): with their reward every step
+    # costs more than it earns, so falling early is the best policy PPO finds. CPU probe, line maze,
+    # 1e6 steps, 64 envs (README "Reward and exploration"): authors' 0/0: 5.1% NSD, every episode ends
+    # in a fall within ~15 steps; healthy 1 alone: 3.7%; std 0.37 alone: still falls; both: 9.6%
+    # NSD, episodes of hundreds of steps. --healthy-reward 0 --init-log-std 0 restores the authors'.
+    healthy_reward: float = 1.0  # per step while not fallen (gym/brax ant's bonus)
     # --- PPO
     num_envs: int = 2048
     unroll_length: int = 100  # also the discriminator / self-correction window length L
@@ -55,6 +61,7 @@ class TrainConfig:
     normalize_observations: bool = True
     hidden_sizes: tuple[int, ...] = (64, 64)
     activation: str = "tanh"
+    init_log_std: float = -1.0  # initial log std of the Gaussian (std 0.37; baselines: 0, std 1 on [-1, 1])
     # --- diversity exploration (DE)
     state_loss_weight: float = 10.0  # equation 4, L1 (authors: 10)
     de_weight: float = 1.0  # equation 3 weight on the policy side
@@ -186,6 +193,31 @@ PRESETS: dict[str, dict[str, Any]] = {
     "gpu": dict(num_envs=4096, unroll_length=100, num_minibatches=32, update_epochs=4, learning_rate=3e-4,
                 stage_steps=20_480_000, iterations_per_call=10, checkpoint_every=50),
 }
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"field=value"`` -> (field, value typed like the field's default); ConfigError if unknown.
+
+    Tuples are comma-separated ints (``seeds=0,1``, ``hidden_sizes=64,64``); booleans
+    take true/false/1/0.
+    """
+    name, sep, raw = text.partition("=")
+    name = name.strip().replace("-", "_")
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    if not sep or name not in fields:
+        raise ConfigError(f"--set expects FIELD=VALUE with a TrainConfig field; got {text!r}")
+    default = getattr(TrainConfig(), name)
+    try:
+        if isinstance(default, bool):
+            low = raw.strip().lower()
+            if low not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+                raise ValueError(raw)
+            return name, low in ("1", "true", "yes", "on")
+        if isinstance(default, tuple):
+            return name, tuple(int(x) for x in raw.split(",") if x.strip())
+        return name, type(default)(raw)
+    except ValueError:
+        raise ConfigError(f"--set {name}: cannot read {raw!r} as {type(default).__name__}") from None
 
 
 def apply_preset(name: str, base: TrainConfig | None = None) -> TrainConfig:

@@ -15,7 +15,8 @@ Shapes below are for one env; the trainer vmaps over envs.
 Reward (paper section 4.1, ``r = d(p_t, g) - d(p_t+1, g) - eta``; the defaults
 are the authors' code, CAM.md): ``progress_scale * (d_prev - d) - time_penalty
 - ctrl_cost * |a|^2 - contact_cost * sum(clip(cfrc_ext)^2) + goal_bonus *
-success``. Each term is in ``metrics['reward/<term>']``.
+success + healthy_reward * (not fallen)`` (``healthy_reward`` is 0 in the authors'
+reward). Each term is in ``metrics['reward/<term>']``.
 
 Episode end: ``terminated`` on goal (torso inside the goal cell), fall (torso
 height outside ``healthy_z_range``) or a NaN in the physics state (the step is
@@ -63,6 +64,9 @@ class EnvConfig:
     ctrl_cost: float = 0.5
     contact_cost: float = 0.0  # >0 runs mjx.rne_postconstraint for cfrc_ext (slower)
     goal_bonus: float = 1.0
+    # per-step bonus while the torso height stays in healthy_z_range (gym/brax's healthy_reward).
+    # The authors' reward has none (0); see TrainConfig.healthy_reward for why training uses one.
+    healthy_reward: float = 0.0
     healthy_z_range: tuple[float, float] = (0.2, 1.0)
     # reset pose
     random_yaw: bool = True
@@ -350,6 +354,7 @@ class ContinualAntMaze(Env):
             "ctrl": -cfg.ctrl_cost * jnp.sum(action * action),
             "contact": self._contact_term(data),
             "goal": cfg.goal_bonus * success.astype(jnp.float32),
+            "healthy": cfg.healthy_reward * (~fell).astype(jnp.float32),
         }
         terms = {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
         reward = sum(terms.values())
@@ -447,7 +452,7 @@ class ContinualAntMaze(Env):
 
     def _zero_metrics(self) -> dict[str, jax.Array]:
         z = jnp.zeros(())
-        keys = [f"reward/{k}" for k in ("progress", "time", "ctrl", "contact", "goal")]
+        keys = [f"reward/{k}" for k in ("progress", "time", "ctrl", "contact", "goal", "healthy")]
         keys += ["distance", "success", "fell", "nan", "truncated", "x", "y", "wall/slot_overflow"]
         return {k: z for k in keys}
 

@@ -129,7 +129,8 @@ class Trainer:
             wall_mode=cfg.wall_mode, episode_length=cfg.episode_length,
             context_random_size=cfg.context_random_size, wall_rays=cfg.wall_rays,
             progress_scale=cfg.progress_scale, time_penalty=cfg.time_penalty,
-            ctrl_cost=cfg.ctrl_cost, goal_bonus=cfg.goal_bonus, auto_reset=True)
+            ctrl_cost=cfg.ctrl_cost, goal_bonus=cfg.goal_bonus, healthy_reward=cfg.healthy_reward,
+            auto_reset=True)
         self.env = ContinualAntMaze(self.maze_list, self.env_config)
         self.num_mazes = self.env.num_mazes
         self.num_stages = self.num_mazes
@@ -137,7 +138,7 @@ class Trainer:
         self.networks = make_networks(
             self.env.observation_size, self.env.action_size,
             state_pred_size=self.state_size if cfg.uses_state_head else 0,
-            hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
+            hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, init_log_std=cfg.init_log_std)
         self.discriminator = TrajectoryDiscriminator(num_classes=self.num_mazes, hidden_size=cfg.disc_hidden)
         self.optimizer = _adam(cfg.max_grad_norm)
         self.disc_optimizer = _adam(cfg.disc_grad_clip)

@@ -30,8 +30,9 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 MAZE_NAMES = ("line", "corner1", "corner2", "square1", "square2", "maze1", "maze2", "umaze")
 B = 8  # every env-test batch has this many envs
 # One config for (almost) every env test: a short time limit so auto-resets happen within a
-# few hundred steps, and wall rays on so the ray code runs too.
-TEST_CONFIG = EnvConfig(episode_length=60, wall_rays=9)
+# few hundred steps, wall rays on so the ray code runs too, and a healthy bonus so its term
+# is checked (the default, the authors' reward, has none).
+TEST_CONFIG = EnvConfig(episode_length=60, wall_rays=9, healthy_reward=0.25)
 
 
 class CamHarness:

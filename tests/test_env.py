@@ -15,7 +15,7 @@ from conftest import B, MAZE_NAMES, TEST_CONFIG
 
 from cdan_jax.env import PROPRIO_SIZE, XY_SIZE, ContinualAntMaze
 
-REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal")
+REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")
 LINE, CORNER1, SQUARE1 = (MAZE_NAMES.index(n) for n in ("line", "corner1", "square1"))
 XY = slice(PROPRIO_SIZE, PROPRIO_SIZE + XY_SIZE)  # torso xy (scaled) in the observation
 
@@ -50,6 +50,7 @@ def test_progress_reward_sign_and_terms(cam):
     np.testing.assert_allclose(m["reward/ctrl"], -cfg.ctrl_cost * (action ** 2).sum(-1), rtol=1e-6)
     assert m["reward/ctrl"][7] == pytest.approx(-1.0)
     assert (m["reward/goal"] == 0).all() and (m["reward/contact"] == 0).all()
+    np.testing.assert_allclose(m["reward/healthy"], cfg.healthy_reward)  # upright: the bonus is paid
     assert (np_(s1.done) == 0).all()
     # info['distance'] tracks the torso: the next step's progress starts from it
     np.testing.assert_allclose(np_(s1.info["distance"]), np_(s1.metrics["distance"]))
@@ -85,6 +86,7 @@ def test_fall_ends_episode(cam):
     s1 = cam.step(cam.reset(qpos), cam.zeros_action())
     assert (np_(s1.done) == 1).all()
     assert (np_(s1.metrics["fell"]) == 1).all()
+    assert (np_(s1.metrics["reward/healthy"]) == 0).all()  # no healthy bonus on the falling step
     assert (np_(s1.metrics["success"]) == 0).all() and (np_(s1.info["truncation"]) == 0).all()
     assert (np_(s1.metrics["nan"]) == 0).all()
 

@@ -39,7 +39,10 @@ SCRIPT = textwrap.dedent("""
     assert out[2][2] == 2, "env axis not sharded after the step"
     for a, b in zip(jax.tree.leaves(out[1][0]), jax.tree.leaves(out[2][0])):
         np.testing.assert_allclose(a, b, atol=2e-5, rtol=2e-4)
-    np.testing.assert_allclose(out[1][1], out[2][1], rtol=1e-4, atol=1e-5)
+    # the losses of the second iteration come from rollouts under parameters that already differ
+    # by float reduction order (above); the policy's log-prob divides by its std (0.37 at init),
+    # which magnifies those differences about 3x, hence a looser bound than on the parameters
+    np.testing.assert_allclose(out[1][1], out[2][1], rtol=1e-3, atol=1e-5)
     print("SHARDED_OK")
 """)
 

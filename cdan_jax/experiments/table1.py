@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset
+from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 
 PAPER = {  # Table 1 of the paper: SD per maze (2 m units), % NSD, reward
     "baseline": ([5.38, 5.13, 10.42, 5.83, 9.68, 2.55, 4.27], 57.87, 1.16),
@@ -93,6 +93,8 @@ def main(argv=None) -> int:
     p.add_argument("--stage-steps", type=int, default=None, help="env steps per stage (a larger budget)")
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any TrainConfig field for every model (repeatable), e.g. --set healthy_reward=1")
     p.add_argument("--out", default="runs/table1", help="output directory (one subdirectory per model)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--collect", action="store_true",
@@ -114,8 +116,11 @@ def main(argv=None) -> int:
     algos = [a for a in args.algos.split(",") if a]
     try:
         seeds = tuple(int(s) for s in args.seeds.split(","))
-        cfgs = {a: resolve(args.preset, algo=a, seeds=seeds, stage_steps=args.stage_steps, num_envs=args.num_envs,
-                           eval_episodes=args.eval_episodes, run_dir=str(out / a.replace("+", "_"))) for a in algos}
+        extra = dict(parse_override(s) for s in args.set)
+        flags = {k: v for k, v in dict(stage_steps=args.stage_steps, num_envs=args.num_envs,
+                                       eval_episodes=args.eval_episodes).items() if v is not None}
+        cfgs = {a: resolve(args.preset, **{**extra, **flags, "algo": a, "seeds": seeds,
+                                           "run_dir": str(out / a.replace("+", "_"))}) for a in algos}
         for a in algos:
             d = Path(cfgs[a].run_dir)
             if d.exists() and any(d.iterdir()) and not args.overwrite:

@@ -7,7 +7,6 @@ import pytest
 from scipy import stats
 
 from cdan_jax.networks import (
-    Networks,
     PolicyOutput,
     gaussian_entropy,
     gaussian_log_prob,

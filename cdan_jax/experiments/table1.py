@@ -10,7 +10,10 @@ Each model is one `train.py`-equivalent run (seeds vmapped in one program) in
 rows beside them, and each model's NSD[stage, maze] matrix.
 
 Presets: those of train.py, plus ``paper-gpu``: the paper's budget (1e6 env steps
-per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed).
+per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed; only 9
+iterations per stage, far fewer gradient steps than the authors'), and ``paper-cpu``: the same
+budget with 64 envs, 16 minibatches and 10 epochs, about the authors' gradient steps per stage.
+``--set FIELD=VALUE`` overrides any config field for every model.
 """
 
 from __future__ import annotations
@@ -31,8 +34,15 @@ PAPER = {  # Table 1 of the paper: SD per maze (2 m units), % NSD, reward
     "sc": ([6.03, 7.03, 11.85, 6.99, 9.85, 2.61, 4.66], 66.41, 1.57),
     "de+sc": ([6.64, 6.98, 12.04, 7.21, 10.36, 4.00, 10.74], 76.22, 1.77),
 }
-EXTRA_PRESETS = {"paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9,
-                                           checkpoint_every=1000))}
+EXTRA_PRESETS = {
+    "paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9, checkpoint_every=1000)),
+    # the paper's budget with about the authors' number of gradient steps per stage (156 iterations x
+    # 16 minibatches x 10 epochs = 25k; authors: 61 x 32 x 10 = 20k): 64 envs, so it runs on a CPU
+    # (about 25 min for baseline, an hour for de+sc, on 2 cores) as well as on a GPU
+    "paper-cpu": ("paper", dict(num_envs=64, num_minibatches=16, learning_rate=3e-4, buffer_insert=8,
+                                de_windows=8, replay_batch=16, iterations_per_call=4, checkpoint_every=1000,
+                                eval_episodes=10)),
+}
 
 
 def resolve(preset: str, **overrides):

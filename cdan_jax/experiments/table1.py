@@ -38,7 +38,7 @@ EXTRA_PRESETS = {
     "paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9, checkpoint_every=1000)),
     # the paper's budget with about the authors' number of gradient steps per stage (156 iterations x
     # 16 minibatches x 10 epochs = 25k; authors: 61 x 32 x 10 = 20k): 64 envs, so it runs on a CPU
-    # (about 25 min for baseline, an hour for de+sc, on 2 cores) as well as on a GPU
+    # (the four models at once on 2 cores: 71 min for baseline, 95 min for de+sc) as well as on a GPU
     "paper-cpu": ("paper", dict(num_envs=64, num_minibatches=16, learning_rate=3e-4, buffer_insert=8,
                                 de_windows=8, replay_batch=16, iterations_per_call=4, checkpoint_every=1000,
                                 eval_episodes=10)),

@@ -18,23 +18,126 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def state_prediction_loss(
-    pred_states: jax.Array, real_states: jax.Array, mask: jax.Array
+    pred_states: jax.Array, real_states: jax.Array, mask: jax.Array, reduction: str = "mean"
 ) -> jax.Array:
     """Equation 4: L1 between predicted and real next states.
 
-    The absolute error is summed over the state dimension and averaged over the valid
-    (``mask == 1``) entries, so padding after an episode end does not dilute the loss.
+    The absolute error is reduced over the state dimension by ``reduction`` and averaged
+    over the valid (``mask == 1``) entries, so padding after an episode end does not
+    dilute the loss. ``"mean"`` over the S dimensions is the authors' code
+    (``reduce_mean(abs(spred - S), axis=1)``, weight 10); ``"sum"`` is the paper's
+    ``||s_hat - s||_1``, S times heavier at the same weight.
 
     Args:
         pred_states: ``[..., S]`` predicted ``s_hat_t``.
         real_states: ``[..., S]`` observed ``s_t``.
         mask: ``[...]`` 0/1.
+        reduction: ``"mean"`` | ``"sum"`` over S (static).
 
     Returns:
         scalar loss (0 when the mask is empty).
     """
-    l1 = jnp.sum(jnp.abs(pred_states - real_states), axis=-1)  # [...]
+    err = jnp.abs(pred_states - real_states)
+    if reduction == "mean":
+        l1 = jnp.mean(err, axis=-1)
+    elif reduction == "sum":
+        l1 = jnp.sum(err, axis=-1)  # [...]
+    else:
+        raise ValueError(f"reduction must be 'mean' or 'sum'; got {reduction!r}")
     return _masked_mean(l1, mask)
+
+
+def _clip_ce(ce: jax.Array, clip: float) -> jax.Array:
+    """Per-example CE clipped to ``<= clip``; ``clip <= 0`` means no clip (static)."""
+    return jnp.minimum(ce, clip) if clip > 0 else ce
+
+
+def per_step_diversity_loss(
+    step_logits: jax.Array,
+    labels: jax.Array,
+    mask: jax.Array,
+    clip: float = 0.0,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The authors' discriminator loss: cross entropy at EVERY valid step of a window.
+
+    Their decoder applies ``softmax_cross_entropy`` to the LSTM's per-step logits with the
+    task one-hot repeated over the window, clipped to [-5, 5], then averages. Because the
+    LSTM is causal, step t's logits classify the prefix ``s_1..s_t``.
+
+    Args:
+        step_logits: ``[N, L, K]`` per-step logits (`TrajectoryDiscriminator.per_step_logits`).
+        labels: ``[N]`` int class.
+        mask: ``[N, L]`` 0/1 valid steps.
+        clip: per-step CE upper bound; ``<= 0`` = none.
+
+    Returns:
+        ``(loss, metrics)`` as `diversity_loss`; accuracy and entropy are per valid step.
+    """
+    logp = jax.nn.log_softmax(step_logits, axis=-1)  # [N, L, K]
+    ce = -jnp.take_along_axis(logp, labels[:, None, None].astype(jnp.int32), axis=-1)[..., 0]  # [N, L]
+    loss = _masked_mean(_clip_ce(ce, clip), mask)
+    correct = (jnp.argmax(step_logits, axis=-1) == labels[:, None]).astype(step_logits.dtype)
+    entropy = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+    metrics = {
+        "disc_loss": loss,
+        "disc_accuracy": _masked_mean(correct, mask),
+        "disc_entropy": _masked_mean(entropy, mask),
+        "disc_clip_frac": _masked_mean((ce >= clip).astype(ce.dtype), mask) if clip > 0 else jnp.zeros(()),
+    }
+    return loss, metrics
+
+
+def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
+    """Intrinsic reward of the DIAYN / VALOR kind: ``log q(c | s_1..s_t) + log K`` per step.
+
+    Not in the paper: an option that makes the ACTOR itself diverse by rewarding
+    trajectories the discriminator can attribute to their context. ``+ log K`` makes a
+    uniform (chance) discriminator give 0. Masked steps get 0.
+
+    Args:
+        step_logits: ``[N, L, K]`` discriminator per-step logits on REAL states.
+        labels: ``[N]`` int context class.
+        mask: ``[N, L]`` 0/1.
+
+    Returns:
+        ``[N, L]`` reward (no gradient).
+    """
+    K = step_logits.shape[-1]
+    logp = jax.nn.log_softmax(jax.lax.stop_gradient(step_logits), axis=-1)
+    lp = jnp.take_along_axis(logp, labels[:, None, None].astype(jnp.int32), axis=-1)[..., 0]
+    return (lp + jnp.log(K)) * mask.astype(lp.dtype)
+
+
+def hidden_state_correction_loss(
+    stored_hidden: jax.Array,
+    new_hidden: jax.Array,
+    stored_mask: jax.Array,
+    new_mask: jax.Array,
+    better_mask: jax.Array,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Self-correction as in the authors' code: the L2 distance between the discriminator's
+    LSTM hidden states on the stored (real) window and on the new predicted window.
+
+    ``h_loss = sum_t ||h'_t - h_hat_t||_2`` over steps valid in both windows, only where
+    the stored window was better; here it is a MEAN over those steps (the authors sum over
+    64 x 100 steps with weight 0.0033), so the weight does not scale with the batch.
+    Gradient flows into ``new_hidden`` only (the policy / critic side).
+
+    Args:
+        stored_hidden: ``[N, L, H]`` D's LSTM states on tau' (no gradient taken).
+        new_hidden: ``[N, L, H]`` D's LSTM states on the new predicted window.
+        stored_mask, new_mask: ``[N, L]`` 0/1.
+        better_mask: ``[N]`` bool, stored return > new return.
+
+    Returns:
+        ``(loss, metrics)`` with ``sc_hidden_l2``.
+    """
+    diff = jax.lax.stop_gradient(stored_hidden) - new_hidden
+    # sqrt'(0) is infinite: a tiny floor keeps the gradient finite where the states coincide
+    dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1) + 1e-12)  # [N, L]
+    m = stored_mask * new_mask * better_mask.astype(stored_mask.dtype)[:, None]
+    loss = _masked_mean(dist, m)
+    return loss, {"sc_hidden_l2": loss}
 
 
 def diversity_loss(
@@ -67,15 +170,14 @@ def diversity_loss(
         mask = jnp.ones(labels.shape, logits.dtype)
     logp = jax.nn.log_softmax(logits, axis=-1)  # [N, K]
     ce = -jnp.take_along_axis(logp, labels[:, None].astype(jnp.int32), axis=-1)[:, 0]  # [N]
-    ce_clipped = jnp.minimum(ce, clip)
-    loss = _masked_mean(ce_clipped, mask)
+    loss = _masked_mean(_clip_ce(ce, clip), mask)
     correct = (jnp.argmax(logits, axis=-1) == labels).astype(logits.dtype)
     entropy = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
     metrics = {
         "disc_loss": loss,
         "disc_accuracy": _masked_mean(correct, mask),
         "disc_entropy": _masked_mean(entropy, mask),
-        "disc_clip_frac": _masked_mean((ce >= clip).astype(logits.dtype), mask),
+        "disc_clip_frac": _masked_mean((ce >= clip).astype(logits.dtype), mask) if clip > 0 else jnp.zeros(()),
     }
     return loss, metrics
 

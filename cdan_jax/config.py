@@ -14,6 +14,17 @@ from pathlib import Path
 from typing import Any
 
 ALGOS = ("baseline", "de", "sc", "de+sc")
+# string fields with a fixed set of values (validated in TrainConfig.validate)
+CHOICES: dict[str, tuple[str, ...]] = {
+    "state_head": ("critic", "separate", "actor"),
+    "state_loss_reduction": ("mean", "sum"),
+    "aux_optimizer": ("shared", "separate"),
+    "grad_clip_scope": ("global", "per_network"),
+    "disc_input": ("real", "pred"),
+    "disc_loss": ("per_step", "window"),
+    "sc_loss": ("hidden_l2", "soft_label"),
+    "sc_replace": ("ended", "beaten"),
+}
 TASK_DISTRIBUTIONS = ("current", "seen", "mix")
 
 
@@ -63,12 +74,25 @@ class TrainConfig:
     activation: str = "tanh"
     init_log_std: float = -1.0  # initial log std of the Gaussian (std 0.37; baselines: 0, std 1 on [-1, 1])
     # --- diversity exploration (DE)
+    # where the next-state head sits: critic (value trunk; authors' code) | separate (own MLP) |
+    # actor (policy trunk; the paper's wording). Unless actor, the actor gets PPO's gradient only.
+    state_head: str = "critic"
+    state_loss_reduction: str = "mean"  # L1 over the state's dims: mean (authors' code) | sum (paper's ||.||_1)
     state_loss_weight: float = 10.0  # equation 4, L1 (authors: 10)
     de_weight: float = 1.0  # equation 3 weight on the policy side
+    # the policy-side DE / self-correction steps: shared (PPO's Adam moments, authors' code) | separate Adam
+    aux_optimizer: str = "shared"
+    # gradient-norm clip of PPO's step: global (over actor + critic + head, baselines) | per_network
+    # (each network clipped alone, so a large L1 gradient on the critic cannot shrink the actor's step)
+    grad_clip_scope: str = "global"
+    disc_input: str = "real"  # what D trains on: real (next-state windows; authors' code) | pred (predicted)
+    disc_loss: str = "per_step"  # cross entropy at every step (authors' code) | window (window-mean logits)
     disc_hidden: int = 128
     disc_learning_rate: float = 1e-3
     disc_grad_clip: float = 1.5
-    disc_loss_clip: float = 5.0
+    # per-example CE clip (authors: 5). 0 = none: a clipped example has no gradient, so a discriminator
+    # confidently wrong about a new stage's maze never learns it (tests/test_cdan_losses.py)
+    disc_loss_clip: float = 0.0
     de_windows: int = 32  # windows per discriminator update (authors: 32)
     de_updates: int = 4  # discriminator / DE updates per iteration
     # --- adversarial self-correction (ASC)
@@ -77,8 +101,18 @@ class TrainConfig:
     buffer_capacity: int = 10_000  # windows (authors: 10000)
     replay_batch: int = 64  # stored windows replayed per iteration (authors: 64)
     buffer_insert: int = 256  # windows inserted per iteration
+    # the self-correction term: hidden_l2 (L2 between D's LSTM states on the stored real window and the
+    # new predicted one; authors' code) | soft_label (eq. 5 of the paper, D(tau') as a soft label, minimax)
+    sc_loss: str = "hidden_l2"
+    # when a replayed window replaces its memory entry: ended (new rollout not worse AND its episode ended
+    # in the window; authors' code) | beaten (whenever the new rollout is not worse)
+    sc_replace: str = "ended"
+    # --- beyond the paper: intrinsic reward w * (log q(c | real states so far) + log K) per step (DIAYN /
+    # VALOR style), which makes the actor itself diverse; needs a discriminator (algo != baseline)
+    diversity_reward: float = 0.0
     # --- evaluation, logging, checkpoints
     eval_episodes: int = 50  # per maze (paper: 50)
+    eval_sampled: bool = True  # also evaluate with sampled actions (authors' evaluation) beside the mean action
     eval_steps: int = 0  # 0 = episode_length
     diversity_episodes: int = 10  # per context, in the open room at the end of training (0 = skip)
     iterations_per_call: int = 10  # host syncs once per this many iterations
@@ -154,6 +188,11 @@ class TrainConfig:
             bad(f"--wall-mode must be nearest, union or none; got {self.wall_mode!r}")
         if self.curriculum and not Path(self.curriculum).is_file():
             bad(f"--curriculum: no such file: {self.curriculum}")
+        for name, allowed in CHOICES.items():
+            if getattr(self, name) not in allowed:
+                bad(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
+        if self.diversity_reward != 0 and not self.uses_discriminator:
+            bad("--diversity-reward needs a discriminator: use --algo de, sc or de+sc")
         if self.activation not in ("tanh", "relu", "swish", "elu"):
             bad(f"--activation must be tanh, relu, swish or elu; got {self.activation!r}")
         return self

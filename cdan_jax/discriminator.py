@@ -34,8 +34,16 @@ class TrajectoryDiscriminator(nn.Module):
         Returns:
             ``[N, L, K]``. Causal: step t depends only on ``states[:, :t+1]``.
         """
+        return self.per_step(states)[1]
+
+    @nn.compact
+    def per_step(self, states: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``states [N, L, S]`` -> (LSTM outputs ``[N, L, H]``, per-step logits ``[N, L, K]``).
+
+        The LSTM outputs are what the authors' self-correction compares (their ``dec.h``).
+        """
         hidden = nn.RNN(nn.OptimizedLSTMCell(self.hidden_size), name="lstm")(states)  # [N, L, H]
-        return nn.Dense(self.num_classes, name="head")(hidden)  # [N, L, K]
+        return hidden, nn.Dense(self.num_classes, name="head")(hidden)  # [N, L, K]
 
     def __call__(self, states: jax.Array, mask: jax.Array | None = None) -> jax.Array:
         """Classify windows.

@@ -124,6 +124,16 @@ def _f(x):
     return None if x is None or (isinstance(x, float) and np.isnan(x)) else float(x)
 
 
+def ci95_half_width(values) -> float:
+    """Half-width of the 95% Student-t interval of the mean over seeds (NaN for one seed)."""
+    v = np.asarray(values, np.float64)
+    if v.size < 2:
+        return float("nan")
+    from scipy import stats
+
+    return float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
+
+
 def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainConfig) -> dict:
     """results.json / .csv / .md from the per-stage evaluations (each a dict of [S, n_mazes] arrays)."""
     nsd = np.stack([e["nsd"] for e in evals])  # [stages, S, mazes]
@@ -143,11 +153,19 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "average_nsd_percent": 100 * cm["average_nsd"],
         "average_nsd_percent_per_seed": (100 * per_seed_avg).tolist(),
         "average_nsd_percent_std": float(100 * per_seed_avg.std()),
+        "average_nsd_percent_ci95": _f(ci95_half_width(100 * per_seed_avg)),
+        "average_forgetting_percent": _f(100 * np.nanmean(cm["forgetting"])) if np.any(~np.isnan(cm["forgetting"])) else None,
         "mean_return": float(last["mean_return"].mean()),
         "forgetting": {n: _f(v) for n, v in zip(maze_names, cm["forgetting"])},
         "zero_shot_transfer": {n: _f(v) for n, v in zip(maze_names, cm["zero_shot"])},
         "paper_baseline_nsd_percent": PAPER_BASELINE_NSD,
     }
+    if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
+        sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
+        res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
+        res["average_nsd_sampled_percent_per_seed"] = (100 * sampled_seed_avg).tolist()
+        res["average_nsd_sampled_percent_ci95"] = _f(ci95_half_width(100 * sampled_seed_avg))
+        res["nsd_sampled_matrix"] = np.stack([e["nsd_sampled"] for e in evals]).mean(axis=1).tolist()
     (run_dir / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     with open(run_dir / "results.csv", "w", newline="") as fh:
         w = csv.writer(fh)
@@ -165,6 +183,9 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     for s, row in enumerate(nsd_mean):
         lines.append(f"| {s} ({maze_names[s] if s < len(maze_names) else ''}) | " +
                      " | ".join(f"{100 * v:.1f}" for v in row) + f" | {100 * row.mean():.1f} |")
+    ci = res["average_nsd_percent_ci95"]
+    lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
+              + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
     lines += ["", "Forgetting (best NSD before the end minus final, %): " + ", ".join(
         f"{n} {100 * v:.1f}" for n, v in zip(maze_names, cm["forgetting"]) if not np.isnan(v)),
               "Zero-shot transfer (NSD on maze i just before stage i, %): " + ", ".join(
@@ -267,6 +288,9 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
             ev_d = {k: np.asarray(getattr(ev, k)) for k in
                     ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")}
+            if config.eval_sampled:  # the authors evaluate with sampled actions: report both
+                evs = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, 100 + stage), sampled=True))
+                ev_d.update(nsd_sampled=np.asarray(evs.nsd), success_rate_sampled=np.asarray(evs.success_rate))
             if main_process:
                 (run_dir / "eval").mkdir(exist_ok=True)
                 np.savez_compressed(run_dir / "eval" / f"stage_{stage}.npz",
@@ -275,7 +299,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             evals.append(ev_d)
             last_nsd = ev_d["nsd"].mean() * 100
             log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze " + ", ".join(
-                f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%")
+                f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%"
+                + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else ""))
             progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
                         "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
             if main_process:

@@ -144,7 +144,7 @@ def ppo_loss(
     """
     out = networks.policy.apply(policy_params, batch.obs)
     new_log_probs = gaussian_log_prob(out.mean, out.log_std, batch.actions)  # [N]
-    values = networks.value.apply(value_params, batch.obs)  # [N]
+    values = networks.value_apply(value_params, batch.obs)  # [N]
 
     advantages = batch.advantages
     if normalize_advantages:

@@ -16,13 +16,19 @@ Conventions
 
 CDAN state head
 ---------------
-CDAN's policy is ``pi(s_hat_t, a_t | s_{t-1}, c)``: besides the action
-distribution it predicts the next state. ``PolicyNetwork(state_pred_size=S>0)``
-adds a linear head on the *policy trunk* (the last hidden layer of the policy
-MLP). The head lives in the policy's parameter tree, so the gradient of any loss
-on ``state_pred`` flows into the shared policy trunk as well as into the head
-itself; that is the point (the prediction objective shapes the policy's
-features). It does not touch the mean head or ``log_std``.
+CDAN's model predicts the next state besides the action distribution. Where the
+linear next-state head sits is ``state_head`` (`STATE_HEADS`):
+
+* ``"critic"`` (the authors' code: ``sf = fc(vf_latent, 'sf')`` in baselines'
+  ``PolicyWithValue``, with ``value_network='copy'``): on the value MLP's trunk.
+  The L1 loss (eq. 4), the policy side of eq. 3 and self-correction then train
+  the critic's copy; the actor gets PPO's gradient only.
+* ``"separate"``: its own MLP (``params["state"]``); nothing else shares it.
+* ``"actor"`` (the paper's wording, "our policy predicts the next state"): on the
+  policy trunk, so every loss on the prediction also moves the action features.
+
+`Networks.state_apply` gives the prediction whichever subtree holds it, and
+`Networks.state_owner` names that subtree (``"policy" | "value" | "state"``).
 """
 
 from __future__ import annotations
@@ -149,19 +155,45 @@ class PolicyNetwork(nn.Module):
         return PolicyOutput(mean=mean, log_std=log_std, state_pred=state_pred)
 
 
-class ValueNetwork(nn.Module):
-    """State-value MLP, separate from the policy: obs [..., obs_size] -> V [...]."""
+STATE_HEADS = ("critic", "separate", "actor")
 
+
+def _state_head(h: jax.Array, size: int) -> jax.Array:
+    return nn.Dense(size, kernel_init=orthogonal(1.0), bias_init=constant(0.0), name="state_pred")(h)
+
+
+class ValueNetwork(nn.Module):
+    """State-value MLP, separate from the policy: obs [..., obs_size] -> (V [...], state_pred [..., S] | None).
+
+    With ``state_pred_size > 0`` a linear next-state head reads the value trunk
+    (``state_head="critic"``, the authors' placement).
+    """
+
+    hidden_sizes: Sequence[int] = (64, 64)
+    activation: str = "tanh"
+    state_pred_size: int = 0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array):
+        h = _Trunk(self.hidden_sizes, self.activation, name="trunk")(obs)
+        v = nn.Dense(
+            1, kernel_init=orthogonal(1.0), bias_init=constant(0.0), name="value"
+        )(h)
+        pred = _state_head(h, self.state_pred_size) if self.state_pred_size > 0 else None
+        return jnp.squeeze(v, axis=-1), pred
+
+
+class StatePredictor(nn.Module):
+    """Next-state MLP of its own (``state_head="separate"``): obs [..., obs_size] -> [..., S]."""
+
+    state_pred_size: int
     hidden_sizes: Sequence[int] = (64, 64)
     activation: str = "tanh"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         h = _Trunk(self.hidden_sizes, self.activation, name="trunk")(obs)
-        v = nn.Dense(
-            1, kernel_init=orthogonal(1.0), bias_init=constant(0.0), name="value"
-        )(h)
-        return jnp.squeeze(v, axis=-1)
+        return _state_head(h, self.state_pred_size)
 
 
 @flax.struct.dataclass
@@ -178,23 +210,46 @@ class Networks:
     obs_size: int = flax.struct.field(pytree_node=False)
     action_size: int = flax.struct.field(pytree_node=False)
     state_pred_size: int = flax.struct.field(pytree_node=False, default=0)
+    state_head: str = flax.struct.field(pytree_node=False, default="actor")
+    state: Optional[StatePredictor] = flax.struct.field(pytree_node=False, default=None)
+
+    @property
+    def state_owner(self) -> Optional[str]:
+        """The params subtree holding the next-state head: "policy" | "value" | "state" (None: no head)."""
+        if self.state_pred_size == 0:
+            return None
+        return {"actor": "policy", "critic": "value", "separate": "state"}[self.state_head]
 
     def init(self, key: jax.Array) -> dict:
-        """Returns ``{"policy": params, "value": params}`` (each a flax variables dict)."""
-        k_pi, k_v = jax.random.split(key)
+        """Returns ``{"policy": params, "value": params[, "state": params]}`` (flax variables dicts)."""
+        k_pi, k_v, k_s = jax.random.split(key, 3)
         dummy = jnp.zeros((1, self.obs_size), jnp.float32)
-        return {
+        params = {
             "policy": self.policy.init(k_pi, dummy),
             "value": self.value.init(k_v, dummy),
         }
+        if self.state is not None:
+            params["state"] = self.state.init(k_s, dummy)
+        return params
 
     def policy_apply(self, policy_params, obs: jax.Array) -> PolicyOutput:
-        """obs [..., obs_size] -> PolicyOutput."""
+        """obs [..., obs_size] -> PolicyOutput (``state_pred`` only with ``state_head="actor"``)."""
         return self.policy.apply(policy_params, obs)
 
     def value_apply(self, value_params, obs: jax.Array) -> jax.Array:
         """obs [..., obs_size] -> V [...]."""
-        return self.value.apply(value_params, obs)
+        return self.value.apply(value_params, obs)[0]
+
+    def state_apply(self, params: dict, obs: jax.Array) -> jax.Array:
+        """Next-state prediction from the FULL params dict: obs [..., obs_size] -> [..., S]."""
+        owner = self.state_owner
+        if owner is None:
+            raise ValueError("these networks have no next-state head (state_pred_size=0)")
+        if owner == "policy":
+            return self.policy.apply(params["policy"], obs).state_pred
+        if owner == "value":
+            return self.value.apply(params["value"], obs)[1]
+        return self.state.apply(params["state"], obs)
 
 
 def make_networks(
@@ -204,25 +259,34 @@ def make_networks(
     hidden_sizes: Sequence[int] = (64, 64),
     activation: str = "tanh",
     init_log_std: float = 0.0,
+    state_head: str = "actor",
 ) -> Networks:
-    """Builds the policy (with an optional state head of size ``state_pred_size``) and value MLPs."""
+    """Builds the policy and value MLPs, with a next-state head of size ``state_pred_size``
+    (0 = none) placed by ``state_head`` (`STATE_HEADS`; see the module docstring)."""
     get_activation(activation)  # fail fast on a typo, not at first init
+    if state_head not in STATE_HEADS:
+        raise ValueError(f"unknown state_head {state_head!r}; expected one of {STATE_HEADS}")
     # Tuple, not list: modules must stay hashable for jit's static args.
     hidden_sizes = tuple(int(h) for h in hidden_sizes)
     policy = PolicyNetwork(
         action_size=action_size,
-        state_pred_size=state_pred_size,
+        state_pred_size=state_pred_size if state_head == "actor" else 0,
         hidden_sizes=hidden_sizes,
         activation=activation,
         init_log_std=init_log_std,
     )
-    value = ValueNetwork(hidden_sizes=hidden_sizes, activation=activation)
+    value = ValueNetwork(hidden_sizes=hidden_sizes, activation=activation,
+                         state_pred_size=state_pred_size if state_head == "critic" else 0)
+    state = (StatePredictor(state_pred_size, hidden_sizes, activation)
+             if state_pred_size > 0 and state_head == "separate" else None)
     return Networks(
         policy=policy,
         value=value,
         obs_size=obs_size,
         action_size=action_size,
         state_pred_size=state_pred_size,
+        state_head=state_head,
+        state=state,
     )
 
 

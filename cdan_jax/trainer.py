@@ -95,9 +95,41 @@ def stage_weights(num_mazes: int, stage: int, distribution: str, mix_weight: flo
     return w
 
 
-def _adam(clip: float):
-    return optax.chain(optax.clip_by_global_norm(clip),
+def clip_by_subtree_norm(max_norm: float) -> optax.GradientTransformation:
+    """`optax.clip_by_global_norm` applied to each top-level subtree of a dict on its own
+    (``{"policy": ..., "value": ...}``): one network's large gradient cannot shrink another's step."""
+    inner = optax.clip_by_global_norm(max_norm)
+
+    def update_fn(updates, state, params=None):
+        del params
+        return {k: inner.update(u, optax.EmptyState())[0] for k, u in updates.items()}, state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update_fn)
+
+
+def _adam(clip: float, per_subtree: bool = False):
+    return optax.chain(clip_by_subtree_norm(clip) if per_subtree else optax.clip_by_global_norm(clip),
                        optax.inject_hyperparams(optax.adam)(learning_rate=1e-3))
+
+
+def _subtree_update(optimizer, grads, opt_state, params, owner: str):
+    """One step of ``optimizer`` (a dict-of-networks Adam) on ``params[owner]`` alone.
+
+    The authors' policy-side DE / self-correction steps reuse PPO's Adam (TF1's
+    ``apply_gradients`` skips variables without a gradient): only ``owner``'s
+    parameters and moments change; the other networks' moments are left as they
+    were (a zero gradient would otherwise decay them and momentum move the weights).
+    """
+    full = {k: (g if k == owner else jax.tree.map(jnp.zeros_like, g)) for k, g in grads.items()}
+    updates, new_state = optimizer.update(full, opt_state, params)
+    params = {**params, owner: optax.apply_updates(params[owner], updates[owner])}
+
+    def keep_owner(path, old, new):
+        in_other = any(isinstance(k, jax.tree_util.DictKey) and k.key in grads and k.key != owner for k in path)
+        return old if in_other else new
+
+    new_state = jax.tree_util.tree_map_with_path(keep_owner, opt_state, new_state)
+    return params, new_state
 
 
 def _set_lr(opt_state, lr):
@@ -108,9 +140,22 @@ def _set_lr(opt_state, lr):
     return (opt_state[0], inner._replace(hyperparams=hp)) + tuple(opt_state[2:])
 
 
-def _scale_grad(x, scale):
-    """Forward value x; gradient scaled by `scale` (stop-gradient split)."""
-    return jax.lax.stop_gradient(x) + scale * (x - jax.lax.stop_gradient(x))
+def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rule: str) -> jax.Array:
+    """Which replayed memory windows the new rollout replaces -> [R] bool.
+
+    Args:
+      better: [R] bool, the stored window's return beats the new rollout's (eq. 5's condition).
+      valid: [R] bool, the sampled slot was filled.
+      done: [R, L] the new rollout's episode-end flags.
+      rule: "beaten" (whenever the new rollout is at least as good) | "ended" (the authors' code:
+        also only where the new rollout's episode ended inside the window).
+    """
+    replace = valid & ~better
+    if rule == "ended":
+        replace = replace & jnp.any(done > 0, axis=1)
+    elif rule != "beaten":
+        raise ValueError(f"unknown memory replacement rule {rule!r}")
+    return replace
 
 
 class Trainer:
@@ -138,12 +183,13 @@ class Trainer:
         self.networks = make_networks(
             self.env.observation_size, self.env.action_size,
             state_pred_size=self.state_size if cfg.uses_state_head else 0,
-            hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, init_log_std=cfg.init_log_std)
+            hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, init_log_std=cfg.init_log_std,
+            state_head=cfg.state_head)
         self.discriminator = TrajectoryDiscriminator(num_classes=self.num_mazes, hidden_size=cfg.disc_hidden)
-        self.optimizer = _adam(cfg.max_grad_norm)
+        self.optimizer = _adam(cfg.max_grad_norm, per_subtree=cfg.grad_clip_scope == "per_network")
         self.disc_optimizer = _adam(cfg.disc_grad_clip)
-        # DE / self-correction steps on the policy get their own Adam state: sharing PPO's would
-        # let its momentum move the value net and action head on steps whose gradient is zero
+        # aux_optimizer="separate": the policy-side DE / self-correction steps on the state head's
+        # network get an Adam state of their own; "shared" (authors) steps PPO's (`_subtree_update`)
         self.aux_optimizer = _adam(cfg.max_grad_norm)
         self.num_replay = cfg.replay_batch if cfg.uses_sc else 0
         self._eval_steps = cfg.eval_steps or cfg.episode_length
@@ -243,7 +289,7 @@ class Trainer:
         return TrainState(
             params=params, opt_state=self.optimizer.init(params),
             disc_params=disc_params, disc_opt_state=self.disc_optimizer.init(disc_params),
-            aux_opt_state=self.aux_optimizer.init(params["policy"]),
+            aux_opt_state=self.aux_optimizer.init(params[self.networks.state_owner or "policy"]),
             obs_stats=running_statistics.init_state(jnp.zeros(self.env.observation_size)),
             env_state=env_state,
             buffer=buffer_lib.buffer_init(self._example_window(), capacity),
@@ -261,19 +307,25 @@ class Trainer:
         policy_params, stats = eval_params
         return self.networks.policy_apply(policy_params, self._normalize(stats, obs)).mean
 
+    def _eval_policy_sampled(self, eval_params, obs, key):
+        """The authors' evaluation policy: an action sampled from the Gaussian."""
+        policy_params, stats = eval_params
+        return sample_action(key, self.networks.policy_apply(policy_params, self._normalize(stats, obs)))
+
     def open_room_index(self) -> int:
         """The curriculum maze with the most free cells (square2 in CAM): the diversity plot's room."""
         return int(np.argmax([(~m.walls).sum() for m in self.maze_list]))
 
     def _rollout_eval(self, ts: TrainState, key: jax.Array, episodes: int, steps: int,
-                      layout_maze: int | None = None):
+                      layout_maze: int | None = None, sampled: bool = False):
         """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program."""
-        spec = (episodes, steps, layout_maze)
+        spec = (episodes, steps, layout_maze, sampled)
         if spec not in self._eval_programs:
             from cdan_jax.evaluation import make_evaluate
 
+            policy = self._eval_policy_sampled if sampled else self._eval_policy
             self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(
-                self.env, self._eval_policy, episodes, steps, layout_maze=layout_maze), in_axes=(0, 0)))
+                self.env, policy, episodes, steps, layout_maze=layout_maze), in_axes=(0, 0)))
         keys = jax.random.split(key, ts.iteration.shape[0])
         return self._eval_programs[spec](self.eval_params(ts), keys)
 
@@ -285,9 +337,10 @@ class Trainer:
     def eval_params(self, ts: TrainState):
         return (ts.params["policy"], ts.obs_stats)
 
-    def evaluate(self, ts: TrainState, key: jax.Array):
-        """EvalResult with a leading [S] seed axis: every maze of the curriculum."""
-        return self._rollout_eval(ts, key, self.config.eval_episodes, self._eval_steps)
+    def evaluate(self, ts: TrainState, key: jax.Array, sampled: bool = False):
+        """EvalResult with a leading [S] seed axis: every maze of the curriculum; the mean
+        action, or with ``sampled`` an action drawn from the policy (the authors' evaluation)."""
+        return self._rollout_eval(ts, key, self.config.eval_episodes, self._eval_steps, sampled=sampled)
 
     # ------------------------------------------------------------------ one iteration
     def _chunk(self, ts: TrainState, stage: StageData):
@@ -326,8 +379,8 @@ class Trainer:
                 overflow=nxt.metrics["wall/slot_overflow"],
                 progress=nxt.metrics["reward/progress"], ctrl=nxt.metrics["reward/ctrl"],
             )
-            if out.state_pred is not None:
-                tr["state_pred"] = out.state_pred
+            if net.state_owner is not None:
+                tr["state_pred"] = net.state_apply(ts.params, obs_n)
             return nxt, tr
 
         keys = jax.random.split(key, self.config.unroll_length)
@@ -372,9 +425,20 @@ class Trainer:
         next_obs_n = self._normalize(ts.obs_stats, main["final_obs"])
         next_values = net.value_apply(ts.params["value"], next_obs_n)
         terminations = main["done"] * (1.0 - main["truncation"])
-        advantages, returns = compute_gae(main["reward"], main["value"], next_values, terminations,
-                                          main["done"], cfg.gamma, cfg.gae_lambda)
         state_target = next_obs_n[..., : self.state_size]  # s_t, the real next state (eq. 4)
+        window_mask_main = buffer_lib.window_mask(main["done"].T)  # [B, L]
+        labels_main = start.info["maze_index"]  # [B]
+        real_windows = jnp.swapaxes(state_target, 0, 1)  # [B, L, S]
+        reward = main["reward"]
+        metrics_div = {}
+        if cfg.diversity_reward != 0:  # beyond the paper: the actor is paid for context-typical states
+            _, step_logits = self.discriminator.apply(ts.disc_params, real_windows,
+                                                      method=TrajectoryDiscriminator.per_step)
+            r_div = cdan_losses.diversity_reward(step_logits, labels_main, window_mask_main)  # [B, L]
+            reward = reward + cfg.diversity_reward * r_div.T
+            metrics_div = {"reward/diversity": jnp.mean(r_div)}
+        advantages, returns = compute_gae(reward, main["value"], next_values, terminations,
+                                          main["done"], cfg.gamma, cfg.gae_lambda)
         obs_stats = running_statistics.update(ts.obs_stats, main["obs"].reshape(-1, main["obs"].shape[-1])) \
             if cfg.normalize_observations else ts.obs_stats
 
@@ -390,8 +454,9 @@ class Trainer:
             loss, metrics = ppo_loss(p["policy"], p["value"], net, batch, clip_eps=cfg.clip_eps,
                                      value_coef=cfg.value_coef, entropy_coef=stage.entropy_coef)
             if cfg.uses_state_head:
-                pred = net.policy_apply(p["policy"], mb["obs"]).state_pred
-                l1 = cdan_losses.state_prediction_loss(pred, mb["target"], jnp.ones(pred.shape[:-1]))
+                pred = net.state_apply(p, mb["obs"])
+                l1 = cdan_losses.state_prediction_loss(pred, mb["target"], jnp.ones(pred.shape[:-1]),
+                                                       cfg.state_loss_reduction)
                 loss = loss + stage.state_loss_weight * l1
                 metrics = {**metrics, "state_l1": l1}
             return loss, metrics
@@ -415,63 +480,80 @@ class Trainer:
         (params, opt_state), ppo_metrics = jax.lax.scan(
             epoch, (params, opt_state), jax.random.split(k_perm, cfg.update_epochs))
         metrics = {f"ppo/{k}": v.mean() for k, v in ppo_metrics.items()}
+        metrics.update(metrics_div)
 
         # ---- discriminator, DE (eq. 3) and self-correction (eq. 5)
         disc_params, disc_opt_state, buf = ts.disc_params, ts.disc_opt_state, ts.buffer
         aux_opt_state = _set_lr(ts.aux_opt_state, lr)
-        window_mask_main = buffer_lib.window_mask(main["done"].T)  # [B, L]
-        labels_main = start.info["maze_index"]  # [B]
         if R:
             rep = jax.tree.map(lambda x: jnp.swapaxes(x[:, B:], 0, 1), tr)  # [R, L, ...]
             rep_mask = buffer_lib.window_mask(rep["done"])
             new_return = buffer_lib.discounted_return(rep["reward"], rep_mask, cfg.gamma)
             better = cdan_losses.self_correction_mask(stored.discounted_return, new_return, rep_valid)
-            replaced = rep_valid & ~better
+            replaced = memory_replacement(better, rep_valid, rep["done"], cfg.sc_replace)
             rep_obs_n = self._normalize(ts.obs_stats, rep["obs"])
             stored_real_n = self._normalize_states(ts.obs_stats, stored.real_states)
         if cfg.uses_discriminator:
             disc_opt_state = _set_lr(disc_opt_state, cfg.disc_learning_rate)
+            D = self.discriminator
+            per_step = cfg.disc_loss == "per_step"
+
+            def class_loss(dp, states, mask, labels):
+                """D's classification loss on windows [W, L, S] (the disc_loss variant)."""
+                if per_step:
+                    _, logits = D.apply(dp, states, method=TrajectoryDiscriminator.per_step)
+                    return cdan_losses.per_step_diversity_loss(logits, labels, mask, clip=cfg.disc_loss_clip)
+                return cdan_losses.diversity_loss(D.apply(dp, states, mask), labels, clip=cfg.disc_loss_clip)
 
             def de_losses(p, dp, idx):
-                # predicted states of W windows under the current policy: [W, L, S]
-                pred = net.policy_apply(p["policy"], jnp.swapaxes(obs_n[:, idx], 0, 1)).state_pred
                 mask, labels = window_mask_main[idx], labels_main[idx]
-                # the discriminator's own loss: its gradient only (predicted states held fixed)
-                d_loss, d_metrics = cdan_losses.diversity_loss(
-                    self.discriminator.apply(dp, jax.lax.stop_gradient(pred), mask), labels,
-                    clip=cfg.disc_loss_clip)
+                # predicted states of W windows under the current state head: [W, L, S]
+                pred = net.state_apply(p, jnp.swapaxes(obs_n[:, idx], 0, 1))
+                # the discriminator's own loss, on real or (held fixed) predicted windows
+                d_in = real_windows[idx] if cfg.disc_input == "real" else jax.lax.stop_gradient(pred)
+                d_loss, d_metrics = class_loss(dp, d_in, mask, labels)
+                dp_sg = jax.lax.stop_gradient(dp)
                 pol_loss = jnp.zeros(())
-                if cfg.uses_de:  # the policy maximises log D too, through its predicted states
-                    pol_de, _ = cdan_losses.diversity_loss(
-                        self.discriminator.apply(jax.lax.stop_gradient(dp), pred, mask), labels,
-                        clip=cfg.disc_loss_clip)
+                if cfg.uses_de:  # the state head maximises log D too, through its predicted states
+                    pol_de, _ = class_loss(dp_sg, pred, mask, labels)
                     pol_loss = pol_loss + stage.de_weight * pol_de
                 sc_metrics = {}
                 if R:
-                    p_label = self.discriminator.apply(jax.lax.stop_gradient(dp), stored_real_n, stored.mask)
-                    new_pred = net.policy_apply(p["policy"], rep_obs_n).state_pred  # [R, L, S]
-                    soft_pol, sc_metrics = cdan_losses.self_correction_loss(
-                        p_label, self.discriminator.apply(jax.lax.stop_gradient(dp), new_pred, rep_mask),
-                        better, rep_valid)
-                    soft_disc, _ = cdan_losses.self_correction_loss(
-                        p_label, self.discriminator.apply(dp, jax.lax.stop_gradient(new_pred), rep_mask),
-                        better, rep_valid)
-                    pol_loss = pol_loss + stage.sc_weight * soft_pol
-                    d_loss = d_loss - stage.sc_disc_weight * soft_disc  # min over phi of eq. 5
+                    new_pred = net.state_apply(p, rep_obs_n)  # [R, L, S]
+                    if cfg.sc_loss == "hidden_l2":  # authors: pull D's LSTM states toward the stored window's
+                        h_stored, _ = D.apply(dp_sg, stored_real_n, method=TrajectoryDiscriminator.per_step)
+                        h_new, _ = D.apply(dp_sg, new_pred, method=TrajectoryDiscriminator.per_step)
+                        sc_term, sc_metrics = cdan_losses.hidden_state_correction_loss(
+                            h_stored, h_new, stored.mask, rep_mask, better & rep_valid)
+                    else:  # the paper's eq. 5: D(tau') as a soft label; D maximises what the policy minimises
+                        p_label = D.apply(dp_sg, stored_real_n, stored.mask)
+                        sc_term, sc_metrics = cdan_losses.self_correction_loss(
+                            p_label, D.apply(dp_sg, new_pred, rep_mask), better, rep_valid)
+                        soft_disc, _ = cdan_losses.self_correction_loss(
+                            p_label, D.apply(dp, jax.lax.stop_gradient(new_pred), rep_mask), better, rep_valid)
+                        d_loss = d_loss - stage.sc_disc_weight * soft_disc  # min over phi of eq. 5
+                    pol_loss = pol_loss + stage.sc_weight * sc_term
                 return pol_loss + d_loss, {**d_metrics, **sc_metrics}
 
+            owner = net.state_owner
+            touches_head = cfg.uses_de or bool(R)
+
             def de_step(carry, k):
-                params, aux, dp, dopt = carry
+                params, opt_state, aux, dp, dopt = carry
                 idx = jax.random.choice(k, B, (cfg.de_windows,), replace=False)
                 (g_pol, g_disc), m = jax.grad(de_losses, argnums=(0, 1), has_aux=True)(params, dp, idx)
-                if cfg.uses_de or R:  # only the policy network is touched (value: no gradient here)
-                    upd, aux = self.aux_optimizer.update(g_pol["policy"], aux, params["policy"])
-                    params = {**params, "policy": optax.apply_updates(params["policy"], upd)}
+                if touches_head:  # only the state head's network has a gradient here
+                    if cfg.aux_optimizer == "shared":
+                        params, opt_state = _subtree_update(self.optimizer, g_pol, opt_state, params, owner)
+                    else:
+                        upd, aux = self.aux_optimizer.update(g_pol[owner], aux, params[owner])
+                        params = {**params, owner: optax.apply_updates(params[owner], upd)}
+                    m = {**m, "aux_grad_norm": optax.tree_utils.tree_l2_norm(g_pol[owner])}
                 dupd, dopt = self.disc_optimizer.update(g_disc, dopt, dp)
-                return (params, aux, optax.apply_updates(dp, dupd), dopt), m
+                return (params, opt_state, aux, optax.apply_updates(dp, dupd), dopt), m
 
-            (params, aux_opt_state, disc_params, disc_opt_state), de_metrics = jax.lax.scan(
-                de_step, (params, aux_opt_state, disc_params, disc_opt_state),
+            (params, opt_state, aux_opt_state, disc_params, disc_opt_state), de_metrics = jax.lax.scan(
+                de_step, (params, opt_state, aux_opt_state, disc_params, disc_opt_state),
                 jax.random.split(k_de, cfg.de_updates))
             metrics.update({f"disc/{k}": v.mean() for k, v in de_metrics.items()})
 

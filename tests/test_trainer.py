@@ -177,7 +177,7 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
     assert tr.run_chunk._cache_size() == 1
     last = metrics[-1]
     assert last["episode/return"].shape == (2, 1)  # [seeds, iterations]
-    for k in ("disc/disc_loss", "disc/sc_loss", "sc/rate", "ppo/state_l1", "ppo/policy_loss"):
+    for k in ("disc/disc_loss", "disc/sc_hidden_l2", "disc/aux_grad_norm", "sc/rate", "ppo/state_l1", "ppo/policy_loss"):
         assert np.isfinite(last[k]).all(), k
     assert float(last["sc/buffer_size"][0, 0]) == 16  # 4 inserts of 4 windows fill capacity 16
     assert int(ts.window_counter[0]) == 16

@@ -140,6 +140,9 @@ def main(argv=None) -> int:
         import jax
 
         jax.distributed.initialize()
+    from cdan_jax.devices import startup_lines
+
+    print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
     from cdan_jax.experiment import default_run_dir, prepare_run_dir, run_training
 
     try:

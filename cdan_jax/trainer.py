@@ -548,7 +548,7 @@ class Trainer:
                     else:
                         upd, aux = self.aux_optimizer.update(g_pol[owner], aux, params[owner])
                         params = {**params, owner: optax.apply_updates(params[owner], upd)}
-                    m = {**m, "aux_grad_norm": optax.tree_utils.tree_l2_norm(g_pol[owner])}
+                    m = {**m, "aux_grad_norm": optax.tree_utils.tree_norm(g_pol[owner])}
                 dupd, dopt = self.disc_optimizer.update(g_disc, dopt, dp)
                 return (params, opt_state, aux, optax.apply_updates(dp, dupd), dopt), m
 

@@ -20,12 +20,14 @@ def test_state_prediction_loss_hand_values():
     real = jnp.zeros((2, 2, 2))
     mask = jnp.array([[1.0, 1.0], [1.0, 0.0]])
     # valid L1 sums: 3, 0, 4 -> mean 7/3 (the masked 10 is ignored)
-    got = jax.jit(state_prediction_loss)(pred, real, mask)
+    got = jax.jit(state_prediction_loss, static_argnums=3)(pred, real, mask, "sum")
     np.testing.assert_allclose(float(got), 7.0 / 3.0, rtol=1e-6)
-    assert float(state_prediction_loss(pred, real, jnp.zeros((2, 2)))) == 0.0
-    g = jax.grad(state_prediction_loss)(pred, real, mask)
+    assert float(state_prediction_loss(pred, real, jnp.zeros((2, 2)), "sum")) == 0.0
+    g = jax.grad(state_prediction_loss)(pred, real, mask, "sum")
     np.testing.assert_allclose(np.asarray(g[1, 1]), 0.0)
     np.testing.assert_allclose(np.asarray(g[0, 0]), np.array([1.0, 1.0]) / 3.0, rtol=1e-6)
+    # the authors' mean over the S = 2 dims: half of the sum, and the default
+    np.testing.assert_allclose(float(state_prediction_loss(pred, real, mask)), 7.0 / 6.0, rtol=1e-6)
 
 
 def test_diversity_loss_hand_values():

@@ -1,0 +1,140 @@
+"""CPU mechanism check for CDAN's placement choices (issue 10): gradient norms per loss term and
+the actor's KL across the policy-side DE phase, for each next-state head placement.
+
+    python benchmarks/probes/mechanism_cpu.py [--num-envs 64] [--iterations 3] [--out FILE.json]
+
+For each ``state_head`` in (actor, critic, separate) and L1 reduction (sum, mean) it trains a
+small ``de`` trainer for a few iterations on line + corner1, then on one fresh rollout measures:
+  * the gradient norm of each loss term on each network (PPO policy loss on the actor, value
+    loss on the critic, the weighted L1 of eq. 4 on the head's network);
+  * the scale that PPO's global-norm clip (max_grad_norm) then applies to the whole step, i.e.
+    how much the L1 term shrinks the actor's PPO step;
+  * KL(pi_before || pi_after) of the actor over one policy-side DE step, which must be exactly 0
+    unless the head sits on the actor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from cdan_jax import cdan_losses
+from cdan_jax.config import apply_preset
+from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
+from cdan_jax.mazes import MAZES_DIR
+from cdan_jax.trainer import Trainer, _subtree_update, _set_lr
+from cdan_jax.discriminator import TrajectoryDiscriminator
+
+
+def norm(t):
+    return float(optax.tree_utils.tree_norm(t))
+
+
+def measure(head: str, reduction: str, num_envs: int, iterations: int, curriculum: Path) -> dict:
+    cfg = dataclasses.replace(
+        apply_preset("smoke"), algo="de", curriculum=str(curriculum), num_envs=num_envs, unroll_length=100,
+        num_minibatches=4, update_epochs=4, stage_steps=num_envs * 100 * iterations, episode_length=1000,
+        hidden_sizes=(64, 64), disc_hidden=128, de_windows=min(32, num_envs), de_updates=4,
+        state_head=head, state_loss_reduction=reduction, iterations_per_call=iterations).validate()
+    tr = Trainer(cfg)
+    ts = tr.init()
+    ts, _ = tr.run_chunk(ts, tr.stage_data(1))  # a few iterations on stage 2 (line + corner1)
+    ts1 = jax.tree.map(lambda x: x[0], ts)  # seed 0
+    net = tr.networks
+    _, trj = jax.jit(tr._rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
+    obs_n = tr._normalize(ts1.obs_stats, trj["obs"])
+    next_n = tr._normalize(ts1.obs_stats, trj["final_obs"])
+    nv = net.value_apply(ts1.params["value"], next_n)
+    term = trj["done"] * (1 - trj["truncation"])
+    adv, ret = compute_gae(trj["reward"], trj["value"], nv, term, trj["done"], cfg.gamma, cfg.gae_lambda)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])
+    batch = PPOBatch(obs=flat(obs_n), actions=flat(trj["action"]), log_probs=flat(trj["log_prob"]),
+                     values=flat(trj["value"]), advantages=flat(adv), returns=flat(ret))
+    target = flat(next_n[..., : tr.state_size])
+    p = ts1.params
+
+    def pol(p):
+        return ppo_loss(p["policy"], p["value"], net, batch, clip_eps=0.2, value_coef=0.0, entropy_coef=0.0)[0]
+
+    def val(p):
+        return cfg.value_coef * ppo_loss(p["policy"], p["value"], net, batch, clip_eps=0.2, value_coef=1.0,
+                                         entropy_coef=0.0)[1]["value_loss"]
+
+    def l1(p):
+        pred = net.state_apply(p, batch.obs)
+        return cfg.state_loss_weight * cdan_losses.state_prediction_loss(
+            pred, target, jnp.ones(pred.shape[:-1]), reduction)
+
+    g_pol, g_val, g_l1 = (jax.grad(f)(p) for f in (pol, val, l1))
+    total = jax.tree.map(lambda a, b, c: a + b + c, g_pol, g_val, g_l1)
+    gnorm_total = norm(total)
+    clip_scale = min(1.0, cfg.max_grad_norm / max(gnorm_total, 1e-12))
+    gnorm_no_l1 = norm(jax.tree.map(lambda a, b: a + b, g_pol, g_val))
+
+    # one policy-side DE step (eq. 3 through the predicted states, D fixed), PPO's shared Adam
+    D = tr.discriminator
+    labels = ts1.env_state.info["maze_index"]
+    mask = jnp.ones((num_envs, cfg.unroll_length))
+
+    def de(p):
+        pred = net.state_apply(p, jnp.swapaxes(obs_n, 0, 1))
+        _, lg = D.apply(ts1.disc_params, pred, method=TrajectoryDiscriminator.per_step)
+        return cdan_losses.per_step_diversity_loss(lg, labels, mask)[0]
+
+    g_de = jax.grad(de)(p)
+    owner = net.state_owner
+    p_after, _ = _subtree_update(tr.optimizer, g_de, _set_lr(ts1.opt_state, cfg.learning_rate), p, owner)
+    before = net.policy_apply(p["policy"], batch.obs)
+    after = net.policy_apply(p_after["policy"], batch.obs)
+    # KL of two diagonal Gaussians, mean over the batch
+    var_b, var_a = jnp.exp(2 * before.log_std), jnp.exp(2 * after.log_std)
+    kl = 0.5 * jnp.sum(var_b / var_a + (after.mean - before.mean) ** 2 / var_a - 1 + 2 * (after.log_std - before.log_std), -1)
+    return {
+        "state_head": head, "l1_reduction": reduction, "owner": owner,
+        "grad_norm": {"ppo_policy_on_actor": norm(g_pol["policy"]), "value_on_critic": norm(g_val["value"]),
+                      "l1_on_owner": norm(g_l1[owner]), "l1_on_actor": norm(g_l1["policy"]),
+                      "de_on_owner": norm(g_de[owner]), "de_on_actor": norm(g_de["policy"])},
+        "global_norm_with_l1": gnorm_total, "global_norm_without_l1": gnorm_no_l1,
+        "ppo_step_scale_from_clip": clip_scale,
+        "ppo_step_scale_without_l1": min(1.0, cfg.max_grad_norm / max(gnorm_no_l1, 1e-12)),
+        "actor_kl_over_one_de_step": float(jnp.mean(kl)),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    cur = Path(tempfile.mkdtemp()) / "two.curriculum"
+    cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    rows = []
+    for head in ("actor", "critic", "separate"):
+        for red in ("sum", "mean"):
+            r = measure(head, red, a.num_envs, a.iterations, cur)
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
+           "iterations": a.iterations, "rows": rows,
+           "command": f"python benchmarks/probes/mechanism_cpu.py --num-envs {a.num_envs} --iterations {a.iterations}"}
+    if a.out:
+        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"{'head':9s} {'L1':5s} {'|g_pg|':>8s} {'|g_v|':>8s} {'|g_L1|':>8s} {'clip x':>7s} {'(no L1)':>7s} {'KL(DE step)':>11s}")
+    for r in rows:
+        g = r["grad_norm"]
+        print(f"{r['state_head']:9s} {r['l1_reduction']:5s} {g['ppo_policy_on_actor']:8.3f} {g['value_on_critic']:8.3f} "
+              f"{g['l1_on_owner']:8.2f} {r['ppo_step_scale_from_clip']:7.4f} {r['ppo_step_scale_without_l1']:7.4f} "
+              f"{r['actor_kl_over_one_de_step']:11.2e}")
+
+
+if __name__ == "__main__":
+    main()

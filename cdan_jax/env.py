@@ -79,8 +79,17 @@ class EnvConfig:
     context_random_size: int = 4
     # "nearest" slots: a sphere within this distance of more boxes than it has slots is an overflow
     overflow_margin: float = 0.6
+    # brax's training wrappers (`brax.envs.training.wrap`: Vmap, Episode, AutoReset) own the
+    # episode: the env neither auto-resets nor truncates (auto_reset and episode_length are set
+    # to False / 0), leaves info['steps'] to brax's EpisodeWrapper, and takes the previous
+    # distance to the goal from the physics state (brax's AutoResetWrapper swaps the physics
+    # state back to the first one but not the info).
+    brax_wrappers: bool = False
 
     def __post_init__(self):
+        if self.brax_wrappers:
+            object.__setattr__(self, "auto_reset", False)
+            object.__setattr__(self, "episode_length", 0)
         if self.distance_metric not in ("grid", "euclidean"):
             raise ValueError(f"distance_metric must be 'grid' or 'euclidean', got {self.distance_metric!r}")
         if self.n_frames < 1:
@@ -173,7 +182,8 @@ class ContinualAntMaze(Env):
 
     Args:
       maze_list: the mazes of the batch (maze index = position in this list, which is
-        also the one-hot of the context). Default: the paper's curriculum.
+        also the one-hot of the context); `Maze` objects or shipped names ("line").
+        Default: the paper's curriculum.
       config: `EnvConfig`.
       maze_weights: default sampling weights of a new episode's maze ([n_mazes]);
         default uniform. The trainer overrides them per stage in ``info['maze_weights']``.
@@ -186,6 +196,7 @@ class ContinualAntMaze(Env):
             config = dataclasses.replace(config, **overrides)
         if maze_list is None:
             maze_list = mazes_lib.load_curriculum()
+        maze_list = [mazes_lib.resolve_maze(m) if isinstance(m, str) else m for m in maze_list]
         if len(maze_list) == 0:
             raise ValueError("ContinualAntMaze needs at least one maze")
         self.config = config
@@ -335,6 +346,10 @@ class ContinualAntMaze(Env):
         data0 = state.pipeline_state
         maze = state.info["maze_index"]
         model, overflow = self.model_for(maze, data0)
+        # under brax's AutoResetWrapper the physics state may have been swapped back to the
+        # episode's first one while info['distance'] still holds the ended episode's end
+        prev_distance = (self.distance_to_goal(maze, data0.qpos[:2]) if cfg.brax_wrappers
+                         else state.info["distance"])
         action = jnp.clip(action, -1.0, 1.0)
         data = data0.replace(ctrl=action)
         data = jax.lax.fori_loop(0, cfg.n_frames, lambda _, d: mjx.step(model, d), data)
@@ -349,7 +364,7 @@ class ContinualAntMaze(Env):
         success = jnp.all((xy >= self._goal_lo[maze]) & (xy <= self._goal_hi[maze]))
         fell = (z < cfg.healthy_z_range[0]) | (z > cfg.healthy_z_range[1])
         terms = {
-            "progress": cfg.progress_scale * (state.info["distance"] - distance),
+            "progress": cfg.progress_scale * (prev_distance - distance),
             "time": -cfg.time_penalty * jnp.ones(()),
             "ctrl": -cfg.ctrl_cost * jnp.sum(action * action),
             "contact": self._contact_term(data),
@@ -359,7 +374,7 @@ class ContinualAntMaze(Env):
         terms = {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
         reward = sum(terms.values())
         terminated = success | fell | nan
-        steps = state.info["steps"] + 1
+        steps = state.info["steps"] + (0 if cfg.brax_wrappers else 1)  # brax's EpisodeWrapper counts
         if cfg.episode_length > 0:
             truncated = (steps >= cfg.episode_length) & ~terminated
         else:
@@ -458,7 +473,12 @@ class ContinualAntMaze(Env):
 
 
 def register() -> None:
-    """Registers the env with brax as ``continual_ant_maze`` (idempotent)."""
+    """Registers the env with brax as ``continual_ant_maze`` (idempotent).
+
+    Call it before ``brax.envs.get_environment("continual_ant_maze", ...)``; for brax's own
+    trainers pass ``brax_wrappers=True`` (see `EnvConfig.brax_wrappers` and the README's
+    "brax's trainers on this env").
+    """
     from brax import envs
 
     envs.register_environment("continual_ant_maze", ContinualAntMaze)

@@ -15,7 +15,12 @@ minibatches. The two differ in env (brax's ant obs/reward vs CAM's) and in batch
 layout (brax: unroll 5, batch 2048 x 32 minibatches; ours: unroll 100), so that
 row is a reference point, not a like-for-like race.
 
+`--seed-counts 1,2,4,8` adds seeds vmapped in one program (the trainer's ``seeds``), each
+seed with ``--seed-envs`` envs (default 4096): total env steps/s over all seeds, per seed,
+and against one seed; each row is written as soon as it is timed.
+
     python benchmarks/train_throughput.py --sizes 4096,16384 --algos baseline,de+sc --brax
+    python benchmarks/train_throughput.py --sizes '' --seed-counts 1,2,4,8 --iterations-per-call 2
 """
 
 from __future__ import annotations
@@ -49,7 +54,7 @@ def time_trainer(cfg, calls: int, maze_list=None) -> dict:
         ts, m = tr.run_chunk(ts, stage)
     jax.block_until_ready(m)
     dt = time.perf_counter() - t0
-    steps = calls * cfg.iterations_per_call * cfg.steps_per_iteration
+    steps = calls * cfg.iterations_per_call * cfg.steps_per_iteration * len(cfg.seeds)  # all seeds
     return {"env_steps_per_s": steps / dt, "compile_s": compile_s, "timed_s": dt, "env_steps": steps,
             "nan_steps": float(jnp.sum(m["env/nan_steps"])),
             "episode_return": float(jnp.nanmean(m["episode/return"]))}, tr
@@ -117,6 +122,9 @@ def main(argv=None):
     p.add_argument("--brax", action="store_true")
     p.add_argument("--brax-envs", type=int, default=4096)
     p.add_argument("--brax-steps", type=int, default=10_000_000)
+    p.add_argument("--seed-counts", default="", help="e.g. 1,2,4,8: seeds vmapped in one program")
+    p.add_argument("--seed-envs", type=int, default=4096, help="envs per seed for --seed-counts")
+    p.add_argument("--seed-algo", default="baseline")
     p.add_argument("--out-dir", default=None)
     p.add_argument("--name", default="train_throughput")
     args = p.parse_args(argv)
@@ -136,6 +144,27 @@ def main(argv=None):
             write_result(args.name, {**environment_stamp(), "partial": True, "results": rows}, args.out_dir)
             print(f"{algo:9s} envs={n:6d} {r['env_steps_per_s']:12,.0f} steps/s  x{r['ratio_vs_env_only']:.3f} "
                   f"of env-only (compile {r['compile_s']:.0f}s)", flush=True)
+    seed_rows = []
+    for n_seeds in [int(s) for s in args.seed_counts.split(",") if s]:
+        cfg = dataclasses.replace(base, algo=args.seed_algo, num_envs=args.seed_envs, seeds=tuple(range(n_seeds)),
+                                  stage_steps=10 * args.seed_envs * base.unroll_length)
+        try:
+            r, _ = time_trainer(cfg, args.calls)
+        except Exception as e:  # e.g. out of memory at 8 seeds: keep the rows so far
+            r = {"error": f"{type(e).__name__}: {str(e)[:500]}"}
+        r.update(mode=f"seeds-{args.seed_algo}", seeds=n_seeds, envs_per_seed=args.seed_envs)
+        if "env_steps_per_s" in r:
+            r["env_steps_per_s_per_seed"] = r["env_steps_per_s"] / n_seeds
+            one = next((x for x in seed_rows if x["seeds"] == 1 and "env_steps_per_s" in x), None)
+            if one:
+                r["speedup_vs_1_seed"] = r["env_steps_per_s"] / one["env_steps_per_s"]
+            print(f"seeds={n_seeds} x {args.seed_envs} envs: {r['env_steps_per_s']:12,.0f} env steps/s total, "
+                  f"{r['env_steps_per_s_per_seed']:10,.0f} per seed (compile {r['compile_s']:.0f}s)", flush=True)
+        else:
+            print(f"seeds={n_seeds}: {r['error']}", flush=True)
+        seed_rows.append(r)
+        write_result(args.name, {**environment_stamp(), "partial": True, "results": rows,
+                                 "seed_scaling": seed_rows}, args.out_dir)
     for algo in args.algos.split(","):
         b = [r for r in rows if r["mode"] == "baseline"]
         if algo != "baseline" and b:
@@ -167,7 +196,8 @@ def main(argv=None):
         print(f"{r['mode']:9s} {r['num_envs']:6d} {r['env_steps_per_s']:14,.0f}   {r.get('ratio_vs_env_only', 1.0):.3f}")
     write_result(args.name, {**environment_stamp(), "preset": args.preset, "unroll_length": base.unroll_length,
                              "iterations_per_call": args.iterations_per_call, "calls": args.calls,
-                             "results": rows, "brax_comparison": brax_rows}, args.out_dir)
+                             "results": rows, "brax_comparison": brax_rows, "seed_scaling": seed_rows},
+                 args.out_dir)
 
 
 if __name__ == "__main__":

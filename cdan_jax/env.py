@@ -54,6 +54,8 @@ class EnvConfig:
     samples_per_cell: int = 9
     wall_mode: str = "nearest"  # "nearest" | "union" | "none" (see scene.py)
     slots_per_sphere: int = 2
+    foot_slots: int = 0  # "nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M
+    wall_condim: int = 3  # sphere-wall contacts: 3 with friction (the ant's), 1 frictionless (cheaper)
     physics: PhysicsConfig = PhysicsConfig()
     n_frames: int = 5  # physics steps per control step
     episode_length: int = 1000  # 0 disables the time limit (for brax's EpisodeWrapper)
@@ -205,7 +207,7 @@ class ContinualAntMaze(Env):
         k_max = self.tables.box_centre.shape[1]
         self.scene: Scene = build_scene(
             config.wall_mode, num_boxes=k_max, slots_per_sphere=config.slots_per_sphere,
-            physics=config.physics)
+            physics=config.physics, foot_slots=config.foot_slots, wall_condim=config.wall_condim)
         self.mj_model = self.scene.mj_model
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
@@ -229,6 +231,10 @@ class ContinualAntMaze(Env):
         self._init_joints = jnp.asarray(self.scene.init_qpos[7:], jnp.float32)
         self._slot_ids = jnp.asarray(self.scene.slot_geom_ids)
         self._sphere_ids = jnp.asarray(self.scene.sphere_geom_ids)
+        counts = self.scene.sphere_slot_counts
+        # slot k belongs to sphere _slot_owner[k] and holds its _slot_rank[k]-th nearest box
+        self._slot_owner = np.repeat(np.arange(len(counts)), counts).astype(np.int32)
+        self._slot_rank = np.concatenate([np.arange(c) for c in counts]).astype(np.int32) if counts else None
 
     # ------------------------------------------------------------------ brax API
     @property
@@ -405,6 +411,8 @@ class ContinualAntMaze(Env):
         centre, half = self._box_centre[maze_index], self._box_half[maze_index]
         if mode == "union":
             slot_c, slot_h, overflow = centre, half, jnp.zeros(())
+        elif len(set(self.scene.sphere_slot_counts)) > 1:
+            slot_c, slot_h, overflow = self._nearest_uneven(data, centre, half, self._box_valid[maze_index])
         else:
             m = self.config.slots_per_sphere
             spheres = data.geom_xpos[self._sphere_ids, :2]  # [5, 2]
@@ -425,6 +433,25 @@ class ContinualAntMaze(Env):
         geom_pos = self.mjx_model.geom_pos.at[self._slot_ids].set(slot_c)
         geom_size = self.mjx_model.geom_size.at[self._slot_ids].set(slot_h)
         return self.mjx_model.tree_replace({"geom_pos": geom_pos, "geom_size": geom_size}), overflow
+
+    def _nearest_uneven(self, data, centre, half, box_valid):
+        """"nearest" slots when the spheres own different numbers of slots (foot_slots != M)."""
+        counts = self.scene.sphere_slot_counts
+        spheres = data.geom_xpos[self._sphere_ids, :2]  # [5, 2]
+        dist = jnp.where(box_valid[None], _point_box_distance_xy(spheres, centre, half), jnp.inf)  # [5, K]
+        k = dist.shape[1]
+        n_top = min(max(counts) + 1, k)
+        neg, idx = jax.lax.top_k(-dist, n_top)  # nearest first
+        rank = np.minimum(self._slot_rank, n_top - 1)
+        box = idx[self._slot_owner, rank]  # [n_slots]
+        valid = jnp.isfinite(neg[self._slot_owner, rank]) & jnp.asarray(self._slot_rank < k)
+        overflow = jnp.zeros((), bool)
+        for s, c in enumerate(counts):  # a box beyond the sphere's own slots within the margin
+            if c < k:
+                overflow = overflow | (-neg[s, c] < self.config.overflow_margin)
+        slot_c = jnp.where(valid[:, None], centre[box], jnp.array([0.0, 0.0, PARK_Z]))
+        slot_h = jnp.where(valid[:, None], half[box], 0.1)
+        return slot_c, slot_h, overflow.astype(jnp.float32)
 
     # ------------------------------------------------------------------ helpers
     def distance_to_goal(self, maze_index: jax.Array, xy: jax.Array) -> jax.Array:

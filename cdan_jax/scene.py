@@ -77,11 +77,13 @@ class Scene:
     mj_model: mujoco.MjModel
     wall_mode: str
     num_slots: int  # total wall slots in the model
-    slots_per_sphere: int  # "nearest": M; "union": num_slots (shared); "none": 0
+    slots_per_sphere: int  # "nearest": M (the torso's); "union": num_slots (shared); "none": 0
     slot_geom_ids: np.ndarray  # int [num_slots]
     sphere_geom_ids: np.ndarray  # int [5] torso + feet, order of WALL_SPHERES
     torso_body_id: int
     init_qpos: np.ndarray  # [nq] brax's init_qpos (torso at the origin, z 0.55)
+    # "nearest": slots owned by each sphere of WALL_SPHERES (torso M, feet foot_slots or M)
+    sphere_slot_counts: tuple[int, ...] = ()
 
 
 def _brax_init_qpos(root: ET.Element) -> np.ndarray:
@@ -97,6 +99,8 @@ def build_scene(
     slots_per_sphere: int = 2,
     physics: PhysicsConfig = PhysicsConfig(),
     ant_xml: str | Path | None = None,
+    foot_slots: int = 0,
+    wall_condim: int = 3,
 ) -> Scene:
     """Builds the MjModel: brax's ant, a floor and the wall slots.
 
@@ -106,7 +110,13 @@ def build_scene(
       slots_per_sphere: M of the "nearest" layout.
       physics: solver settings.
       ant_xml: an MJCF of the same ant; defaults to brax's asset.
+      foot_slots: "nearest": slots of each foot sphere (0 = slots_per_sphere, as the torso).
+      wall_condim: contact dimensionality of sphere-wall contacts (3: friction, the ant's
+        own setting; 1: frictionless walls, one constraint row per contact instead of four).
+        Not 3 sets the slots' priority so their condim wins over the spheres' 3.
     """
+    if wall_condim not in (1, 3, 4, 6):
+        raise ValueError(f"wall_condim must be 1, 3, 4 or 6, got {wall_condim}")
     if wall_mode not in WALL_MODES:
         raise ValueError(f"wall_mode must be one of {WALL_MODES}, got {wall_mode!r}")
     root = ET.parse(str(ant_xml or brax_ant_xml_path())).getroot()
@@ -129,6 +139,7 @@ def build_scene(
     geoms = {g.get("name"): g for g in root.iter("geom")}
     world = root.find("worldbody")
     slot_names: list[str] = []
+    counts: tuple[int, ...] = ()
     if wall_mode == "union":
         slot_bits = [2] * num_boxes
         for name in WALL_SPHERES:
@@ -137,11 +148,12 @@ def build_scene(
         n_slots = num_boxes
     elif wall_mode == "nearest":
         slot_bits = []
+        counts = tuple([slots_per_sphere] + [foot_slots or slots_per_sphere] * (len(WALL_SPHERES) - 1))
         for i, name in enumerate(WALL_SPHERES):
             bit = 2 << i
             g = geoms[name]
             g.set("contype", str(int(g.get("contype", "0")) | bit))
-            slot_bits += [bit] * slots_per_sphere
+            slot_bits += [bit] * counts[i]
         n_slots = len(slot_bits)
     else:
         slot_bits, n_slots = [], 0
@@ -157,9 +169,10 @@ def build_scene(
             size="0.1 0.1 0.1",
             contype="0",
             conaffinity=str(bit),
-            condim="3",
+            condim=str(wall_condim),
             friction="1 0.5 0.5",
             rgba="0.55 0.55 0.6 1",
+            **({"priority": "1"} if wall_condim != 3 else {}),
         )
     xml = ET.tostring(root, encoding="unicode")
     mj_model = mujoco.MjModel.from_xml_string(xml)
@@ -181,6 +194,7 @@ def build_scene(
         sphere_geom_ids=np.array([gid(n) for n in WALL_SPHERES], dtype=np.int32),
         torso_body_id=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso"),
         init_qpos=init_qpos,
+        sphere_slot_counts=counts if wall_mode == "nearest" else (),
     )
 
 

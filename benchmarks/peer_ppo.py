@@ -24,7 +24,8 @@ cell, deterministic policy, 1000 steps) after each stage:
   trainer's reward with its healthy bonus, 1000-step episodes); brax's time limit is
   its EpisodeWrapper's 1000 steps.
 
-Steps/s: env steps of the training calls after the first (compiling) one over their
+Order: ours stage 1, brax stage 1, ours stage 2, brax stage 2 (a run cut short by a
+time limit still holds a pair at equal steps). Steps/s: env steps of the training calls after the first (compiling) one over their
 wall time, for each trainer; wall-clock totals with compiles are reported too.
 The stage budget is rounded down to whole iterations of ours (num_envs x 100) and given
 to brax as ``num_timesteps`` (brax rounds up to its own batches; both actual counts are
@@ -116,68 +117,65 @@ def main(argv=None):
     names = [m.name for m in tr.maze_list]
     evaluate_any = None  # one evaluation program for brax's policy (same env as ours)
 
-    if "ours" in args.only:
-        ts = tr.init()
-        K = cfg.iterations_per_call
-        t_all = time.perf_counter()
-        clean_steps, clean_s = 0, 0.0
-        first = True
-        for stage in range(2):
+    run_ours, run_brax = "ours" in args.only, "brax" in args.only
+    ts = tr.init() if run_ours else None
+    K = cfg.iterations_per_call
+    ours_clean = [0, 0.0]  # env steps, seconds of the calls after the first (compiling) one
+    ours_first = True
+    brax_params, brax_total_steps, brax_clean = None, 0, []
+    out["ours_total_wall_s"] = out["brax_total_wall_s"] = 0.0
+    # stage by stage, ours then brax: a run cut short still holds a pair at equal steps
+    for stage in range(2):
+        if run_ours:
             it, t_stage = 0, time.perf_counter()
             while it < iters:
                 active = min(K, iters - it)
                 t0 = time.perf_counter()
                 ts, m = tr.run_chunk(ts, tr.stage_data(stage, it, active))
                 jax.block_until_ready(m)
-                dt = time.perf_counter() - t0
-                if not first:
-                    clean_steps += active * per_iter
-                    clean_s += dt
-                first = False
+                if not ours_first:
+                    ours_clean[0] += active * per_iter
+                    ours_clean[1] += time.perf_counter() - t0
+                ours_first = False
                 it += active
             train_s = time.perf_counter() - t_stage
             t0 = time.perf_counter()
             ev = jax.device_get(tr.evaluate(ts, jax.random.PRNGKey(100 + stage)))
             ev = jax.tree.map(lambda x: x[0], ev)  # the one seed
             d = eval_to_dict(ev, names)
+            out["ours_total_wall_s"] += time.perf_counter() - t_stage
             emit({"trainer": "ours", "stage": stage + 1, "maze_weights": STAGE_WEIGHTS[stage],
                   "env_steps": (stage + 1) * stage_steps, "stage_train_wall_s": train_s,
                   "eval_wall_s": time.perf_counter() - t0,
-                  "steps_per_s_excl_compile": clean_steps / clean_s if clean_s else None,
+                  "steps_per_s_excl_compile": ours_clean[0] / ours_clean[1] if ours_clean[1] else None,
                   "nsd_line": d["mazes"]["line"]["nsd_percent"], "nsd_corner1": d["mazes"]["corner1"]["nsd_percent"],
                   "nsd_mean": d["nsd_percent"], "episode_return_train": float(np.nanmean(m["episode/return"])),
                   "nsd_per_maze": d["mazes"]})
-        out["ours_total_wall_s"] = time.perf_counter() - t_all
-
-    if "brax" in args.only:
-        params = None
-        brax_total_steps = 0
-        t_all = time.perf_counter()
-        clean = []
-        for stage in range(2):
+        if run_brax:
+            t_stage = time.perf_counter()
             env = make_brax_env(maze_list, tr.env_config, maze_weights=STAGE_WEIGHTS[stage])
-            make_policy, params, info = train_brax_ppo(
-                env, restore_params=params, num_timesteps=stage_steps, seed=stage, **{
+            make_policy, brax_params, info = train_brax_ppo(
+                env, restore_params=brax_params, num_timesteps=stage_steps, seed=stage, **{
                     k: v for k, v in brax_kw.items() if k not in ("num_timesteps", "seed")})
             prog = info["progress"]
-            clean += [(r["env_steps"], r["training/sps"]) for r in prog[1:]]  # later epochs: no compile
+            brax_clean += [r["training/sps"] for r in prog[1:]]  # later epochs of a call: no compile
             if evaluate_any is None:
                 evaluate_any = make_evaluate(tr.env, brax_policy_fn(make_policy), cfg.eval_episodes,
                                              cfg.eval_steps)
             t0 = time.perf_counter()
-            ev = jax.device_get(evaluate_any(params, jax.random.PRNGKey(100 + stage)))
+            ev = jax.device_get(evaluate_any(brax_params, jax.random.PRNGKey(100 + stage)))
             d = eval_to_dict(ev, names)
             brax_total_steps += prog[-1]["env_steps"]
+            out["brax_total_wall_s"] += time.perf_counter() - t_stage
             emit({"trainer": "brax_ppo", "stage": stage + 1, "maze_weights": STAGE_WEIGHTS[stage],
                   "env_steps": brax_total_steps,
                   "stage_train_wall_s": info["total_s"], "eval_wall_s": time.perf_counter() - t0,
-                  "steps_per_s_excl_compile": float(np.mean([s for _, s in clean])) if clean else None,
+                  "steps_per_s_excl_compile": float(np.mean(brax_clean)) if brax_clean else None,
                   "epoch_sps": [r["training/sps"] for r in prog],
                   "nsd_line": d["mazes"]["line"]["nsd_percent"], "nsd_corner1": d["mazes"]["corner1"]["nsd_percent"],
                   "nsd_mean": d["nsd_percent"],
                   "train_loss": {k: prog[-1][k] for k in prog[-1] if k.startswith("training/") and "loss" in k},
                   "nsd_per_maze": d["mazes"]})
-        out["brax_total_wall_s"] = time.perf_counter() - t_all
 
     ours = [r for r in out["rows"] if r["trainer"] == "ours"]
     brax = [r for r in out["rows"] if r["trainer"] == "brax_ppo"]

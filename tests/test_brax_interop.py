@@ -64,7 +64,7 @@ def test_brax_ppo_trains_on_cam(weights):
     normalizer, policy_params, value_params = params
     assert normalizer.mean.shape == (env.observation_size,)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
-    obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 4)).obs
+    obs = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 4)).obs
     act = jax.jit(brax_policy_fn(make_policy))(params, obs, jax.random.PRNGKey(2))
     assert act.shape == (4, env.action_size) and bool(jnp.all(jnp.isfinite(act)))
     assert bool(jnp.all(jnp.abs(act) <= 1.0))

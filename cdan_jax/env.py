@@ -54,6 +54,8 @@ class EnvConfig:
     samples_per_cell: int = 9
     wall_mode: str = "nearest"  # "nearest" | "union" | "none" (see scene.py)
     slots_per_sphere: int = 2
+    foot_slots: int = 0  # "nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M
+    wall_condim: int = 3  # sphere-wall contacts: 3 with friction (the ant's), 1 frictionless (cheaper)
     physics: PhysicsConfig = PhysicsConfig()
     n_frames: int = 5  # physics steps per control step
     episode_length: int = 1000  # 0 disables the time limit (for brax's EpisodeWrapper)
@@ -79,8 +81,17 @@ class EnvConfig:
     context_random_size: int = 4
     # "nearest" slots: a sphere within this distance of more boxes than it has slots is an overflow
     overflow_margin: float = 0.6
+    # brax's training wrappers (`brax.envs.training.wrap`: Vmap, Episode, AutoReset) own the
+    # episode: the env neither auto-resets nor truncates (auto_reset and episode_length are set
+    # to False / 0), leaves info['steps'] to brax's EpisodeWrapper, and takes the previous
+    # distance to the goal from the physics state (brax's AutoResetWrapper swaps the physics
+    # state back to the first one but not the info).
+    brax_wrappers: bool = False
 
     def __post_init__(self):
+        if self.brax_wrappers:
+            object.__setattr__(self, "auto_reset", False)
+            object.__setattr__(self, "episode_length", 0)
         if self.distance_metric not in ("grid", "euclidean"):
             raise ValueError(f"distance_metric must be 'grid' or 'euclidean', got {self.distance_metric!r}")
         if self.n_frames < 1:
@@ -173,7 +184,8 @@ class ContinualAntMaze(Env):
 
     Args:
       maze_list: the mazes of the batch (maze index = position in this list, which is
-        also the one-hot of the context). Default: the paper's curriculum.
+        also the one-hot of the context); `Maze` objects or shipped names ("line").
+        Default: the paper's curriculum.
       config: `EnvConfig`.
       maze_weights: default sampling weights of a new episode's maze ([n_mazes]);
         default uniform. The trainer overrides them per stage in ``info['maze_weights']``.
@@ -186,6 +198,7 @@ class ContinualAntMaze(Env):
             config = dataclasses.replace(config, **overrides)
         if maze_list is None:
             maze_list = mazes_lib.load_curriculum()
+        maze_list = [mazes_lib.resolve_maze(m) if isinstance(m, str) else m for m in maze_list]
         if len(maze_list) == 0:
             raise ValueError("ContinualAntMaze needs at least one maze")
         self.config = config
@@ -194,7 +207,7 @@ class ContinualAntMaze(Env):
         k_max = self.tables.box_centre.shape[1]
         self.scene: Scene = build_scene(
             config.wall_mode, num_boxes=k_max, slots_per_sphere=config.slots_per_sphere,
-            physics=config.physics)
+            physics=config.physics, foot_slots=config.foot_slots, wall_condim=config.wall_condim)
         self.mj_model = self.scene.mj_model
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
@@ -218,6 +231,10 @@ class ContinualAntMaze(Env):
         self._init_joints = jnp.asarray(self.scene.init_qpos[7:], jnp.float32)
         self._slot_ids = jnp.asarray(self.scene.slot_geom_ids)
         self._sphere_ids = jnp.asarray(self.scene.sphere_geom_ids)
+        counts = self.scene.sphere_slot_counts
+        # slot k belongs to sphere _slot_owner[k] and holds its _slot_rank[k]-th nearest box
+        self._slot_owner = np.repeat(np.arange(len(counts)), counts).astype(np.int32)
+        self._slot_rank = np.concatenate([np.arange(c) for c in counts]).astype(np.int32) if counts else None
 
     # ------------------------------------------------------------------ brax API
     @property
@@ -335,6 +352,10 @@ class ContinualAntMaze(Env):
         data0 = state.pipeline_state
         maze = state.info["maze_index"]
         model, overflow = self.model_for(maze, data0)
+        # under brax's AutoResetWrapper the physics state may have been swapped back to the
+        # episode's first one while info['distance'] still holds the ended episode's end
+        prev_distance = (self.distance_to_goal(maze, data0.qpos[:2]) if cfg.brax_wrappers
+                         else state.info["distance"])
         action = jnp.clip(action, -1.0, 1.0)
         data = data0.replace(ctrl=action)
         data = jax.lax.fori_loop(0, cfg.n_frames, lambda _, d: mjx.step(model, d), data)
@@ -349,7 +370,7 @@ class ContinualAntMaze(Env):
         success = jnp.all((xy >= self._goal_lo[maze]) & (xy <= self._goal_hi[maze]))
         fell = (z < cfg.healthy_z_range[0]) | (z > cfg.healthy_z_range[1])
         terms = {
-            "progress": cfg.progress_scale * (state.info["distance"] - distance),
+            "progress": cfg.progress_scale * (prev_distance - distance),
             "time": -cfg.time_penalty * jnp.ones(()),
             "ctrl": -cfg.ctrl_cost * jnp.sum(action * action),
             "contact": self._contact_term(data),
@@ -359,7 +380,7 @@ class ContinualAntMaze(Env):
         terms = {k: jnp.where(nan, 0.0, v) for k, v in terms.items()}
         reward = sum(terms.values())
         terminated = success | fell | nan
-        steps = state.info["steps"] + 1
+        steps = state.info["steps"] + (0 if cfg.brax_wrappers else 1)  # brax's EpisodeWrapper counts
         if cfg.episode_length > 0:
             truncated = (steps >= cfg.episode_length) & ~terminated
         else:
@@ -390,6 +411,8 @@ class ContinualAntMaze(Env):
         centre, half = self._box_centre[maze_index], self._box_half[maze_index]
         if mode == "union":
             slot_c, slot_h, overflow = centre, half, jnp.zeros(())
+        elif len(set(self.scene.sphere_slot_counts)) > 1:
+            slot_c, slot_h, overflow = self._nearest_uneven(data, centre, half, self._box_valid[maze_index])
         else:
             m = self.config.slots_per_sphere
             spheres = data.geom_xpos[self._sphere_ids, :2]  # [5, 2]
@@ -410,6 +433,25 @@ class ContinualAntMaze(Env):
         geom_pos = self.mjx_model.geom_pos.at[self._slot_ids].set(slot_c)
         geom_size = self.mjx_model.geom_size.at[self._slot_ids].set(slot_h)
         return self.mjx_model.tree_replace({"geom_pos": geom_pos, "geom_size": geom_size}), overflow
+
+    def _nearest_uneven(self, data, centre, half, box_valid):
+        """"nearest" slots when the spheres own different numbers of slots (foot_slots != M)."""
+        counts = self.scene.sphere_slot_counts
+        spheres = data.geom_xpos[self._sphere_ids, :2]  # [5, 2]
+        dist = jnp.where(box_valid[None], _point_box_distance_xy(spheres, centre, half), jnp.inf)  # [5, K]
+        k = dist.shape[1]
+        n_top = min(max(counts) + 1, k)
+        neg, idx = jax.lax.top_k(-dist, n_top)  # nearest first
+        rank = np.minimum(self._slot_rank, n_top - 1)
+        box = idx[self._slot_owner, rank]  # [n_slots]
+        valid = jnp.isfinite(neg[self._slot_owner, rank]) & jnp.asarray(self._slot_rank < k)
+        overflow = jnp.zeros((), bool)
+        for s, c in enumerate(counts):  # a box beyond the sphere's own slots within the margin
+            if c < k:
+                overflow = overflow | (-neg[s, c] < self.config.overflow_margin)
+        slot_c = jnp.where(valid[:, None], centre[box], jnp.array([0.0, 0.0, PARK_Z]))
+        slot_h = jnp.where(valid[:, None], half[box], 0.1)
+        return slot_c, slot_h, overflow.astype(jnp.float32)
 
     # ------------------------------------------------------------------ helpers
     def distance_to_goal(self, maze_index: jax.Array, xy: jax.Array) -> jax.Array:
@@ -458,7 +500,12 @@ class ContinualAntMaze(Env):
 
 
 def register() -> None:
-    """Registers the env with brax as ``continual_ant_maze`` (idempotent)."""
+    """Registers the env with brax as ``continual_ant_maze`` (idempotent).
+
+    Call it before ``brax.envs.get_environment("continual_ant_maze", ...)``; for brax's own
+    trainers pass ``brax_wrappers=True`` (see `EnvConfig.brax_wrappers` and the README's
+    "brax's trainers on this env").
+    """
     from brax import envs
 
     envs.register_environment("continual_ant_maze", ContinualAntMaze)

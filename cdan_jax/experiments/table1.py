@@ -58,8 +58,11 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     names = next(iter(results.values()))["mazes"]
     lines = ["# Table 1 (reproduction)", "",
              "Shortened distance (SD) per maze in 2 m units, % NSD and mean episode return; "
-             "ours: mean over seeds (± std of the per-seed average NSD). Paper rows from Table 1.", "",
-             "| model | " + " | ".join(names) + " | % NSD | reward |", "|---" * (len(names) + 3) + "|"]
+             "ours: mean over seeds, ± the 95% Student-t interval of the per-seed average NSD "
+             "(the std where there is one seed only: then no interval); % NSD with sampled actions "
+             "(the authors' evaluation) and average forgetting beside it. Paper rows from Table 1.", "",
+             "| model | " + " | ".join(names) + " | % NSD | % NSD sampled | forgetting | reward |",
+             "|---" * (len(names) + 5) + "|"]
     dist = None
     try:
         from cdan_jax import mazes as mazes_lib
@@ -72,17 +75,23 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     table = {}
     for algo, res in results.items():
         sds = [res["final"][n]["sd_units"] for n in names]
+        ci = res.get("average_nsd_percent_ci95")
+        spread = f"± {ci:.2f}" if ci is not None else f"(std {res['average_nsd_percent_std']:.2f})"
+        samp = res.get("average_nsd_sampled_percent")
+        fg = res.get("average_forgetting_percent")
         lines.append(f"| {algo} (ours) | " + " | ".join(f"{v:.2f}" for v in sds) +
-                     f" | {res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f} | {res['mean_return']:.2f} |")
+                     f" | {res['average_nsd_percent']:.2f} {spread} | " + ("-" if samp is None else f"{samp:.2f}") +
+                     " | " + ("-" if fg is None else f"{fg:.2f}") + f" | {res['mean_return']:.2f} |")
         table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
                        "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
-                       "nsd_percent_std": res["average_nsd_percent_std"], "reward": res["mean_return"],
-                       "nsd_matrix": res["nsd_matrix"]}
+                       "nsd_percent_std": res["average_nsd_percent_std"], "nsd_percent_ci95": ci,
+                       "nsd_sampled_percent": samp, "average_forgetting_percent": fg,
+                       "reward": res["mean_return"], "nsd_matrix": res["nsd_matrix"]}
     if len(names) == 7:
         for algo in results:
             if algo in PAPER:
                 sd, nsd, rew = PAPER[algo]
-                lines.append(f"| {algo} (paper) | " + " | ".join(f"{v:.2f}" for v in sd) + f" | {nsd:.2f} | {rew:.2f} |")
+                lines.append(f"| {algo} (paper) | " + " | ".join(f"{v:.2f}" for v in sd) + f" | {nsd:.2f} | - | - | {rew:.2f} |")
     for algo, res in results.items():
         lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
                   "| after stage | " + " | ".join(names) + " | avg |", "|---" * (len(names) + 2) + "|"]

@@ -73,18 +73,7 @@ def per_step_diversity_loss(
     Returns:
         ``(loss, metrics)`` as `diversity_loss`; accuracy and entropy are per valid step.
     """
-    logp = jax.nn.log_softmax(step_logits, axis=-1)  # [N, L, K]
-    ce = -jnp.take_along_axis(logp, labels[:, None, None].astype(jnp.int32), axis=-1)[..., 0]  # [N, L]
-    loss = _masked_mean(_clip_ce(ce, clip), mask)
-    correct = (jnp.argmax(step_logits, axis=-1) == labels[:, None]).astype(step_logits.dtype)
-    entropy = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
-    metrics = {
-        "disc_loss": loss,
-        "disc_accuracy": _masked_mean(correct, mask),
-        "disc_entropy": _masked_mean(entropy, mask),
-        "disc_clip_frac": _masked_mean((ce >= clip).astype(ce.dtype), mask) if clip > 0 else jnp.zeros(()),
-    }
-    return loss, metrics
+    return _classification_loss(step_logits, jnp.broadcast_to(labels[:, None], mask.shape), mask, clip)
 
 
 def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
@@ -168,8 +157,14 @@ def diversity_loss(
     """
     if mask is None:
         mask = jnp.ones(labels.shape, logits.dtype)
-    logp = jax.nn.log_softmax(logits, axis=-1)  # [N, K]
-    ce = -jnp.take_along_axis(logp, labels[:, None].astype(jnp.int32), axis=-1)[:, 0]  # [N]
+    return _classification_loss(logits, labels, mask, clip)
+
+
+def _classification_loss(logits, labels, mask, clip):
+    """Masked mean (clipped) cross entropy of ``logits [..., K]`` against ``labels [...]``, and
+    its metrics; `diversity_loss` and `per_step_diversity_loss` differ only in the leading dims."""
+    logp = jax.nn.log_softmax(logits, axis=-1)  # [..., K]
+    ce = -jnp.take_along_axis(logp, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]  # [...]
     loss = _masked_mean(_clip_ce(ce, clip), mask)
     correct = (jnp.argmax(logits, axis=-1) == labels).astype(logits.dtype)
     entropy = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
@@ -177,7 +172,7 @@ def diversity_loss(
         "disc_loss": loss,
         "disc_accuracy": _masked_mean(correct, mask),
         "disc_entropy": _masked_mean(entropy, mask),
-        "disc_clip_frac": _masked_mean((ce >= clip).astype(logits.dtype), mask) if clip > 0 else jnp.zeros(()),
+        "disc_clip_frac": _masked_mean((ce >= clip).astype(ce.dtype), mask) if clip > 0 else jnp.zeros(()),
     }
     return loss, metrics
 

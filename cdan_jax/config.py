@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -118,7 +119,11 @@ class TrainConfig:
         return self.num_envs // self.num_minibatches
 
     def validate(self) -> "TrainConfig":
-        """Raises ConfigError (one line) for a configuration that cannot run."""
+        """Raises ConfigError (one line naming the option) for a configuration that cannot run.
+
+        Numeric ranges come from the table ``RANGES`` (a new field adds a row there); float
+        fields without a row must still be finite. Nothing here imports jax or compiles.
+        """
         def bad(msg):
             raise ConfigError(msg)
 
@@ -126,20 +131,16 @@ class TrainConfig:
             bad(f"--algo must be one of {', '.join(ALGOS)}; got {self.algo!r}")
         if self.task_distribution not in TASK_DISTRIBUTIONS:
             bad(f"--task-distribution must be one of {', '.join(TASK_DISTRIBUTIONS)}; got {self.task_distribution!r}")
-        if not 0.0 <= self.mix_weight <= 1.0:
-            bad(f"--mix-weight must be in [0, 1]; got {self.mix_weight}")
-        for name in ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "stage_steps",
-                     "eval_episodes", "iterations_per_call", "checkpoint_every", "disc_hidden",
-                     "de_windows", "de_updates", "buffer_capacity", "replay_batch", "buffer_insert"):
-            if getattr(self, name) < 1:
-                bad(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
+        check_ranges(self)
+        if not self.hidden_sizes:
+            bad("--hidden-sizes needs at least one layer width (e.g. 64,64)")
+        if any(h < 1 for h in self.hidden_sizes):
+            bad(f"--hidden-sizes must be positive widths; got {','.join(map(str, self.hidden_sizes))}")
         if self.num_envs % self.num_minibatches:
             bad(f"--num-envs {self.num_envs} is not divisible by --num-minibatches {self.num_minibatches}")
         if self.iterations_per_stage < 1:
             bad(f"--stage-steps {self.stage_steps} is below one iteration "
                 f"(num_envs x unroll_length = {self.steps_per_iteration} env steps)")
-        if self.devices < 0:
-            bad(f"--devices must be >= 0 (0 = all local devices); got {self.devices}")
         if self.devices > 1 and self.num_envs % self.devices:
             bad(f"--num-envs {self.num_envs} is not divisible by --devices {self.devices}")
         if self.buffer_insert > self.num_envs:
@@ -150,6 +151,8 @@ class TrainConfig:
             bad("--seeds needs at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             bad(f"--seeds has duplicates: {self.seeds}")
+        if any(not 0 <= s < 2 ** 32 for s in self.seeds):
+            bad(f"--seeds must be in [0, 2^32); got {','.join(map(str, self.seeds))}")
         if self.wall_mode not in ("nearest", "union", "none"):
             bad(f"--wall-mode must be nearest, union or none; got {self.wall_mode!r}")
         if self.curriculum and not Path(self.curriculum).is_file():
@@ -175,6 +178,97 @@ class TrainConfig:
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
+
+
+# Allowed ranges of the numeric fields: "[a, b]" / "(a, b)" intervals, inf for no bound, and an
+# optional note on what a boundary value means. TrainConfig.validate() checks every row; a new
+# numeric field only needs a row here. Float fields without a row must be finite.
+RANGES: dict[str, tuple[str, str]] = {
+    "mix_weight": ("[0, 1]", ""),
+    "stage_steps": ("[1, inf)", ""),
+    "episode_length": ("[1, inf)", "control steps before truncation"),
+    "context_random_size": ("[0, inf)", "0 = one-hot maze part only"),
+    "wall_rays": ("[0, inf)", "0 = off"),
+    "time_penalty": ("[0, inf)", ""),
+    "ctrl_cost": ("[0, inf)", ""),
+    "num_envs": ("[1, inf)", ""),
+    "unroll_length": ("[1, inf)", ""),
+    "num_minibatches": ("[1, inf)", ""),
+    "update_epochs": ("[1, inf)", ""),
+    "learning_rate": ("(0, inf)", ""),
+    "max_grad_norm": ("(0, inf)", ""),
+    "gamma": ("(0, 1]", ""),
+    "gae_lambda": ("(0, 1]", ""),
+    "clip_eps": ("(0, inf)", ""),
+    "entropy_coef": ("[0, inf)", ""),
+    "value_coef": ("[0, inf)", ""),
+    "state_loss_weight": ("[0, inf)", ""),
+    "de_weight": ("[0, inf)", ""),
+    "disc_hidden": ("[1, inf)", ""),
+    "disc_learning_rate": ("(0, inf)", ""),
+    "disc_grad_clip": ("(0, inf)", ""),
+    "disc_loss_clip": ("(0, inf)", ""),
+    "de_windows": ("[1, inf)", ""),
+    "de_updates": ("[1, inf)", ""),
+    "sc_weight": ("[0, inf)", ""),
+    "sc_disc_weight": ("[0, inf)", ""),
+    "buffer_capacity": ("[1, inf)", ""),
+    "replay_batch": ("[1, inf)", ""),
+    "buffer_insert": ("[1, inf)", ""),
+    "eval_episodes": ("[1, inf)", ""),
+    "eval_steps": ("[0, inf)", "0 = --episode-length"),
+    "diversity_episodes": ("[0, inf)", "0 = skip"),
+    "iterations_per_call": ("[1, inf)", ""),
+    "checkpoint_every": ("[1, inf)", ""),
+    "devices": ("[0, inf)", "0 = all local devices"),
+}
+
+
+def _interval(spec: str) -> tuple[float, bool, float, bool]:
+    lo, hi = (x.strip() for x in spec[1:-1].split(","))
+    return float(lo), spec[0] == "[", float(hi), spec[-1] == "]"
+
+
+def range_message(name: str, value, spec: str, note: str = "") -> str | None:
+    """None if ``value`` lies in ``spec``, else the one-line error naming the option."""
+    lo, lo_closed, hi, hi_closed = _interval(spec)
+    ok = (lo <= value if lo_closed else lo < value) and (value <= hi if hi_closed else value < hi)
+    if ok:  # NaN fails both comparisons
+        return None
+    fmt = lambda v: str(int(v)) if float(v).is_integer() else str(v)  # noqa: E731
+    if hi == math.inf:
+        want = f"{'>=' if lo_closed else '>'} {fmt(lo)}"
+    else:
+        want = f"in {spec}"
+    return f"--{name.replace('_', '-')} must be {want}{f' ({note})' if note else ''}; got {value}"
+
+
+def check_ranges(config: "TrainConfig") -> None:
+    """The RANGES table, plus finiteness of every other float field."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        if f.name in RANGES:
+            msg = range_message(f.name, value, *RANGES[f.name])
+        elif isinstance(value, float) and not math.isfinite(value):
+            msg = f"--{f.name.replace('_', '-')} must be a finite number; got {value}"
+        else:
+            msg = None
+        if msg:
+            raise ConfigError(msg)
+
+
+def check_devices(config: "TrainConfig") -> None:
+    """--devices at most the devices present (imports jax; compiles nothing)."""
+    if config.devices <= 1:
+        return
+    import jax
+
+    n = len(jax.devices() if jax.process_count() > 1 else jax.local_devices())
+    if config.devices > n:
+        raise ConfigError(f"--devices {config.devices} but only {n} device{'s' if n != 1 else ''} "
+                          f"({jax.default_backend()}) {'are' if n != 1 else 'is'} present")
 
 
 # Presets: a name -> the fields it changes from the defaults.

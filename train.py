@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
 import sys
 import typing
 from pathlib import Path
@@ -21,13 +23,13 @@ from cdan_jax.config import PRESETS, ConfigError, TrainConfig, apply_preset
 
 HELP = {
     "algo": "baseline (PPO with context), de (diversity exploration), sc (self-correction), de+sc (CDAN)",
-    "curriculum": "curriculum file listing the mazes in stage order (default: mazes/cam.curriculum)",
+    "curriculum": "curriculum file listing the mazes in stage order",
     "task_distribution": "p(T_i) of stage i: current (maze i only), seen (uniform over mazes 1..i, the authors'), mix",
     "mix_weight": "for --task-distribution mix: weight on the current maze",
     "stage_steps": "env steps per curriculum stage",
     "seeds": "comma-separated seeds, vmapped in one program (e.g. 0,1,2,3)",
-    "wall_mode": "wall collision layout: nearest (fast, default), union, none (no walls)",
-    "episode_length": "time limit in control steps (truncation)",
+    "wall_mode": "wall collision layout: nearest (fast), union, none (no walls)",
+    "episode_length": "time limit in control steps (truncation; at least 1)",
     "context_random_size": "size of the random part of the context c (the one-hot maze part is always there)",
     "wall_rays": "number of wall-range rays in the observation (0 = off; authors: 20)",
     "progress_scale": "reward per metre of geodesic progress (authors: 66 per 2 m unit = 33)",
@@ -67,9 +69,12 @@ HELP = {
     "iterations_per_call": "iterations per compiled call (the host syncs once per call)",
     "checkpoint_every": "checkpoint every N iterations (and at every stage end)",
     "devices": "local devices (GPUs) to spread the envs over; 0 = all of them",
-    "run_dir": "run directory (default: a fresh dated one under runs/)",
+    "run_dir": "run directory",
     "preset": "smoke | paper | gpu",
 }
+
+# how a default is shown in --help where the raw value would say nothing
+SHOWN_DEFAULT = {"curriculum": "mazes/cam.curriculum", "run_dir": "a fresh dated one under runs/"}
 
 
 def _parse_bool(s: str) -> bool:
@@ -90,12 +95,27 @@ def _tuple_of(kind):
     return parse
 
 
+def _presets_epilog() -> str:
+    lines = ["presets (the fields each changes from the defaults shown above):"]
+    for name, changes in PRESETS.items():
+        shown = " ".join(f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, tuple) else v}"
+                         for k, v in changes.items())
+        lines.append(f"  {name}: {shown}")
+    lines.append("python train.py --preset P [flags] --print-config shows the resolved configuration.")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, epilog=_presets_epilog(),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help="smoke (CPU, minutes), paper (the paper's settings), gpu (one GPU); default: gpu on a GPU, smoke on a CPU")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
-    p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--resume", metavar="DIR", default=None,
+                   help="continue the run in DIR from its last good checkpoint, with its saved settings "
+                        "(other flags are refused where they differ from them)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved configuration (preset + flags) as JSON and exit")
     p.add_argument("--distributed", action="store_true",
                    help="several hosts: call jax.distributed.initialize() (coordinator, process count and id "
                         "from the environment, e.g. a SLURM or TPU pod launch) and train on every device of every host")
@@ -112,10 +132,16 @@ def build_parser() -> argparse.ArgumentParser:
             kind = _tuple_of(int)
         else:
             kind = type(default)
-        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        shown = SHOWN_DEFAULT.get(f.name, ",".join(map(str, default)) if isinstance(default, tuple) else default)
+        text = HELP.get(f.name, "")
         p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=None,
-                       help=f"{HELP.get(f.name, '')} (default {shown!r}; presets may change it)")
+                       help=f"{text}{' ' if text else ''}(default: {shown})")
     return p
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+            if f.name != "preset" and getattr(args, f.name, None) is not None}
 
 
 def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
@@ -129,9 +155,52 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
         preset = "gpu" if on_gpu else "smoke"
         note = f"no --preset given: using '{preset}' ({'a GPU is present' if on_gpu else 'no GPU found, CPU smoke size'})"
     cfg = apply_preset(preset)
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-                 if f.name != "preset" and getattr(args, f.name, None) is not None}
-    return dataclasses.replace(cfg, **overrides).validate(), note
+    return dataclasses.replace(cfg, **_overrides(args)).validate(), note
+
+
+def check_run_dir(run_dir: Path, overwrite: bool) -> None:
+    """Refuses a run directory that cannot be used, before anything is created or compiled."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+    parent = run_dir
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"--run-dir {run_dir}: {parent} is a file, not a directory")
+    if parent.exists() and not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"--run-dir {run_dir}: {parent} is not writable")
+    if run_dir.is_dir() and any(run_dir.iterdir()) and not overwrite:
+        raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it or --resume to continue it")
+
+
+def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
+    """The saved config of --resume DIR; refuses flags that would change the run."""
+    run_dir = Path(args.resume)
+    if args.overwrite:
+        raise ConfigError("--resume and --overwrite exclude each other")
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume {run_dir}: no such run directory")
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
+    try:
+        cfg = TrainConfig.from_dict(json.loads(path.read_text()))
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"--resume {run_dir}: cannot read {path} ({str(e).splitlines()[0]})") from None
+    changed = [f"--{k.replace('_', '-')} {_show(v)} (saved: {_show(getattr(cfg, k))})"
+               for k, v in _overrides(args).items() if k != "run_dir" and v != getattr(cfg, k)]
+    if args.preset is not None and args.preset != cfg.preset:
+        changed.insert(0, f"--preset {args.preset} (saved: {cfg.preset or 'none'})")
+    if args.run_dir is not None and Path(args.run_dir).resolve() != run_dir.resolve():
+        changed.append(f"--run-dir {args.run_dir} (resuming {run_dir})")
+    if changed:
+        raise ConfigError(f"--resume continues {run_dir} with its saved settings; these flags would change it: "
+                          + ", ".join(changed))
+    return dataclasses.replace(cfg, run_dir=str(run_dir)).validate(), run_dir
+
+
+def _show(v) -> str:
+    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
 
 
 def main(argv=None) -> int:
@@ -140,32 +209,43 @@ def main(argv=None) -> int:
         import jax
 
         jax.distributed.initialize()
-    from cdan_jax.experiment import default_run_dir, prepare_run_dir, run_training
+    from cdan_jax import mazes as mazes_lib
+    from cdan_jax.config import check_devices
+    from cdan_jax.experiment import TrainingInterrupted, default_run_dir, run_training
 
     try:
         if args.resume:
-            run_dir = Path(args.resume)
-            prepare_run_dir(run_dir, overwrite=False, resume=True)
-            cfg = TrainConfig.from_dict(__import__("json").loads((run_dir / "config.json").read_text()))
+            if args.print_config:
+                raise ConfigError("--print-config shows a new run's settings; the saved ones are in DIR/config.json")
+            cfg, run_dir = resume_config(args)
             note = f"resuming {run_dir}"
         else:
             cfg, note = config_from_args(args)
+            if args.print_config:
+                print(cfg.to_json())
+                return 0
             run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
-            # refuse a bad run directory now, before any compilation
-            if run_dir.exists() and any(run_dir.iterdir()) and not args.overwrite:
-                raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it or --resume to continue it")
-            from cdan_jax import mazes as mazes_lib
-
-            mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
-    except (ConfigError, ValueError) as e:
+            check_run_dir(run_dir, args.overwrite)
+        mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
+        check_devices(cfg)
+    except (ConfigError, ValueError) as e:  # MazeError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
     if note:
         print(note)
     print(f"run directory: {run_dir}  algo {cfg.algo}  seeds {list(cfg.seeds)}  "
-          f"{cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_stage} iterations per stage")
-    res = run_training(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite)
+          f"{cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_stage} iterations per stage",
+          flush=True)
+    try:
+        res = run_training(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite)
+    except TrainingInterrupted as e:
+        print(str(e), file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print(f"interrupted without saving (second Ctrl-C); resume from the last checkpoint with: "
+              f"python train.py --resume {run_dir}", file=sys.stderr)
+        return 130
     if res is not None:
         print(f"results: {run_dir / 'results.md'}")
     return 0

@@ -4,7 +4,7 @@ The run directory holds:
   config.json       the resolved TrainConfig
   metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns)
   events.*          TensorBoard scalars (tensorboardX)
-  eval/stage_<i>.npz   evaluation after stage i: per-seed per-maze SD/NSD/success/return and
+  eval/stage_<i>.npz   evaluation after stage i (i = 1, 2, ...): per-seed per-maze SD/NSD/success/return and
                        the x-y trajectories the report draws
   results.json / results.csv / results.md   NSD[stage, maze], final per-maze numbers,
                        average NSD, forgetting, zero-shot transfer (Table 1's layout)
@@ -52,21 +52,70 @@ def prepare_run_dir(run_dir: Path, overwrite: bool, resume: bool) -> None:
 
 
 # ---------------------------------------------------------------------- checkpoints
+class CheckpointError(RuntimeError):
+    """No checkpoint of a run directory could be restored."""
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:200] if text else ''}"
+
+
+class _QuietLogs:
+    """Silences absl / orbax logging (and with it their tracebacks) around a restore attempt."""
+
+    NAMES = ("absl", "orbax", "orbax.checkpoint")
+
+    def __enter__(self):
+        import logging
+
+        self._saved = [(logging.getLogger(n), logging.getLogger(n).level) for n in self.NAMES]
+        for lg, _ in self._saved:
+            lg.setLevel(logging.CRITICAL + 1)
+        return self
+
+    def __exit__(self, *exc):
+        for lg, level in self._saved:
+            lg.setLevel(level)
+        return False
+
+
+def _weak_like(template_leaf, x):
+    """`x` with the weak type of `template_leaf`: orbax restores every array strongly typed, and a
+    weak-typed leaf that comes back strong would give the jitted step a new signature (a second
+    compile on resume)."""
+    if not getattr(template_leaf, "weak_type", False) or getattr(x, "weak_type", True):
+        return x
+    try:
+        from jax._src.lax import lax as _lax  # no public API sets the weak type
+
+        return _lax._convert_element_type(x, np.dtype(x.dtype), weak_type=True)
+    except Exception:  # a later jax: one more compile, nothing worse
+        return x
+
+
 class Checkpoints:
     """orbax CheckpointManager: the TrainState pytree plus a JSON of host progress.
 
     orbax writes each checkpoint into a temporary directory and renames it when
-    complete, so a process killed mid-save leaves the previous checkpoint intact.
+    complete, so a process killed mid-save leaves the previous checkpoint intact; the
+    leftover temporary directory is removed the next time the manager opens. orbax
+    lists finalized steps (`all_steps`) but does not verify their contents, so
+    `restore_newest_good` tries them newest first.
     """
 
     def __init__(self, directory: Path, max_to_keep: int = 2):
         import orbax.checkpoint as ocp
 
         self._ocp = ocp
-        self.manager = ocp.CheckpointManager(
-            directory.resolve(),
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
-            item_names=("state", "progress"))
+        self.directory = Path(directory).resolve()
+        self._saves = 0
+        with _QuietLogs():
+            self.manager = ocp.CheckpointManager(
+                self.directory,
+                options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                                     cleanup_tmp_directories=True),
+                item_names=("state", "progress"))
 
     @staticmethod
     def _flat(state) -> dict:
@@ -79,23 +128,74 @@ class Checkpoints:
         ocp = self._ocp
         latest = self.manager.latest_step()
         step = 0 if latest is None else latest + 1
+        self._saves += 1
         self.manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(self._flat(state)), progress=ocp.args.JsonSave(progress)), force=True)
+        # fault injection for the tests: SIGKILL while this save is still being written
+        if os.environ.get("CDAN_FAULT_KILL_IN_SAVE") == str(self._saves):
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
         self.manager.wait_until_finished()
 
     def latest(self) -> int | None:
         return self.manager.latest_step()
 
+    def steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def path(self, step: int) -> Path:
+        return self.directory / str(step)
+
     def restore(self, step: int, template):
-        """Restores into the structure of `template` (e.g. a fresh `trainer.init()`)."""
+        """Restores into the structure of `template` (a fresh `trainer.init()`, or its
+        `jax.eval_shape`: empty leaves are then made as zeros)."""
+        import jax.numpy as jnp
+
         ocp = self._ocp
         leaves, treedef = jax.tree.flatten(template)
         abstract = {k: jax.ShapeDtypeStruct(x.shape, x.dtype) for k, x in self._flat(template).items()}
         out = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract), progress=ocp.args.JsonRestore()))
-        saved = out["state"]
-        leaves = [saved.get(f"leaf_{i:05d}", x) for i, x in enumerate(leaves)]
-        return jax.tree.unflatten(treedef, leaves), out["progress"]
+        saved, progress = out["state"], out["progress"]
+        if not isinstance(progress, dict) or not {"stage", "stage_iteration", "iteration", "evals"} <= set(progress):
+            raise CheckpointError("its progress record lacks stage / iteration")
+        restored = []
+        for i, x in enumerate(leaves):
+            y = saved.get(f"leaf_{i:05d}")
+            if y is None:
+                y = x if isinstance(x, jax.Array) else jnp.zeros(x.shape, x.dtype)
+            restored.append(_weak_like(x, y))
+        return jax.tree.unflatten(treedef, restored), progress
+
+    def restore_newest_good(self, template, log: Callable[[str], None] = print):
+        """(state, progress, step) of the newest checkpoint that restores, or None if there is none.
+
+        A checkpoint that fails to restore (truncated or corrupt files) is named in one line and
+        moved to ``checkpoints.corrupt/`` next to the checkpoint directory (so that it neither
+        shadows nor, through max_to_keep, deletes the good ones), and the previous one is tried.
+        """
+        for step in reversed(self.steps()):
+            try:
+                with _QuietLogs():
+                    state, progress = self.restore(step, template)
+                return state, progress, step
+            except Exception as e:  # anything orbax / tensorstore / json raise for bad files
+                older = [s for s in self.steps() if s < step]
+                log(f"checkpoint {self.path(step)} is unreadable ({_first_line(e)}); "
+                    + (f"falling back to checkpoint {older[-1]}" if older else "no older checkpoint"))
+                self._set_aside(step)
+        return None
+
+    def _set_aside(self, step: int) -> None:
+        aside = self.directory.parent / (self.directory.name + ".corrupt")
+        aside.mkdir(exist_ok=True)
+        target = aside / str(step)
+        n = 1
+        while target.exists():
+            target, n = aside / f"{step}.{n}", n + 1
+        shutil.move(str(self.path(step)), str(target))
+        self.manager.reload()
 
     def close(self):
         self.manager.close()
@@ -152,7 +252,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     with open(run_dir / "results.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["after_stage"] + list(maze_names) + ["average"])
-        for s, row in enumerate(nsd_mean):
+        for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
             w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
     hdr = "| model | " + " | ".join(maze_names) + " | % NSD | reward |"
     sep = "|---" * (len(maze_names) + 3) + "|"
@@ -163,7 +263,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
              hdr, sep, sd_row, "", "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
              "| after stage | " + " | ".join(maze_names) + " | avg |", "|---" * (len(maze_names) + 2) + "|"]
     for s, row in enumerate(nsd_mean):
-        lines.append(f"| {s} ({maze_names[s] if s < len(maze_names) else ''}) | " +
+        lines.append(f"| {s + 1} ({maze_names[s] if s < len(maze_names) else ''}) | " +
                      " | ".join(f"{100 * v:.1f}" for v in row) + f" | {100 * row.mean():.1f} |")
     lines += ["", "Forgetting (best NSD before the end minus final, %): " + ", ".join(
         f"{n} {100 * v:.1f}" for n, v in zip(maze_names, cm["forgetting"]) if not np.isnan(v)),
@@ -174,12 +274,70 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
 
 
 # ---------------------------------------------------------------------- the loop
+class TrainingInterrupted(Exception):
+    """Ctrl-C (SIGINT) stopped the run at a host sync after saving a checkpoint; the message is
+    the one line to print."""
+
+
+class _StopOnSigint:
+    """The first SIGINT sets a flag that the loop checks at each host sync; a second one
+    raises KeyboardInterrupt as usual."""
+
+    def __init__(self, log):
+        self.log, self.requested, self._old = log, False, None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.log("Ctrl-C: stopping at the next host sync to save a checkpoint (Ctrl-C again aborts without saving)")
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _truncate_metrics(path: Path, iteration: int) -> int:
+    """Keeps the metrics.jsonl rows up to `iteration` (a resumed run redoes the rest); returns how many
+    rows were dropped. Unreadable lines (a half-written last line) are dropped too."""
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+            ok = isinstance(row, dict) and int(row.get("iteration", 0)) <= iteration
+        except (ValueError, TypeError):
+            ok = False
+        if ok:
+            kept.append(line)
+        elif line.strip():
+            dropped += 1
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(k + "\n" for k in kept))
+    os.replace(tmp, path)
+    return dropped
+
+
 def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, overwrite: bool = False,
                  log: Callable[[str], None] = print, stop_after_iterations: int | None = None) -> dict | None:
     """Trains the curriculum; returns the results dict (None if stopped early on purpose).
 
     ``stop_after_iterations`` ends the process-level loop after that many iterations
     in this call (tests use it to simulate a killed run; a checkpoint is written first).
+    Ctrl-C stops at the next host sync, saves a checkpoint and raises TrainingInterrupted.
+    Stages are numbered from 1 wherever a user sees them (console, files, metrics).
     """
     from cdan_jax.trainer import Trainer
 
@@ -189,98 +347,147 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
         config = dataclasses.replace(saved, run_dir=str(run_dir))
     # several hosts (train.py --distributed): every process computes, process 0 writes files
     main_process = jax.process_index() == 0
+    if not main_process:
+        log = lambda s: None  # noqa: E731
+    trainer = Trainer(config)  # builds the env; compiles nothing, so bad settings fail before the run dir
+    names = [m.name for m in trainer.maze_list]
     if main_process:
         prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
         (run_dir / "config.json").write_text(config.to_json() + "\n")
-    trainer = Trainer(config)
-    names = [m.name for m in trainer.maze_list]
     ckpt = Checkpoints(run_dir / "checkpoints")
+
+    progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
+    state = None
+    if resume:
+        found = ckpt.restore_newest_good(jax.eval_shape(trainer.init), log=log)
+        if found is None:
+            log(f"no checkpoint in {run_dir / 'checkpoints'} to resume from: starting from scratch")
+        else:
+            state, progress, step = found
+            if trainer.num_devices > 1:
+                state = jax.device_put(state, trainer.state_shardings(state))
+            log(f"resumed {run_dir} from checkpoint {step}: stage {progress['stage'] + 1}/{trainer.num_stages} "
+                f"iteration {progress['stage_iteration']}/{config.iterations_per_stage}")
+        if main_process:
+            dropped = _truncate_metrics(run_dir / "metrics.jsonl", progress["iteration"])
+            if dropped:
+                log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
+    if state is None:
+        state = trainer.init()
     tb = None
     if main_process:
         try:
             from tensorboardX import SummaryWriter
-            tb = SummaryWriter(str(run_dir))
+
+            # purge_step: TensorBoard drops the events of the redone iterations
+            purge = progress["iteration"] * config.steps_per_iteration + 1 if resume else None
+            tb = SummaryWriter(str(run_dir), purge_step=purge)
         except Exception as e:  # tensorboardX is optional at run time
             log(f"tensorboard disabled: {e}")
-    else:
-        log = lambda s: None  # noqa: E731
 
-    state = trainer.init()
-    progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
-    if resume and ckpt.latest() is not None:
-        state, progress = ckpt.restore(ckpt.latest(), state)
-        if trainer.num_devices > 1:
-            state = jax.device_put(state, trainer.state_shardings(state))
-        log(f"resumed {run_dir} at stage {progress['stage']} iteration {progress['stage_iteration']}")
     evals = [{k: np.asarray(v) for k, v in e.items()} for e in progress["evals"]]
     S = len(config.seeds)
     iters, K = config.iterations_per_stage, config.iterations_per_call
     total_iters = iters * trainer.num_stages
     eval_key = jax.random.PRNGKey(10_000 + config.seeds[0])
     metrics_file = open(run_dir / "metrics.jsonl" if main_process else os.devnull, "a")
-    t_start, steps_at_start = time.time(), progress["iteration"]
+    train_seconds, train_iters = 0.0, 0  # compiled calls only: the compile is left out of steps/s and ETA
     done_here = 0
-    last_nsd = evals[-1]["nsd"].mean() * 100 if evals else float("nan")
+    last_nsd = evals[-1]["nsd"].mean() * 100 if evals else None
+    step_fn = None
+    eval_compiled = False
+    stop = _StopOnSigint(log)
+
+    def interrupted(where: str):
+        ckpt.save(state, progress)
+        return TrainingInterrupted(f"interrupted {where}: checkpoint saved; resume with: "
+                                   f"python train.py --resume {run_dir}")
+
     try:
-        while progress["stage"] < trainer.num_stages:
-            stage, it = progress["stage"], progress["stage_iteration"]
-            while it < iters:
-                active = min(K, iters - it)
-                t0 = time.time()
-                state, m = trainer.run_chunk(state, trainer.stage_data(stage, it, active))
-                m = jax.device_get(m)
-                dt = time.time() - t0
-                for j in range(active):
-                    g = progress["iteration"] + j + 1
-                    row = {"stage": stage, "maze": names[stage], "iteration": g,
-                           "env_steps": g * config.steps_per_iteration}
-                    for k, v in m.items():
-                        row[k] = float(np.mean(v[:, j]))
-                    row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]
-                    metrics_file.write(json.dumps(row) + "\n")
+        with stop:
+            while progress["stage"] < trainer.num_stages:
+                stage, it = progress["stage"], progress["stage_iteration"]
+                while it < iters:
+                    active = min(K, iters - it)
+                    data = trainer.stage_data(stage, it, active)
+                    if step_fn is None:
+                        log(f"compiling the training step ({S} seed(s), {config.num_envs} envs; "
+                            f"10-60 s on a CPU)...")
+                        t0 = time.time()
+                        try:  # ahead of time, so that the compile is timed apart from the first call
+                            step_fn = trainer.run_chunk.lower(state, data).compile()
+                        except Exception:
+                            step_fn = trainer.run_chunk
+                        log(f"compiled in {time.time() - t0:.1f} s")
+                    t0 = time.time()
+                    try:
+                        state, m = step_fn(state, data)
+                    except TypeError:  # an input signature the ahead-of-time program does not take
+                        step_fn = trainer.run_chunk
+                        state, m = step_fn(state, data)
+                    m = jax.device_get(m)
+                    dt = time.time() - t0
+                    for j in range(active):
+                        g = progress["iteration"] + j + 1
+                        row = {"stage": stage + 1, "maze": names[stage], "iteration": g,
+                               "env_steps": g * config.steps_per_iteration}
+                        for k, v in m.items():
+                            row[k] = float(np.mean(v[:, j]))
+                        row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]
+                        metrics_file.write(json.dumps(row) + "\n")
+                        if tb is not None:
+                            for k, v in row.items():
+                                if isinstance(v, float):
+                                    tb.add_scalar(k, v, row["env_steps"])
+                    it += active
+                    progress["iteration"] += active
+                    progress["stage_iteration"] = it
+                    done_here += active
+                    train_seconds += dt
+                    train_iters += active
+                    sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
                     if tb is not None:
-                        for k, v in row.items():
-                            if isinstance(v, float):
-                                tb.add_scalar(k, v, row["env_steps"])
-                it += active
-                progress["iteration"] += active
-                progress["stage_iteration"] = it
-                done_here += active
-                sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
-                if tb is not None:
-                    tb.add_scalar("train/steps_per_second", sps, progress["iteration"] * config.steps_per_iteration)
-                elapsed = time.time() - t_start
-                rate = (progress["iteration"] - steps_at_start) / max(elapsed, 1e-9)
-                eta = (total_iters - progress["iteration"]) / max(rate, 1e-9)
-                log(f"stage {stage + 1}/{trainer.num_stages} ({names[stage]}) it {it}/{iters} "
-                    f"steps {progress['iteration'] * config.steps_per_iteration:,} "
-                    f"{sps:,.0f} steps/s return {np.nanmean(m['episode/return'][:, active - 1]):.2f} "
-                    f"last NSD {last_nsd:.1f}% ETA {eta / 60:.1f} min")
-                metrics_file.flush()
-                periodic = it < iters and progress["iteration"] % config.checkpoint_every < active
-                stopping = stop_after_iterations is not None and done_here >= stop_after_iterations
-                if periodic or stopping:
-                    ckpt.save(state, progress)
-                if stopping:
-                    return None
-            # ---- stage end: evaluate every maze, checkpoint
-            ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
-            ev_d = {k: np.asarray(getattr(ev, k)) for k in
-                    ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")}
-            if main_process:
-                (run_dir / "eval").mkdir(exist_ok=True)
-                np.savez_compressed(run_dir / "eval" / f"stage_{stage}.npz",
-                                    trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
-                                    lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
-            evals.append(ev_d)
-            last_nsd = ev_d["nsd"].mean() * 100
-            log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze " + ", ".join(
-                f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%")
-            progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
-                        "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
-            if main_process:
-                write_results(run_dir, names, evals, config)
-            ckpt.save(state, progress)
+                        tb.add_scalar("train/steps_per_second", sps, progress["iteration"] * config.steps_per_iteration)
+                    eta = (total_iters - progress["iteration"]) * train_seconds / max(train_iters, 1)
+                    ret = m["episode/return"][:, active - 1]
+                    ret_txt = f"{np.nanmean(ret):.2f}" if np.isfinite(ret).any() else "- (no episode ended yet)"
+                    nsd_txt = f" last NSD {last_nsd:.1f}%" if last_nsd is not None else ""
+                    log(f"stage {stage + 1}/{trainer.num_stages} ({names[stage]}) it {it}/{iters} "
+                        f"steps {progress['iteration'] * config.steps_per_iteration:,} "
+                        f"{sps:,.0f} steps/s return {ret_txt}{nsd_txt} ETA {eta / 60:.1f} min (training)")
+                    metrics_file.flush()
+                    periodic = it < iters and progress["iteration"] % config.checkpoint_every < active
+                    stopping = stop_after_iterations is not None and done_here >= stop_after_iterations
+                    if stop.requested and it < iters:
+                        raise interrupted(f"at stage {stage + 1} iteration {it}/{iters}")
+                    if periodic or stopping:
+                        ckpt.save(state, progress)
+                    if stopping:
+                        return None
+                # ---- stage end: evaluate every maze, checkpoint
+                if not eval_compiled:
+                    log(f"compiling the evaluation ({config.eval_episodes} episodes per maze) and evaluating...")
+                    eval_compiled = True
+                ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
+                ev_d = {k: np.asarray(getattr(ev, k)) for k in
+                        ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")}
+                if main_process:
+                    (run_dir / "eval").mkdir(exist_ok=True)
+                    np.savez_compressed(run_dir / "eval" / f"stage_{stage + 1}.npz",
+                                        trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
+                                        lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
+                evals.append(ev_d)
+                last_nsd = ev_d["nsd"].mean() * 100
+                log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze " + ", ".join(
+                    f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%")
+                progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
+                            "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
+                if main_process:
+                    write_results(run_dir, names, evals, config)
+                ckpt.save(state, progress)
+                if stop.requested and progress["stage"] < trainer.num_stages:
+                    raise TrainingInterrupted(f"interrupted after stage {stage + 1}: checkpoint saved; resume with: "
+                                              f"python train.py --resume {run_dir}")
     finally:
         metrics_file.close()
         if tb is not None:

@@ -238,7 +238,8 @@ def main(argv=None) -> int:
           f"{cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_stage} iterations per stage",
           flush=True)
     try:
-        res = run_training(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite)
+        res = run_training(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
+                           log=lambda line: print(line, flush=True))
     except TrainingInterrupted as e:
         print(str(e), file=sys.stderr)
         return 130

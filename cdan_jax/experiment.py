@@ -308,6 +308,22 @@ class _StopOnSigint:
         return False
 
 
+EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
+
+
+def _mask_episode_metrics(m: dict) -> dict:
+    """The trainer reports 0 for episode statistics of an iteration in which no episode ended;
+    make those NaN (per seed and iteration) so that logs and curves show a gap, not a 0."""
+    if "episode/count" not in m:
+        return m
+    none_ended = np.asarray(m["episode/count"]) == 0
+    m = dict(m)
+    for k in EPISODE_KEYS:
+        if k in m:
+            m[k] = np.where(none_ended, np.nan, np.asarray(m[k], float))
+    return m
+
+
 def _truncate_metrics(path: Path, iteration: int) -> int:
     """Keeps the metrics.jsonl rows up to `iteration` (a resumed run redoes the rest); returns how many
     rows were dropped. Unreadable lines (a half-written last line) are dropped too."""
@@ -425,15 +441,16 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     except TypeError:  # an input signature the ahead-of-time program does not take
                         step_fn = trainer.run_chunk
                         state, m = step_fn(state, data)
-                    m = jax.device_get(m)
+                    m = _mask_episode_metrics(jax.device_get(m))
                     dt = time.time() - t0
                     for j in range(active):
                         g = progress["iteration"] + j + 1
                         row = {"stage": stage + 1, "maze": names[stage], "iteration": g,
                                "env_steps": g * config.steps_per_iteration}
                         for k, v in m.items():
-                            row[k] = float(np.mean(v[:, j]))
-                        row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]
+                            col = np.asarray(v[:, j], float)
+                            row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+                        row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:
                             for k, v in row.items():
@@ -452,9 +469,10 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     ret = m["episode/return"][:, active - 1]
                     ret_txt = f"{np.nanmean(ret):.2f}" if np.isfinite(ret).any() else "- (no episode ended yet)"
                     nsd_txt = f" last NSD {last_nsd:.1f}%" if last_nsd is not None else ""
+                    eta_txt = f"{eta:.0f} s" if eta < 120 else f"{eta / 60:.1f} min"
                     log(f"stage {stage + 1}/{trainer.num_stages} ({names[stage]}) it {it}/{iters} "
                         f"steps {progress['iteration'] * config.steps_per_iteration:,} "
-                        f"{sps:,.0f} steps/s return {ret_txt}{nsd_txt} ETA {eta / 60:.1f} min (training)")
+                        f"{sps:,.0f} steps/s return {ret_txt}{nsd_txt} ETA {eta_txt} (training)")
                     metrics_file.flush()
                     periodic = it < iters and progress["iteration"] % config.checkpoint_every < active
                     stopping = stop_after_iterations is not None and done_here >= stop_after_iterations

@@ -6,6 +6,7 @@ Grid rows of single characters::
 
     #  wall        .  free        S  start (free)        G  goal (free)
 
+* UTF-8 text; a leading byte-order mark is ignored. Other bytes are an error naming the file.
 * Lines whose first non-blank character is ``;`` are comments and may appear anywhere; they do
   not count as grid rows. Trailing whitespace is stripped; blank lines before the first and
   after the last grid row are ignored; a blank line *between* grid rows is an error.
@@ -99,6 +100,7 @@ DEFAULT_CURRICULUM: Path = MAZES_DIR / "cam.curriculum"
 WALL, FREE, START, GOAL = "#", ".", "S", "G"
 _CHARS = frozenset(WALL + FREE + START + GOAL)
 METRICS = ("grid", "euclidean", "manhattan")
+SHOW_MAX_PX = 4000  # `show` caps the PNG's long side (Pillow refuses images beyond ~89 Mpx)
 
 
 class MazeError(ValueError):
@@ -244,14 +246,23 @@ def parse_maze(text: str, name: str = "maze", source: str = "<string>") -> Maze:
     return maze
 
 
+def _read_text(path: Path, what: str) -> str:
+    """A UTF-8 text file (a leading byte-order mark is accepted and dropped); MazeError otherwise."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise MazeError(f"{path}: cannot read {what} file ({e.strerror or e})") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise MazeError(f"{path}: not a UTF-8 text {what} file (byte 0x{data[e.start]:02x} at offset "
+                        f"{e.start})") from None
+
+
 def load_maze(path) -> Maze:
     """Load and validate one ``.maze`` file. ``name`` is the file stem, ``source`` the path."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise MazeError(f"{path}: cannot read maze file ({e.strerror or e})") from None
-    return parse_maze(text, name=path.stem, source=str(path))
+    return parse_maze(_read_text(path, "maze"), name=path.stem, source=str(path))
 
 
 def _looks_like_path(s: str) -> bool:
@@ -288,10 +299,7 @@ def load_curriculum(path=DEFAULT_CURRICULUM) -> list[Maze]:
     file's own message is appended so both files are named.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise MazeError(f"{path}: cannot read curriculum file ({e.strerror or e})") from None
+    text = _read_text(path, "curriculum")
     base = path.parent
     mazes: list[Maze] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
@@ -735,11 +743,23 @@ def _cmd_show(args) -> int:
     import matplotlib.pyplot as plt
 
     maze = resolve_maze(args.file)
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise MazeError(f"--out {out}: no such directory {out.parent}")
     cell = args.cell_size
-    field = distance_field(maze, cell_size=cell, metric=args.metric)
-    d = start_goal_distance(maze, cell_size=cell, metric=args.metric)
+    # big mazes: fewer distance samples per cell and a capped figure, so the PNG stays openable
+    spc = 9 if max(maze.rows, maze.cols) <= 60 else 3 if max(maze.rows, maze.cols) <= 300 else 1
+    field = distance_field(maze, cell_size=cell, samples_per_cell=spc, metric=args.metric)
+    d = float(field.values[_cell_sample(maze, maze.start, spc)])
     H, W = field.values.shape
-    fig, ax = plt.subplots(figsize=(1.0 + 0.8 * maze.cols, 0.6 + 0.8 * maze.rows), dpi=100)
+    width_in, height_in = 1.0 + 0.8 * maze.cols, 0.6 + 0.8 * maze.rows
+    scale = min(1.0, SHOW_MAX_PX / (100 * max(width_in, height_in)))
+    if scale < 1.0:
+        print(f"{maze.name}: {maze.rows}x{maze.cols} cells; image capped at {SHOW_MAX_PX} px on its long side "
+              f"({scale * 100 * width_in:.0f}x{scale * 100 * height_in:.0f} px instead of "
+              f"{100 * width_in:.0f}x{100 * height_in:.0f})")
+        width_in, height_in = max(width_in * scale, 3.0), max(height_in * scale, 3.0)
+    fig, ax = plt.subplots(figsize=(width_in, height_in), dpi=100)
     im = ax.imshow(field.values, origin="lower", extent=(0, W * field.spacing, 0, H * field.spacing),
                    cmap="viridis", interpolation="nearest")
     # Walls at cell resolution, flipped so row 0 is on top (origin lower).
@@ -755,8 +775,12 @@ def _cmd_show(args) -> int:
     ax.set_ylabel("y (m)")
     fig.colorbar(im, ax=ax, label="distance to goal (m)")
     fig.tight_layout()
-    fig.savefig(args.out)
-    plt.close(fig)
+    try:
+        fig.savefig(out)
+    except OSError as e:
+        raise MazeError(f"--out {out}: cannot write ({e.strerror or e})") from None
+    finally:
+        plt.close(fig)
     print(f"wrote {args.out}")
     return 0
 

@@ -9,7 +9,8 @@ with relative links:
 
   trajectories_final.png     every maze top-down (walls, start, goal cell), the final
                              policy's evaluation trajectories (seed 0), one panel per maze
-  trajectories_stage_<i>.png the same after stage i for the mazes trained so far (0..i)
+  trajectories_stage_<i>.png the same after stage i for the mazes trained so far (1..i);
+                             stages count from 1 as in the console and eval/stage_<i>.npz
   diversity.png              trajectories relative to their start, coloured by context
                              (maze id); from ``eval/diversity.npz`` when the trainer wrote
                              one, else the final maze evaluations
@@ -64,14 +65,16 @@ TITLE_IN = 0.75
 CURVES_FIGSIZE = (15.0, 8.0)
 DIVERSITY_FIGSIZE = (7.0, 7.0)
 TABLE1_FIGSIZE = (16.0, 6.0)
-CURVE_PANELS = (  # (metrics key(s), title); the first key present is drawn
-    (("episode/return",), "episode return (training envs)"),
-    (("ppo/entropy",), "policy entropy"),
-    (("disc/disc_accuracy",), "discriminator accuracy"),
-    (("sc/rate", "disc/sc_rate"), "self-correction rate"),
-    (("train/steps_per_second",), "env steps / s"),
-    (("train/learning_rate",), "learning rate"),
+CURVE_PANELS = (  # (metrics key(s), title, y-axis label); the first key present is drawn
+    (("episode/return",), "episode return (training envs)", "return per finished episode"),
+    (("ppo/entropy",), "policy entropy", "entropy (nats)"),
+    (("disc/disc_accuracy",), "discriminator accuracy", "accuracy (fraction)"),
+    (("sc/rate", "disc/sc_rate"), "self-correction rate", "fraction of replayed windows"),
+    (("train/steps_per_second",), "env steps / s", "env steps / s"),
+    (("train/learning_rate",), "learning rate", "learning rate"),
 )
+# a value that the trainer reports as 0 while no episode has ended yet (shown as a gap instead)
+EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
 ALGO_ORDER = ("baseline", "de", "sc", "de+sc")
 
 
@@ -80,10 +83,11 @@ class ReportError(ValueError):
 
 
 def traj_figsize(n_panels: int) -> tuple[float, float]:
-    """(width, height) inches of a trajectory figure with ``n_panels`` maze panels."""
+    """(width, height) inches of a trajectory figure with ``n_panels`` maze panels (at least two
+    panels wide, so that the title of a one-panel figure fits)."""
     ncols = min(max(n_panels, 1), 4)
     nrows = math.ceil(max(n_panels, 1) / ncols)
-    return PANEL_IN * ncols, PANEL_IN * nrows + TITLE_IN
+    return PANEL_IN * max(ncols, 2), PANEL_IN * nrows + TITLE_IN
 
 
 def nsd_figsize(n_stages: int, n_mazes: int) -> tuple[float, float]:
@@ -112,7 +116,7 @@ class RunData:
     config: dict
     maze_names: list[str]
     mazes: list[mazes_lib.Maze]
-    stages: list[tuple[int, dict]]  # (stage index, arrays of eval/stage_<i>.npz), sorted
+    stages: list[tuple[int, dict]]  # (0-based stage index, arrays of eval/stage_<i>.npz), sorted
     metrics: list[dict]
     results: dict | None
     results_md: str | None
@@ -200,6 +204,18 @@ def _read_metrics(path: Path, notes: list[str]) -> list[dict]:
     return rows
 
 
+def _stage_files(eval_dir: Path) -> list[tuple[int, Path]]:
+    """(0-based stage index, path) of eval/stage_<i>.npz, sorted. Files count stages from 1; run
+    directories written before that counted from 0 (they have a stage_0.npz)."""
+    found = []
+    for p in eval_dir.glob("stage_*.npz"):
+        m = re.fullmatch(r"stage_(\d+)\.npz", p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    offset = 0 if any(i == 0 for i, _ in found) else 1
+    return sorted((i - offset, p) for i, p in found)
+
+
 def load_run(run_dir) -> RunData:
     """Reads a run directory; raises ReportError naming what is missing."""
     run_dir = Path(run_dir)
@@ -212,14 +228,9 @@ def load_run(run_dir) -> RunData:
         config = json.loads(cfg_path.read_text())
     except json.JSONDecodeError as e:
         raise ReportError(f"{cfg_path} is not valid JSON ({e})") from None
-    stage_files = []
-    for p in (run_dir / "eval").glob("stage_*.npz"):
-        m = re.fullmatch(r"stage_(\d+)\.npz", p.name)
-        if m:
-            stage_files.append((int(m.group(1)), p))
+    stage_files = _stage_files(run_dir / "eval")
     if not stage_files:
         raise ReportError(f"{run_dir} has no eval/stage_*.npz (run not finished a stage?)")
-    stage_files.sort()
     notes: list[str] = []
     stages = [(i, _load_npz(p, EVAL_KEYS)) for i, p in stage_files]
     last = stages[-1][1]
@@ -232,7 +243,7 @@ def load_run(run_dir) -> RunData:
         raise ReportError(f"{stage_files[-1][1]} has no maze names for its {n_mazes} mazes (array 'mazes')")
     for i, ev in stages:
         if ev["nsd"].shape[-1] != n_mazes:
-            raise ReportError(f"{run_dir}/eval/stage_{i}.npz has {ev['nsd'].shape[-1]} mazes, "
+            raise ReportError(f"{dict(stage_files)[i]} has {ev['nsd'].shape[-1]} mazes, "
                               f"the last stage {n_mazes}")
     mazes = _resolve_mazes(names, config, run_dir)
     metrics = []
@@ -244,8 +255,10 @@ def load_run(run_dir) -> RunData:
     if (run_dir / "results.json").is_file():
         try:
             results = json.loads((run_dir / "results.json").read_text())
-        except json.JSONDecodeError:
-            notes.append("results.json is not valid JSON: numbers are taken from eval/stage_*.npz")
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ReportError(f"{run_dir / 'results.json'} is not valid JSON ({e}); the run's last stage "
+                              f"end rewrites it (train.py --resume {run_dir}), or delete it to report from "
+                              f"eval/stage_*.npz") from None
     else:
         notes.append("no results.json: numbers are taken from eval/stage_*.npz")
     if (run_dir / "results.md").is_file():
@@ -258,8 +271,8 @@ def load_run(run_dir) -> RunData:
             notes.append(f"{e}; the diversity plot uses the maze evaluations")
     done = [i for i, _ in stages]
     if done != list(range(n_mazes)):
-        notes.append(f"partial run: evaluations after stage(s) {', '.join(map(str, done))} of "
-                     f"{n_mazes} (0-based); figures show what exists")
+        notes.append(f"partial run: evaluations after stage(s) {', '.join(str(i + 1) for i in done)} of "
+                     f"{n_mazes}; figures show what exists")
     cell = float(config.get("cell_size", CELL_SIZE))
     return RunData(run_dir=run_dir, config=config, maze_names=names, mazes=mazes, stages=stages,
                    metrics=metrics, results=results, results_md=results_md, diversity=diversity,
@@ -294,6 +307,8 @@ def _trajectory_figure(run: RunData, ev: dict, maze_ids: Sequence[int], title: s
     """One panel per maze id: the maze and ev's N trajectories of seed 0."""
     from matplotlib import colormaps
 
+    import textwrap
+
     n = len(maze_ids)
     fig = _figure(traj_figsize(n))
     ncols = min(max(n, 1), 4)
@@ -317,27 +332,28 @@ def _trajectory_figure(run: RunData, ev: dict, maze_ids: Sequence[int], title: s
         ax.set_title(f"{maze.name}: NSD {nsd:.0f}%, success {sr:.0f}%", fontsize=9)
     for ax in axes[n:]:
         ax.set_axis_off()
-    fig.suptitle(title, fontsize=10)
+    # wrapped to the figure's width (about 14 characters per inch at 10 pt), so a one-panel figure keeps it
+    fig.suptitle(textwrap.fill(title, width=int(fig.get_figwidth() * 14)), fontsize=10)
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=1 - TITLE_IN / fig.get_figheight() * 0.9,
                         wspace=0.25, hspace=0.35)
     return _save(fig, path)
 
 
 def plot_trajectories(run: RunData, out: Path) -> list[Path]:
-    """trajectories_final.png (all mazes) and trajectories_stage_<i>.png (mazes 0..i)."""
+    """trajectories_final.png (all mazes) and trajectories_stage_<i>.png (i = 1, 2, ...: mazes 1..i)."""
     n = len(run.maze_names)
     seed = run.seeds[0] if run.seeds else 0
     stage, ev = run.final
     n_eps = np.asarray(ev["trajectories"]).shape[2]
     paths = [_trajectory_figure(
         run, ev, range(n),
-        f"{run.algo}: final policy (after stage {stage}, {run.maze_names[min(stage, n - 1)]}), "
+        f"{run.algo}: final policy (after stage {stage + 1}, {run.maze_names[min(stage, n - 1)]}), "
         f"seed {seed}, {n_eps} evaluation episodes per maze", out / "trajectories_final.png")]
     for i, ev_i in run.stages:
         ids = range(min(i, n - 1) + 1)
         paths.append(_trajectory_figure(
-            run, ev_i, ids, f"{run.algo}: after stage {i} (trained on {run.maze_names[min(i, n - 1)]}), "
-            f"seed {seed}, mazes seen so far", out / f"trajectories_stage_{i}.png"))
+            run, ev_i, ids, f"{run.algo}: after stage {i + 1} (trained on {run.maze_names[min(i, n - 1)]}), "
+            f"seed {seed}, mazes seen so far", out / f"trajectories_stage_{i + 1}.png"))
     return paths
 
 
@@ -396,7 +412,8 @@ def _series(rows: Sequence[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     for r in rows:
         if key in r and isinstance(r[key], (int, float)) and "env_steps" in r:
             xs.append(float(r["env_steps"]))
-            ys.append(float(r[key]))
+            no_episode = key in EPISODE_KEYS and r.get("episode/count") == 0
+            ys.append(np.nan if no_episode else float(r[key]))
     return np.array(xs), np.array(ys)
 
 
@@ -464,7 +481,7 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
     fig = _figure(CURVES_FIGSIZE)
     axes = fig.subplots(2, 3).ravel()
     bounds = stage_boundaries(rows)
-    for ax, (keys, title) in zip(axes, CURVE_PANELS):
+    for ax, (keys, title, ylabel) in zip(axes, CURVE_PANELS):
         ax.set_title(title, fontsize=10)
         x = y = np.array([])
         src = ""
@@ -494,6 +511,8 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
             per_seed = [r.get("episode/return_per_seed") for r in rows if "env_steps" in r]
             if per_seed and all(isinstance(p, list) for p in per_seed) and len(per_seed) == x.size:
                 ps = np.array([[np.nan if v is None else v for v in p] for p in per_seed], float)
+                if ps.ndim == 2:
+                    ps[~np.isfinite(y)] = np.nan
                 if ps.ndim == 2 and ps.shape[1] > 1:
                     for j in range(ps.shape[1]):
                         ax.plot(x, ps[:, j], "-", linewidth=0.6, alpha=0.35,
@@ -509,6 +528,7 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
             ax.axvline(xb, color="0.5", linestyle="--", linewidth=0.8)
         ax.grid(alpha=0.3)
         ax.set_xlabel("env steps", fontsize=8)
+        ax.set_ylabel(ylabel, fontsize=8)
         ax.tick_params(labelsize=7)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         if len(ax.get_legend_handles_labels()[0]) > 1:
@@ -517,8 +537,10 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
         # stage names along the top of the first panel
         ax = axes[0]
         for s, x0, x1, maze in bounds:
+            # on a white box above the curves and the dashed stage lines, so no line strikes it through
             ax.text((x0 + x1) / 2, 0.98, maze, transform=ax.get_xaxis_transform(), ha="center", va="top",
-                    fontsize=7, color="0.3")
+                    fontsize=7, color="0.3", zorder=10,
+                    bbox=dict(boxstyle="round,pad=0.15", facecolor="white", edgecolor="none", alpha=0.9))
     fig.suptitle(f"{run.algo}: training curves (dashed lines: stage boundaries)", fontsize=11)
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.07, top=0.9, wspace=0.22, hspace=0.35)
     return _save(fig, out / "curves.png"), notes
@@ -548,7 +570,7 @@ def plot_nsd_matrix(run: RunData, out: Path) -> Path:
     ax.set_xticklabels(list(run.maze_names) + ["avg"], fontsize=8)
     stage_ids = [i for i, _ in run.stages] if len(run.stages) == n_st else list(range(n_st))
     ax.set_yticks(range(n_st))
-    ax.set_yticklabels([f"after {i} ({run.maze_names[min(i, n_m - 1)]})" for i in stage_ids], fontsize=8)
+    ax.set_yticklabels([f"after {i + 1} ({run.maze_names[min(i, n_m - 1)]})" for i in stage_ids], fontsize=8)
     ax.set_xlabel("evaluated maze", fontsize=8)
     ax.set_title(f"{run.algo}: NSD % (mean over seeds), row = after training stage", fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02).ax.tick_params(labelsize=7)

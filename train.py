@@ -37,7 +37,7 @@ HELP = {
     "ctrl_cost": "weight of |a|^2",
     "goal_bonus": "reward on reaching the goal cell",
     "healthy_reward": "reward per step while the torso height is in the healthy range (gym/brax ant's bonus; authors: 0; see README)",
-    "init_log_std": "initial log std of the Gaussian policy (0 = std 1, the authors' baselines default; see README)",
+    "init_log_std": "initial log std of the Gaussian policy (0 = std 1, as in the authors' baselines; see README)",
     "num_envs": "parallel training envs",
     "unroll_length": "rollout length per iteration; also the discriminator / self-correction window",
     "num_minibatches": "PPO minibatches per epoch (split over envs)",
@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, epilog=_presets_epilog(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="smoke (CPU, minutes), paper (the paper's settings), gpu (one GPU); default: gpu on a GPU, smoke on a CPU")
+                   help="smoke (CPU, minutes), paper (the paper's settings), gpu (one GPU) (default: gpu on a GPU, smoke on a CPU)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its last good checkpoint, with its saved settings "

@@ -449,7 +449,10 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                "env_steps": g * config.steps_per_iteration}
                         for k, v in m.items():
                             col = np.asarray(v[:, j], float)
-                            row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+                            if k in EPISODE_KEYS:  # mean over the seeds in which an episode ended
+                                row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+                            else:
+                                row[k] = float(np.mean(col))
                         row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:

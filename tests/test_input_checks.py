@@ -109,19 +109,20 @@ def test_help_lists_each_default_once_and_the_presets(capsys):
         train_cli.main(["--help"])
     out = capsys.readouterr().out
     assert "(default: mazes/cam.curriculum)" in out
-    assert out.count("default") == out.count("(default: ") + out.count("default: gpu on a GPU") + \
-        out.count("defaults shown above")
+    for action in train_cli.build_parser()._actions:  # each option names its default once
+        assert (action.help or "").count("(default") <= 1 and "default" not in (action.help or "").split("(default")[0], action.help
     assert "presets may change it" not in out
     for name in PRESETS:
         assert f"  {name}: " in out
     assert "--num-envs 4096" in out  # what the gpu preset changes
 
 
-def test_print_config_shows_the_resolved_config_and_exits(capsys, tmp_path):
+def test_print_config_shows_the_resolved_config_and_exits(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the default run directory would be runs/... under the cwd
     assert train_cli.main(["--preset", "paper", "--num-envs", "16", "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["preset"] == "paper" and cfg["num_envs"] == 16 and cfg["learning_rate"] == 1e-3
-    assert not (REPO / "runs").exists() or all(p.stat().st_size >= 0 for p in (REPO / "runs").iterdir())
+    assert list(tmp_path.iterdir()) == []  # nothing created
 
 
 # ---------------------------------------------------------------------- maze files
@@ -194,4 +195,4 @@ def test_report_on_truncated_results_json_is_one_line_nonzero(tmp_path, capsys):
     (run / "results.json").write_text(text[: len(text) // 2])
     assert report.main([str(run)]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"error: {run / 'results.json'} is not valid JSON (") and err.count("\n") == 1
+    assert err.startswith(f"report: {run / 'results.json'} is not valid JSON (") and err.count("\n") == 1

@@ -1,0 +1,157 @@
+"""Faults: a kill during a checkpoint save, a corrupt newest checkpoint, Ctrl-C.
+
+Each run is a train.py subprocess on the smoke preset over two mazes, 3 iterations per stage
+(6 in all), no diversity rollout. The subprocesses share the session's persistent XLA cache
+(tests/conftest.py), so only the first one pays the compiles. The reference is one
+uninterrupted run; a faulted run, once resumed, must write byte-identical metrics.jsonl and
+results.json (seeded runs are deterministic on one device).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cdan_jax.experiment import Checkpoints
+from cdan_jax.mazes import MAZES_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _env(**extra) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"),
+           "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    env.update(extra)
+    return env
+
+
+@pytest.fixture(scope="module")
+def args(tmp_path_factory) -> list[str]:
+    cur = tmp_path_factory.mktemp("faults") / "two.curriculum"
+    cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    return [sys.executable, "train.py", "--preset", "smoke", "--curriculum", str(cur), "--stage-steps", "960",
+            "--iterations-per-call", "1", "--checkpoint-every", "1", "--diversity-episodes", "0", "--seeds", "5"]
+
+
+def _run(cmd, **env) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=REPO, env=_env(**env), capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def full(args, tmp_path_factory) -> Path:
+    """The uninterrupted reference run."""
+    run = tmp_path_factory.mktemp("full") / "run"
+    r = _run(args + ["--run-dir", str(run)])
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "compiling the training step" in r.stdout and re.search(r"compiled in [\d.]+ s", r.stdout)
+    assert "nan%" not in r.stdout and "Failed to import warp" not in r.stdout + r.stderr
+    return run
+
+
+def _same_as_full(run: Path, full: Path) -> None:
+    assert (run / "metrics.jsonl").read_text() == (full / "metrics.jsonl").read_text()
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == 6
+    assert (run / "results.json").read_text() == (full / "results.json").read_text()
+    for i in (1, 2):
+        with np.load(run / "eval" / f"stage_{i}.npz") as a, np.load(full / "eval" / f"stage_{i}.npz") as b:
+            np.testing.assert_array_equal(a["nsd"], b["nsd"])
+
+
+def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, full, tmp_path):
+    run = tmp_path / "killed"
+    # save 4 is stage 2's first periodic checkpoint; SIGKILL while orbax is still writing it
+    r = _run(args + ["--run-dir", str(run)], CDAN_FAULT_KILL_IN_SAVE="4")
+    assert r.returncode == -signal.SIGKILL, r.stderr[-3000:]
+    leftovers = [p.name for p in (run / "checkpoints").iterdir() if not p.name.isdigit()]
+    assert any("tmp" in n for n in leftovers), leftovers  # the save really was cut off
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == 4  # iteration 4 was logged
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert re.search(r"resumed .* from checkpoint \d+: stage 2/2 iteration 0/3", r.stdout), r.stdout
+    assert "metrics.jsonl: dropped 1 row(s) after iteration 3" in r.stdout
+    assert r.stdout.count("compiling the training step") == 1 and "Traceback" not in r.stderr
+    _same_as_full(run, full)
+
+
+def test_corrupt_newest_checkpoint_falls_back_to_the_previous_one(args, full, tmp_path):
+    run = tmp_path / "corrupt"
+    shutil.copytree(full, run)
+    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    assert len(steps) == 2
+    newest = run / "checkpoints" / str(steps[-1])
+    for f in (newest / "state").rglob("*"):
+        if f.is_file() and f.parent.name == "d":
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])  # truncated data files
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    lines = r.stdout.splitlines()
+    bad = [ln for ln in lines if "is unreadable" in ln]
+    assert len(bad) == 1 and bad[0].startswith(f"checkpoint {newest.resolve()} is unreadable (")
+    assert bad[0].endswith(f"falling back to checkpoint {steps[0]}")
+    assert f"from checkpoint {steps[0]}: stage 2/2 iteration 2/3" in r.stdout  # the older step, restored
+    assert "Traceback" not in r.stdout + r.stderr and len(r.stderr.splitlines()) <= 2, r.stderr[-3000:]
+    assert (run / "checkpoints.corrupt" / str(steps[-1])).is_dir()
+    _same_as_full(run, full)
+
+
+def test_sigint_saves_and_leaves_a_resumable_directory(args, full, tmp_path):
+    run = tmp_path / "sigint"
+    p = subprocess.Popen(args + ["--run-dir", str(run)], cwd=REPO, env=_env(), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 600
+        while time.time() < deadline and p.poll() is None:
+            m = run / "metrics.jsonl"
+            if m.is_file() and m.read_text().count("\n") >= 1:
+                break
+            time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=600)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, out[-2000:] + err[-3000:]
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert re.fullmatch(rf"interrupted (at stage \d iteration \d/3|after stage \d): checkpoint saved; "
+                        rf"resume with: python train.py --resume {re.escape(str(run))}", last), err
+    assert any(p.name.isdigit() for p in (run / "checkpoints").iterdir())
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    _same_as_full(run, full)
+
+
+# ---------------------------------------------------------------------- in process, no compile
+def test_checkpoint_fallback_on_truncated_progress_json(tmp_path):
+    state = {"w": jnp.arange(6.0), "n": jnp.int32(3)}
+    ck = Checkpoints(tmp_path / "checkpoints")
+    for i in range(2):
+        ck.save(jax.tree.map(lambda x: x + i, state), {"stage": i, "stage_iteration": 0, "iteration": i, "evals": []})
+    meta = tmp_path / "checkpoints" / "1" / "progress" / "metadata"
+    meta.write_text(meta.read_text()[:5])
+    lines = []
+    restored, progress, step = ck.restore_newest_good(state, log=lines.append)
+    assert step == 0 and progress["iteration"] == 0
+    np.testing.assert_array_equal(restored["w"], np.arange(6.0))
+    assert len(lines) == 1 and "JSONDecodeError" in lines[0] and lines[0].endswith("falling back to checkpoint 0")
+    # the bad one is set aside: the next save is step 1 again and does not delete the good one
+    assert ck.steps() == [0]
+    for f in (tmp_path / "checkpoints" / "0" / "state").rglob("*"):
+        if f.is_file() and f.parent.name == "d":
+            f.write_bytes(b"")
+    assert ck.restore_newest_good(state, log=lines.append) is None
+    assert lines[-1].endswith("no older checkpoint")
+    ck.close()

@@ -66,7 +66,7 @@ def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int
         ev = {k: rng.uniform(0, 1, (S, len(MAZES))) for k in
               ("sd_m", "nsd", "success_rate", "mean_return", "mean_length")}
         ev["sd_units"] = ev["sd_m"] / 2
-        np.savez_compressed(d / "eval" / f"stage_{stage}.npz", trajectories=traj, final_xy=traj[..., -1, :],
+        np.savez_compressed(d / "eval" / f"stage_{stage + 1}.npz", trajectories=traj, final_xy=traj[..., -1, :],
                             lengths=np.full((S, len(MAZES), N), 60), mazes=np.array(MAZES), **ev)
         evals.append(ev)
     write_results(d, MAZES, evals, cfg)
@@ -90,7 +90,7 @@ def expected_figures(n_stages: int = 2) -> dict[str, tuple[int, int]]:
             "curves.png": px(report.CURVES_FIGSIZE),
             "nsd_matrix.png": px(report.nsd_figsize(n_stages, n))}
     for i in range(n_stages):
-        figs[f"trajectories_stage_{i}.png"] = px(report.traj_figsize(min(i, n - 1) + 1))
+        figs[f"trajectories_stage_{i + 1}.png"] = px(report.traj_figsize(min(i, n - 1) + 1))
     return figs
 
 
@@ -158,7 +158,7 @@ def test_partial_run(tmp_path):
     d = write_run(tmp_path / "partial", stages=1)
     md = report.make_report(d).read_text()
     assert "partial run" in md
-    assert (d / "trajectories_stage_0.png").is_file() and not (d / "trajectories_stage_1.png").exists()
+    assert (d / "trajectories_stage_1.png").is_file() and not (d / "trajectories_stage_2.png").exists()
     for name, size in expected_figures(n_stages=1).items():
         with Image.open(d / name) as im:
             assert im.size == size, name
@@ -190,9 +190,9 @@ def test_missing_pieces_are_named(run_dir, tmp_path):
 
 
 def test_truncated_npz_is_a_report_error(run_dir):
-    p = run_dir / "eval" / "stage_1.npz"
+    p = run_dir / "eval" / "stage_2.npz"
     p.write_bytes(p.read_bytes()[:100])
-    with pytest.raises(report.ReportError, match="stage_1.npz"):
+    with pytest.raises(report.ReportError, match="stage_2.npz"):
         report.make_report(run_dir)
 
 
@@ -264,7 +264,7 @@ def test_real_smoke_run_and_video(tmp_path):
     md = (run / "report.md").read_text()
     names = [m.name for m in mazes_lib.load_curriculum()]
     for i in range(len(names)):
-        assert f"](trajectories_stage_{i}.png)" in md
+        assert f"](trajectories_stage_{i + 1}.png)" in md
     if "video skipped" not in r.stdout:
         for n in names:
             with Image.open(run / f"video_{n}.gif") as im:
@@ -301,3 +301,46 @@ def test_video_renders_gifs(run_dir):
         assert f"](video_{n}.gif)" in md
         with Image.open(run_dir / f"video_{n}.gif") as im:
             assert im.size == (320, 240) and im.n_frames > 10
+
+
+def _capture_figures(monkeypatch) -> dict:
+    figs = {}
+
+    def save(fig, path):
+        figs[Path(path).name] = fig
+        fig.canvas.draw()  # lay out text so that extents are final
+        return Path(path)
+
+    monkeypatch.setattr(report, "_save", save)
+    return figs
+
+
+def test_plot_fixes_labels_titles_and_no_return_before_an_episode(tmp_path, monkeypatch):
+    d = write_run(tmp_path / "run", stages=1)
+    rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+    rows[0]["episode/count"] = 0  # no episode ended in the first iteration: the trainer reports 0
+    rows[0]["episode/return"] = 0.0
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    figs = _capture_figures(monkeypatch)
+    report.make_report(d)
+    curves = figs["curves.png"]
+    drawn = [ax for ax in curves.axes if ax.lines]
+    assert drawn and all(ax.get_ylabel() for ax in drawn)
+    ret_ax = curves.axes[0]
+    assert np.isnan(ret_ax.lines[0].get_ydata()[0]) and np.isfinite(ret_ax.lines[0].get_ydata()[1])
+    # stage names sit on an opaque box above the dashed stage lines
+    names = [t for t in ret_ax.texts if t.get_text() in MAZES]
+    assert names and all(t.get_bbox_patch() is not None and t.get_zorder() > 2 for t in names)
+    # the one-panel figure of stage 1 keeps its whole title inside the image
+    fig = figs["trajectories_stage_1.png"]
+    box = fig._suptitle.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height
+
+
+def test_run_dirs_with_0_based_stage_files_still_load(run_dir):
+    for i in (1, 2):  # rename to the old layout: stage_0.npz, stage_1.npz
+        (run_dir / "eval" / f"stage_{i}.npz").rename(run_dir / "eval" / f"stage_{i - 1}.npz.tmp")
+    for p in (run_dir / "eval").glob("*.tmp"):
+        p.rename(p.with_suffix(""))
+    run = report.load_run(run_dir)
+    assert [i for i, _ in run.stages] == [0, 1] and not any("partial" in n for n in run.notes)

@@ -223,7 +223,7 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
     full = tmp_path / "full"
     assert train_cli.main(args + ["--run-dir", str(full)]) == 0
     for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",
-              "eval/stage_0.npz", "eval/stage_1.npz", "eval/diversity.npz"):
+              "eval/stage_1.npz", "eval/stage_2.npz", "eval/diversity.npz"):
         assert (full / f).is_file(), f
     res_full = json.loads((full / "results.json").read_text())
     assert np.array(res_full["nsd_matrix"]).shape == (2, 2)

@@ -168,7 +168,7 @@ class Checkpoints:
             restored.append(_weak_like(x, y))
         return jax.tree.unflatten(treedef, restored), progress
 
-    def restore_newest_good(self, template, log: Callable[[str], None] = print):
+    def restore_newest_good(self, template, log: Callable[[str], None] = print, set_aside: bool = True):
         """(state, progress, step) of the newest checkpoint that restores, or None if there is none.
 
         A checkpoint that fails to restore (truncated or corrupt files) is named in one line and
@@ -184,7 +184,8 @@ class Checkpoints:
                 older = [s for s in self.steps() if s < step]
                 log(f"checkpoint {self.path(step)} is unreadable ({_first_line(e)}); "
                     + (f"falling back to checkpoint {older[-1]}" if older else "no older checkpoint"))
-                self._set_aside(step)
+                if set_aside:
+                    self._set_aside(step)
         return None
 
     def _set_aside(self, step: int) -> None:

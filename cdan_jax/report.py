@@ -630,14 +630,16 @@ def _restore_state(run: RunData):
         raise _Skip(f"{run.run_dir} has no checkpoints/")
     ckpt = Checkpoints(ck_dir)
     try:
-        step = ckpt.latest()
-        if step is None:
+        if ckpt.latest() is None:
             raise _Skip(f"{ck_dir} holds no checkpoint")
         trainer = Trainer(TrainConfig.from_dict(run.config))
         if [m.name for m in trainer.maze_list] != list(run.maze_names):
             raise _Skip("the config's curriculum does not match the evaluated mazes")
         abstract = jax.eval_shape(trainer.init)  # shapes only: nothing is compiled or allocated
-        state, _ = ckpt.restore(step, abstract)
+        found = ckpt.restore_newest_good(abstract, log=print, set_aside=False)  # the report changes nothing
+        if found is None:
+            raise _Skip(f"{ck_dir} holds no readable checkpoint")
+        state = found[0]
     finally:
         ckpt.close()
     return trainer, state

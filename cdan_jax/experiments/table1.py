@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         write_table(out, found)
         print((out / "table1.md").read_text())
         return 0
-    from cdan_jax.experiment import run_training
+    from cdan_jax.experiment import TrainingInterrupted, run_training
 
     out = Path(args.out)
     algos = [a for a in args.algos.split(",") if a]
@@ -142,7 +142,11 @@ def main(argv=None) -> int:
     results = {}
     for a in algos:
         print(f"=== {a}: {cfgs[a].num_envs} envs x {len(seeds)} seeds, {cfgs[a].stage_steps:,} steps per stage", flush=True)
-        results[a] = run_training(cfgs[a], Path(cfgs[a].run_dir), overwrite=args.overwrite)
+        try:
+            results[a] = run_training(cfgs[a], Path(cfgs[a].run_dir), overwrite=args.overwrite)
+        except TrainingInterrupted as e:
+            print(str(e), file=sys.stderr)
+            return 130
         write_table(out, results)
     print((out / "table1.md").read_text())
     return 0

@@ -243,9 +243,10 @@ def main(argv=None) -> int:
     except TrainingInterrupted as e:
         print(str(e), file=sys.stderr)
         return 130
-    except KeyboardInterrupt:
-        print(f"interrupted without saving (second Ctrl-C); resume from the last checkpoint with: "
-              f"python train.py --resume {run_dir}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the loop began
+        hint = (f"; resume from the last checkpoint (if any) with: python train.py --resume {run_dir}"
+                if (run_dir / "config.json").is_file() else "")
+        print(f"interrupted without saving a checkpoint{hint}", file=sys.stderr)
         return 130
     if res is not None:
         print(f"results: {run_dir / 'results.md'}")

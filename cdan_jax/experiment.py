@@ -458,7 +458,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:
                             for k, v in row.items():
-                                if isinstance(v, float):
+                                # an iteration without a finished episode has no return: no event for it
+                                if isinstance(v, float) and not (k in EPISODE_KEYS and np.isnan(v)):
                                     tb.add_scalar(k, v, row["env_steps"])
                     it += active
                     progress["iteration"] += active

@@ -1,7 +1,7 @@
 """Faults: a kill during a checkpoint save, a corrupt newest checkpoint, Ctrl-C.
 
-Each run is a train.py subprocess on the smoke preset over two mazes, 3 iterations per stage
-(6 in all), no diversity rollout. The subprocesses share the session's persistent XLA cache
+Each run is a train.py subprocess on the smoke preset (shrunk further) over two mazes,
+3 iterations per stage (6 in all), no diversity rollout. The subprocesses share the session's persistent XLA cache
 (tests/conftest.py), so only the first one pays the compiles. The reference is one
 uninterrupted run; a faulted run, once resumed, must write byte-identical metrics.jsonl and
 results.json (seeded runs are deterministic on one device).
@@ -42,8 +42,12 @@ def _env(**extra) -> dict:
 def args(tmp_path_factory) -> list[str]:
     cur = tmp_path_factory.mktemp("faults") / "two.curriculum"
     cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
-    return [sys.executable, "train.py", "--preset", "smoke", "--curriculum", str(cur), "--stage-steps", "960",
-            "--iterations-per-call", "1", "--checkpoint-every", "1", "--diversity-episodes", "0", "--seeds", "5"]
+    # test_trainer's end-to-end run uses the same flags: the two share their compiled programs through
+    # the persistent cache (the diversity rollout, off here, is a program of its own)
+    return [sys.executable, "train.py", "--preset", "smoke", "--curriculum", str(cur), "--num-envs", "8",
+            "--unroll-length", "10", "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40",
+            "--eval-episodes", "2", "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
+            "--hidden-sizes", "16", "--seeds", "3", "--diversity-episodes", "0"]
 
 
 def _run(cmd, **env) -> subprocess.CompletedProcess:

@@ -165,6 +165,11 @@ class Checkpoints:
             y = saved.get(f"leaf_{i:05d}")
             if y is None:
                 y = x if isinstance(x, jax.Array) else jnp.zeros(x.shape, x.dtype)
+            elif getattr(y, "committed", False):
+                # orbax places arrays on a device explicitly ("committed"), a fresh init does not; the
+                # jitted step would otherwise lower to another program (sharding annotations): a compile
+                # that the persistent cache of a fresh run cannot serve. Multi-device runs re-place the state.
+                y = jax.device_put(np.asarray(y))
             restored.append(_weak_like(x, y))
         return jax.tree.unflatten(treedef, restored), progress
 
@@ -439,7 +444,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     t0 = time.time()
                     try:
                         state, m = step_fn(state, data)
-                    except TypeError:  # an input signature the ahead-of-time program does not take
+                    except TypeError as e:  # an input signature the ahead-of-time program does not take
+                        log(f"recompiling the training step (new input signature: {_first_line(e)})")
                         step_fn = trainer.run_chunk
                         state, m = step_fn(state, data)
                     m = _mask_episode_metrics(jax.device_get(m))

@@ -86,7 +86,8 @@ def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, fu
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert re.search(r"resumed .* from checkpoint \d+: stage 2/2 iteration 0/3", r.stdout), r.stdout
     assert "metrics.jsonl: dropped 1 row(s) after iteration 3" in r.stdout
-    assert r.stdout.count("compiling the training step") == 1 and "Traceback" not in r.stderr
+    assert r.stdout.count("compiling the training step") == 1 and "recompiling" not in r.stdout
+    assert "Traceback" not in r.stderr
     _same_as_full(run, full)
 
 

@@ -221,7 +221,8 @@ def main(argv=None) -> int:
         jax.distributed.initialize()
     from cdan_jax.devices import startup_lines
 
-    print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
+    if not args.print_config:  # --print-config prints the JSON alone
+        print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
     from cdan_jax import mazes as mazes_lib
     from cdan_jax.config import check_devices
     from cdan_jax.experiment import TrainingInterrupted, default_run_dir, run_training

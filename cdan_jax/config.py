@@ -317,7 +317,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
                   episode_length=100, eval_episodes=2, eval_steps=60, iterations_per_call=2,
                   checkpoint_every=2, hidden_sizes=(32, 32), disc_hidden=16, de_windows=4, de_updates=1,
-                  buffer_capacity=64, replay_batch=4, buffer_insert=8, diversity_episodes=2),
+                  buffer_capacity=64, replay_batch=4, buffer_insert=8, diversity_episodes=2,
+                  eval_sampled=False),  # one evaluation program, not two: a CPU compile saved
     # the paper / authors where they fit: 8 envs, lr 1e-3, 10 epochs, 1e6 steps per stage. Unrolls are
     # 100 steps (not 2048): the unroll is also the discriminator / self-correction window.
     "paper": dict(num_envs=8, unroll_length=100, num_minibatches=4, update_epochs=10, learning_rate=1e-3,

@@ -219,7 +219,7 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
     args = ["--preset", "smoke", "--curriculum", str(curriculum), "--num-envs", "8", "--unroll-length", "10",
             "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40", "--eval-episodes", "2",
             "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
-            "--hidden-sizes", "16", "--seeds", "3"]
+            "--hidden-sizes", "16", "--seeds", "3", "--eval-sampled", "true"]
     full = tmp_path / "full"
     assert train_cli.main(args + ["--run-dir", str(full)]) == 0
     for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",
@@ -227,6 +227,9 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
         assert (full / f).is_file(), f
     res_full = json.loads((full / "results.json").read_text())
     assert np.array(res_full["nsd_matrix"]).shape == (2, 2)
+    # the sampled-action evaluation beside the mean action's, per stage and maze
+    assert np.array(res_full["nsd_sampled_matrix"]).shape == (2, 2)
+    assert np.isfinite(res_full["average_nsd_sampled_percent"])
     assert len((full / "metrics.jsonl").read_text().splitlines()) == 6  # 3 iterations x 2 stages
 
     # a run killed after 4 iterations (mid stage 2), then resumed

@@ -19,6 +19,7 @@ import datetime as _dt
 import json
 import os
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -78,6 +79,24 @@ class _QuietLogs:
         for lg, level in self._saved:
             lg.setLevel(level)
         return False
+
+
+def _drop_closed_loop_errors() -> None:
+    """After a failed restore, tensorstore's callbacks for the reads still in flight try to post
+    to orbax's event loop, which the failure closed: each prints a "RuntimeError: Event loop is
+    closed" traceback through ``sys.excepthook`` (seen in CI, timing-dependent). Drop exactly
+    those; every other exception still reaches the previous hook."""
+    previous = sys.excepthook
+    if getattr(previous, "_cdan_drops_closed_loop", False):
+        return
+
+    def hook(kind, value, tb):
+        if kind is RuntimeError and str(value) == "Event loop is closed":
+            return
+        previous(kind, value, tb)
+
+    hook._cdan_drops_closed_loop = True
+    sys.excepthook = hook
 
 
 def _weak_like(template_leaf, x):
@@ -186,6 +205,7 @@ class Checkpoints:
                     state, progress = self.restore(step, template)
                 return state, progress, step
             except Exception as e:  # anything orbax / tensorstore / json raise for bad files
+                _drop_closed_loop_errors()
                 older = [s for s in self.steps() if s < step]
                 log(f"checkpoint {self.path(step)} is unreadable ({_first_line(e)}); "
                     + (f"falling back to checkpoint {older[-1]}" if older else "no older checkpoint"))

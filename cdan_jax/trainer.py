@@ -6,24 +6,26 @@ with the stage entering as data (`StageData`: maze sampling weights, learning
 rate schedule, loss weights). The host calls it, then syncs to log, evaluate and
 checkpoint.
 
-One iteration (shapes for one seed; B envs, R replay envs, L = unroll_length):
- 1. (sc) sample R stored windows from the ring buffer; reset R *replay envs* to
-    their stored physics states (same maze and context). The replay envs step in
-    the SAME vmapped batch as the B training envs, so self-correction adds R/B
-    of env work and no sequential latency.
- 2. rollout L steps of B + R envs (`lax.scan`, auto-reset): obs [L, B, O] ...
- 3. GAE on the B training envs (truncation bootstraps from the pre-reset obs).
- 4. PPO: ``update_epochs`` x ``num_minibatches``; a minibatch is B / num_minibatches
+One iteration, `Trainer._iteration` (shapes for one seed; B envs, R replay envs, L = unroll_length),
+is a short list of phases, each returning its own metrics:
+ 1. (sc) `self_correction.prepare_replay`: sample R stored windows from the ring buffer;
+    reset R *replay envs* to their stored physics states (same maze and context). The
+    replay envs step in the SAME vmapped batch as the B training envs, so self-correction
+    adds R/B of env work and no sequential latency.
+ 2. `rollout`: L steps of B + R envs (`lax.scan`, auto-reset) -> `Transition` [L, B + R].
+    GAE and PPO use it time-major; everything on windows (D, self-correction, memory) uses
+    its one batch-major copy [B + R, L] (`Transition.batch_major`).
+ 3. `_ppo_data`: values and GAE on the B training envs (truncation bootstraps from the
+    pre-reset obs).
+ 4. `ppo_update`: ``update_epochs`` x ``num_minibatches``; a minibatch is B / num_minibatches
     whole envs ([L, M] transitions). With a state head the L1 loss of equation 4
     joins each minibatch loss.
- 5. (de / sc) ``de_updates`` discriminator updates on ``de_windows`` rollout
-    windows [W, L, S] of predicted states: the discriminator minimises the cross
-    entropy of the maze label; with DE the policy minimises it too through its
-    predicted states (equation 3). With SC, equation 5 on the replayed windows
-    where the stored return beats the new one: the policy minimises the soft
-    cross-entropy to D(stored real states), the discriminator maximises it.
- 6. (sc) replace the stored windows that the new rollout beat; insert
-    ``buffer_insert`` new windows from the training envs.
+ 5. (de / sc) `discriminator_update`: ``de_updates`` discriminator updates on ``de_windows``
+    rollout windows [W, L, S]: the discriminator minimises the cross entropy of the maze
+    label; with DE the policy minimises it too through its predicted states (equation 3).
+    With SC, equation 5 on the replayed windows where the stored return beats the new one.
+ 6. (sc) `self_correction.update_memory`: replace the stored windows that the new rollout
+    beat; insert ``buffer_insert`` new windows from the training envs.
 """
 
 from __future__ import annotations
@@ -39,11 +41,15 @@ from brax.training.acme import running_statistics
 
 from cdan_jax import buffer as buffer_lib
 from cdan_jax import cdan_losses, mazes as mazes_lib
+from cdan_jax import rollout as rollout_lib
+from cdan_jax import self_correction as sc_lib
 from cdan_jax.config import TrainConfig
 from cdan_jax.discriminator import TrajectoryDiscriminator
 from cdan_jax.env import ContinualAntMaze, EnvConfig
 from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
-from cdan_jax.networks import gaussian_log_prob, make_networks, sample_action
+from cdan_jax.networks import make_networks, sample_action
+from cdan_jax.rollout import Transition
+from cdan_jax.self_correction import memory_replacement  # noqa: F401  (re-exported: tests, probes)
 
 
 @flax.struct.dataclass
@@ -78,6 +84,28 @@ class TrainState:
     key: jax.Array
     iteration: jax.Array  # [] int32, iterations done in total
     window_counter: jax.Array  # [] int32, ids of inserted windows
+
+
+@flax.struct.dataclass
+class WindowBatch:
+    """The training envs' rollout as discriminator windows (one seed; normalised with the rollout's statistics)."""
+
+    obs: jax.Array  # [B, L, O] observations, the state head's input
+    real: jax.Array  # [B, L, S] real next states s_t
+    mask: jax.Array  # [B, L] 1 up to the first episode end
+    labels: jax.Array  # [B] int32 maze index of each window
+
+
+@flax.struct.dataclass
+class ReplayBatch:
+    """Self-correction's inputs: the new rollouts from R stored starts beside the stored windows."""
+
+    obs: jax.Array  # [R, L, O] normalised observations of the new rollout
+    mask: jax.Array  # [R, L] its window mask
+    stored_real: jax.Array  # [R, L, S] the stored window's real states, normalised
+    stored_mask: jax.Array  # [R, L]
+    better: jax.Array  # [R] bool, the stored return beats the new one (eq. 5's condition)
+    valid: jax.Array  # [R] bool, the sampled slot was filled
 
 
 def stage_weights(num_mazes: int, stage: int, distribution: str, mix_weight: float = 0.5) -> np.ndarray:
@@ -140,24 +168,6 @@ def _set_lr(opt_state, lr):
     return (opt_state[0], inner._replace(hyperparams=hp)) + tuple(opt_state[2:])
 
 
-def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rule: str) -> jax.Array:
-    """Which replayed memory windows the new rollout replaces -> [R] bool.
-
-    Args:
-      better: [R] bool, the stored window's return beats the new rollout's (eq. 5's condition).
-      valid: [R] bool, the sampled slot was filled.
-      done: [R, L] the new rollout's episode-end flags.
-      rule: "beaten" (whenever the new rollout is at least as good) | "ended" (the authors' code:
-        also only where the new rollout's episode ended inside the window).
-    """
-    replace = valid & ~better
-    if rule == "ended":
-        replace = replace & jnp.any(done > 0, axis=1)
-    elif rule != "beaten":
-        raise ValueError(f"unknown memory replacement rule {rule!r}")
-    return replace
-
-
 class Trainer:
     """Builds the env, networks and the compiled per-stage step for one `TrainConfig`.
 
@@ -177,12 +187,16 @@ class Trainer:
             ctrl_cost=cfg.ctrl_cost, goal_bonus=cfg.goal_bonus, healthy_reward=cfg.healthy_reward,
             auto_reset=True)
         self.env = ContinualAntMaze(self.maze_list, self.env_config)
+        # the algo's switches, resolved once: a next-state head (and with it the discriminator and
+        # its update phase: every algo but baseline), and R replay envs of self-correction (0: none)
+        self._has_head = cfg.uses_state_head
+        self._replays = cfg.replay_batch if cfg.uses_sc else 0
         self.num_mazes = self.env.num_mazes
         self.num_stages = self.num_mazes
         self.state_size = self.env.disc_observation_size
         self.networks = make_networks(
             self.env.observation_size, self.env.action_size,
-            state_pred_size=self.state_size if cfg.uses_state_head else 0,
+            state_pred_size=self.state_size if self._has_head else 0,
             hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, init_log_std=cfg.init_log_std,
             state_head=cfg.state_head)
         self.discriminator = TrajectoryDiscriminator(num_classes=self.num_mazes, hidden_size=cfg.disc_hidden)
@@ -191,7 +205,6 @@ class Trainer:
         # aux_optimizer="separate": the policy-side DE / self-correction steps on the state head's
         # network get an Adam state of their own; "shared" (authors) steps PPO's (`_subtree_update`)
         self.aux_optimizer = _adam(cfg.max_grad_norm)
-        self.num_replay = cfg.replay_batch if cfg.uses_sc else 0
         self._eval_steps = cfg.eval_steps or cfg.episode_length
         self._eval_programs = {}  # (episodes, steps, layout maze) -> jitted evaluation, built on first use
         self._setup_devices()
@@ -266,14 +279,16 @@ class Trainer:
         return jax.jit(init, out_shardings=shardings)(seeds)
 
     def _example_window(self) -> buffer_lib.Window:
-        L, S, A = self.config.unroll_length, self.state_size, self.env.action_size
+        """A zero window (shapes and dtypes of the memory's rows), through `self_correction.make_windows`."""
+        L, S, O, A = self.config.unroll_length, self.state_size, self.env.observation_size, self.env.action_size
         nq, nv = self.env.mj_model.nq, self.env.mj_model.nv
         z = jnp.zeros
-        return buffer_lib.Window(
-            qpos=z(nq), qvel=z(nv), maze_index=jnp.int32(0), context=z(self.env.context_size),
-            step_count=jnp.int32(0), real_states=z((L, S)), pred_states=z((L, S)), actions=z((L, A)),
-            rewards=z(L), mask=z(L), discounted_return=z(()), window_id=jnp.int32(0),
-            qacc_warmstart=z(nv))
+        starts = dict(qpos=z(nq), qvel=z(nv), maze_index=jnp.int32(0), context=z(self.env.context_size),
+                      step_count=jnp.int32(0), qacc_warmstart=z(nv))
+        steps = Transition(obs=z((L, O)), action=z((L, A)), final_obs=z((L, O)), state_pred=z((L, S)),
+                           **{f: z(L) for f in ("log_prob", "value", "reward", "done", "truncation", "success",
+                                                "fell", "nan", "overflow", "progress")})
+        return sc_lib.make_windows(starts, steps, S, self.config.gamma, jnp.int32(0))
 
     def _init_one(self, seed) -> TrainState:
         cfg = self.config
@@ -285,7 +300,7 @@ class Trainer:
         weights = jnp.asarray(stage_weights(self.num_mazes, 0, cfg.task_distribution, cfg.mix_weight))
         env_state = jax.vmap(self.env.reset_with_weights, in_axes=(0, None))(
             jax.random.split(k_env, cfg.num_envs), weights)
-        capacity = cfg.buffer_capacity if cfg.uses_sc else 1
+        capacity = cfg.buffer_capacity if self._replays else 1
         return TrainState(
             params=params, opt_state=self.optimizer.init(params),
             disc_params=disc_params, disc_opt_state=self.disc_optimizer.init(disc_params),
@@ -359,92 +374,113 @@ class Trainer:
         shapes = jax.eval_shape(lambda t: self._iteration(t, stage)[1], ts)
         return jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
 
-    def _rollout(self, ts: TrainState, env_state, key):
-        """L steps of the (B + R) envs -> final env state and a time-major trajectory dict."""
-        net, env = self.networks, self.env
-
-        def step(carry, k):
-            state = carry
-            obs_n = self._normalize(ts.obs_stats, state.obs)
-            out = net.policy_apply(ts.params["policy"], obs_n)
-            action = sample_action(k, out)
-            log_prob = gaussian_log_prob(out.mean, out.log_std, action)
-            value = net.value_apply(ts.params["value"], obs_n)
-            nxt = jax.vmap(env.step)(state, action)
-            tr = dict(
-                obs=state.obs, action=action, log_prob=log_prob, value=value,
-                reward=nxt.reward, done=nxt.done, truncation=nxt.info["truncation"],
-                final_obs=nxt.info["final_obs"],
-                success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
-                overflow=nxt.metrics["wall/slot_overflow"],
-                progress=nxt.metrics["reward/progress"], ctrl=nxt.metrics["reward/ctrl"],
-            )
-            if net.state_owner is not None:
-                tr["state_pred"] = net.state_apply(ts.params, obs_n)
-            return nxt, tr
-
-        keys = jax.random.split(key, self.config.unroll_length)
-        return jax.lax.scan(step, env_state, keys)
-
     def _iteration(self, ts: TrainState, stage: StageData):
-        cfg, net, env = self.config, self.networks, self.env
-        B, R = cfg.num_envs, self.num_replay
+        """replay set-up -> rollout -> GAE -> PPO -> discriminator / DE / SC -> memory."""
+        cfg = self.config
+        B, R = cfg.num_envs, self._replays
         key, k_roll, k_perm, k_de, k_ins, k_rep, k_rep_env = jax.random.split(ts.key, 7)
         frac = jnp.clip(stage.stage_iteration / jnp.maximum(stage.stage_iterations, 1), 0.0, 1.0)
         lr = stage.learning_rate * jnp.where(cfg.lr_decay, 1.0 - frac, 1.0)
 
-        # ---- training envs sample new episodes from this stage's p(T_i)
-        env_state = ts.env_state
-        env_state = env_state.replace(info={**env_state.info, "maze_weights": jnp.broadcast_to(
-            stage.maze_weights, env_state.info["maze_weights"].shape)})
-        start = env_state  # the windows' start states
+        # the training envs sample new episodes from this stage's p(T_i); their state now is the windows' start
+        start = ts.env_state.replace(info={**ts.env_state.info, "maze_weights": jnp.broadcast_to(
+            stage.maze_weights, ts.env_state.info["maze_weights"].shape)})
+        env_state = start
         if R:
-            rep_idx, stored, rep_valid = buffer_lib.buffer_sample(ts.buffer, k_rep, R)
-            # an empty buffer returns zero rows (qpos with a zero quaternion): replay a
-            # training env's start instead, and keep those rows out of every loss (rep_valid)
-            ps0, info0 = start.pipeline_state, start.info
-            fill = lambda a, b: jnp.where(rep_valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-            src = jnp.arange(R) % B  # R may exceed B (e.g. the paper preset's 8 envs, 64 replays)
-            stored = stored.replace(
-                qpos=fill(stored.qpos, ps0.qpos[src]), qvel=fill(stored.qvel, ps0.qvel[src]),
-                maze_index=fill(stored.maze_index, info0["maze_index"][src]),
-                context=fill(stored.context, info0["context"][src]),
-                step_count=fill(stored.step_count, info0["steps"][src]),
-                qacc_warmstart=fill(stored.qacc_warmstart, ps0.qacc_warmstart[src]))
-            replay_state = jax.vmap(env.reset_from_physics)(
-                stored.qpos, stored.qvel, stored.maze_index, stored.context,
-                jax.random.split(k_rep_env, R), stored.step_count, stored.qacc_warmstart,
-                jnp.broadcast_to(stage.maze_weights, (R, self.num_mazes)))
-            env_state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), env_state, replay_state)
-        final_state, tr = self._rollout(ts, env_state, k_roll)
-        main = jax.tree.map(lambda x: x[:, :B], tr)
-        new_env_state = jax.tree.map(lambda x: x[:B], final_state) if R else final_state
+            replay = sc_lib.prepare_replay(self.env, ts.buffer, start, stage.maze_weights, k_rep, k_rep_env, R)
+            env_state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), start, replay.env_state)
+        final_state, tr = self.rollout(ts, env_state, k_roll)  # [L, B + R]
+        windows = tr.batch_major()  # [B + R, L]: the layout of D, self-correction and the memory
+        train = jax.tree.map(lambda x: x[:, :B], tr)  # GAE and PPO stay time-major
+        train_windows = jax.tree.map(lambda x: x[:B], windows)
+        labels = start.info["maze_index"]  # [B]
+        d_batch = WindowBatch(
+            obs=self._normalize(ts.obs_stats, train_windows.obs),
+            real=self._normalize(ts.obs_stats, train_windows.final_obs)[..., : self.state_size],
+            mask=buffer_lib.window_mask(train_windows.done), labels=labels)
+        metrics = {}
 
-        # ---- values, GAE (rollout-time normalisation, as the log-probs were)
-        obs_n = self._normalize(ts.obs_stats, main["obs"])
-        next_obs_n = self._normalize(ts.obs_stats, main["final_obs"])
-        next_values = net.value_apply(ts.params["value"], next_obs_n)
-        terminations = main["done"] * (1.0 - main["truncation"])
-        state_target = next_obs_n[..., : self.state_size]  # s_t, the real next state (eq. 4)
-        window_mask_main = buffer_lib.window_mask(main["done"].T)  # [B, L]
-        labels_main = start.info["maze_index"]  # [B]
-        real_windows = jnp.swapaxes(state_target, 0, 1)  # [B, L, S]
-        reward = main["reward"]
-        metrics_div = {}
-        if cfg.diversity_reward != 0:  # beyond the paper: the actor is paid for context-typical states
-            _, step_logits = self.discriminator.apply(ts.disc_params, real_windows,
-                                                      method=TrajectoryDiscriminator.per_step)
-            r_div = cdan_losses.diversity_reward(step_logits, labels_main, window_mask_main)  # [B, L]
-            reward = reward + cfg.diversity_reward * r_div.T
-            metrics_div = {"reward/diversity": jnp.mean(r_div)}
-        advantages, returns = compute_gae(reward, main["value"], next_values, terminations,
-                                          main["done"], cfg.gamma, cfg.gae_lambda)
-        obs_stats = running_statistics.update(ts.obs_stats, main["obs"].reshape(-1, main["obs"].shape[-1])) \
+        data, m = self._ppo_data(ts, train, d_batch)
+        metrics.update(m)
+        params, opt_state, m = self.ppo_update(ts.params, _set_lr(ts.opt_state, lr), data, stage, k_perm)
+        metrics.update(m)
+        obs_stats = running_statistics.update(ts.obs_stats, train.obs.reshape(-1, train.obs.shape[-1])) \
             if cfg.normalize_observations else ts.obs_stats
 
-        # ---- PPO epochs x minibatches over whole envs
-        params, opt_state = ts.params, _set_lr(ts.opt_state, lr)
-        M = cfg.minibatch_windows
+        disc_params, disc_opt_state = ts.disc_params, ts.disc_opt_state
+        aux_opt_state = _set_lr(ts.aux_opt_state, lr)
+        r_batch = None
+        if R:
+            rep_windows = jax.tree.map(lambda x: x[B:], windows)
+            replayed = sc_lib.replayed_windows(replay, rep_windows, self.state_size, cfg.gamma)
+            better = cdan_losses.self_correction_mask(
+                replay.stored.discounted_return, replayed.discounted_return, replay.valid)
+            r_batch = ReplayBatch(
+                obs=self._normalize(ts.obs_stats, rep_windows.obs), mask=replayed.mask,
+                stored_real=self._normalize_states(ts.obs_stats, replay.stored.real_states),
+                stored_mask=replay.stored.mask, better=better, valid=replay.valid)
+        if self._has_head:
+            (params, opt_state, aux_opt_state, disc_params, disc_opt_state), m = self.discriminator_update(
+                (params, opt_state, aux_opt_state, disc_params, _set_lr(disc_opt_state, cfg.disc_learning_rate)),
+                d_batch, r_batch, stage, k_de)
+            metrics.update(m)
+
+        buf, counter = ts.buffer, ts.window_counter
+        if R:
+            ins = jax.random.choice(k_ins, B, (cfg.buffer_insert,), replace=False)
+            fresh = sc_lib.make_windows(
+                sc_lib.env_starts(start, ins), jax.tree.map(lambda x: x[ins], train_windows), self.state_size,
+                cfg.gamma, counter + jnp.arange(cfg.buffer_insert, dtype=jnp.int32))
+            buf, m = sc_lib.update_memory(buf, replay, replayed, rep_windows.done, better, fresh, cfg.sc_replace)
+            metrics.update(m)
+            counter = counter + cfg.buffer_insert
+
+        ep_return, m = rollout_lib.episode_metrics(train, ts.episode_return)
+        metrics.update(m)
+        metrics.update({"train/learning_rate": lr,
+                        "train/policy_log_std": jnp.mean(params["policy"]["params"]["log_std"])})
+        ts = ts.replace(
+            params=params, opt_state=opt_state, disc_params=disc_params, disc_opt_state=disc_opt_state,
+            aux_opt_state=aux_opt_state, obs_stats=obs_stats,
+            env_state=jax.tree.map(lambda x: x[:B], final_state) if R else final_state,
+            buffer=buf, episode_return=ep_return, key=key, iteration=ts.iteration + 1, window_counter=counter)
+        return ts, metrics
+
+    # ------------------------------------------------------------------ the phases
+    def rollout(self, ts: TrainState, env_state, key):
+        """L steps of the envs in ``env_state`` (B training + R replay) -> (final env state, Transition [L, N])."""
+        return rollout_lib.rollout(self.networks, self.env, lambda o: self._normalize(ts.obs_stats, o),
+                                   ts.params, env_state, key, self.config.unroll_length)
+
+    def _ppo_data(self, ts: TrainState, train: Transition, d_batch: "WindowBatch"):
+        """Values and GAE of the training envs' rollout [L, B] -> (PPO's data [L, B, ...], metrics).
+
+        Everything is normalised with the rollout-time statistics, as the log-probs were.
+        """
+        cfg, net = self.config, self.networks
+        obs_n = self._normalize(ts.obs_stats, train.obs)
+        next_obs_n = self._normalize(ts.obs_stats, train.final_obs)
+        next_values = net.value_apply(ts.params["value"], next_obs_n)
+        terminations = train.done * (1.0 - train.truncation)  # truncation bootstraps from the pre-reset obs
+        reward, metrics = train.reward, {}
+        if cfg.diversity_reward != 0:  # beyond the paper: the actor is paid for context-typical states
+            _, step_logits = self.discriminator.apply(ts.disc_params, d_batch.real,
+                                                      method=TrajectoryDiscriminator.per_step)
+            r_div = cdan_losses.diversity_reward(step_logits, d_batch.labels, d_batch.mask)  # [B, L]
+            reward = reward + cfg.diversity_reward * r_div.T
+            metrics = {"reward/diversity": jnp.mean(r_div)}
+        advantages, returns = compute_gae(reward, train.value, next_values, terminations,
+                                          train.done, cfg.gamma, cfg.gae_lambda)
+        # target: s_t, the real next state of eq. 4
+        data = dict(obs=obs_n, action=train.action, log_prob=train.log_prob, value=train.value,
+                    adv=advantages, ret=returns, target=next_obs_n[..., : self.state_size])
+        return data, metrics
+
+    def ppo_update(self, params, opt_state, data: dict, stage: StageData, key):
+        """``update_epochs`` x ``num_minibatches`` PPO steps; a minibatch is M whole envs [L, M]
+        of ``data`` [L, B, ...]. With a state head the L1 loss of eq. 4 joins each minibatch's loss.
+        -> (params, opt_state, metrics)."""
+        cfg, net = self.config, self.networks
 
         def minibatch_loss(p, mb):
             batch = PPOBatch(obs=mb["obs"].reshape(-1, mb["obs"].shape[-1]),
@@ -453,7 +489,7 @@ class Trainer:
                              advantages=mb["adv"].reshape(-1), returns=mb["ret"].reshape(-1))
             loss, metrics = ppo_loss(p["policy"], p["value"], net, batch, clip_eps=cfg.clip_eps,
                                      value_coef=cfg.value_coef, entropy_coef=stage.entropy_coef)
-            if cfg.uses_state_head:
+            if self._has_head:
                 pred = net.state_apply(p, mb["obs"])
                 l1 = cdan_losses.state_prediction_loss(pred, mb["target"], jnp.ones(pred.shape[:-1]),
                                                        cfg.state_loss_reduction)
@@ -461,157 +497,96 @@ class Trainer:
                 metrics = {**metrics, "state_l1": l1}
             return loss, metrics
 
-        data = dict(obs=obs_n, action=main["action"], log_prob=main["log_prob"], value=main["value"],
-                    adv=advantages, ret=returns, target=state_target)
+        def minibatch_step(carry, idx):
+            params, opt_state = carry
+            mb = jax.tree.map(lambda x: x[:, idx], data)
+            grads, metrics = jax.grad(minibatch_loss, has_aux=True)(params, mb)
+            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), metrics
 
         def epoch(carry, k):
-            params, opt_state = carry
-            perm = jax.random.permutation(k, B).reshape(cfg.num_minibatches, M)
+            perm = jax.random.permutation(k, cfg.num_envs).reshape(cfg.num_minibatches, cfg.minibatch_windows)
+            return jax.lax.scan(minibatch_step, carry, perm)
 
-            def mb_step(carry, idx):
-                params, opt_state = carry
-                mb = jax.tree.map(lambda x: x[:, idx], data)
-                grads, metrics = jax.grad(minibatch_loss, has_aux=True)(params, mb)
-                updates, opt_state = self.optimizer.update(grads, opt_state, params)
-                return (optax.apply_updates(params, updates), opt_state), metrics
+        (params, opt_state), metrics = jax.lax.scan(
+            epoch, (params, opt_state), jax.random.split(key, cfg.update_epochs))
+        return params, opt_state, {f"ppo/{k}": v.mean() for k, v in metrics.items()}
 
-            return jax.lax.scan(mb_step, (params, opt_state), perm)
+    def discriminator_update(self, carry, d_batch: "WindowBatch", r_batch: "ReplayBatch | None",
+                             stage: StageData, key):
+        """``de_updates`` steps, each on ``de_windows`` windows [W, L] of the training envs.
 
-        (params, opt_state), ppo_metrics = jax.lax.scan(
-            epoch, (params, opt_state), jax.random.split(k_perm, cfg.update_epochs))
-        metrics = {f"ppo/{k}": v.mean() for k, v in ppo_metrics.items()}
-        metrics.update(metrics_div)
+        The discriminator minimises the cross entropy of the maze label; with DE the state head
+        minimises it too through its predicted states (eq. 3). With replays (``r_batch``),
+        eq. 5 where the stored return beats the new one: ``sc_loss`` hidden_l2 pulls D's LSTM
+        states on the new predicted window toward those on the stored real one; soft_label is
+        the soft cross entropy to D(stored real states), which D maximises.
 
-        # ---- discriminator, DE (eq. 3) and self-correction (eq. 5)
-        disc_params, disc_opt_state, buf = ts.disc_params, ts.disc_opt_state, ts.buffer
-        aux_opt_state = _set_lr(ts.aux_opt_state, lr)
-        if R:
-            rep = jax.tree.map(lambda x: jnp.swapaxes(x[:, B:], 0, 1), tr)  # [R, L, ...]
-            rep_mask = buffer_lib.window_mask(rep["done"])
-            new_return = buffer_lib.discounted_return(rep["reward"], rep_mask, cfg.gamma)
-            better = cdan_losses.self_correction_mask(stored.discounted_return, new_return, rep_valid)
-            replaced = memory_replacement(better, rep_valid, rep["done"], cfg.sc_replace)
-            rep_obs_n = self._normalize(ts.obs_stats, rep["obs"])
-            stored_real_n = self._normalize_states(ts.obs_stats, stored.real_states)
-        if cfg.uses_discriminator:
-            disc_opt_state = _set_lr(disc_opt_state, cfg.disc_learning_rate)
-            D = self.discriminator
-            per_step = cfg.disc_loss == "per_step"
+        carry: (params, opt_state, aux_opt_state, disc_params, disc_opt_state) -> (carry, metrics).
+        """
+        cfg, net, D = self.config, self.networks, self.discriminator
+        owner = net.state_owner
+        per_step = cfg.disc_loss == "per_step"
 
-            def class_loss(dp, states, mask, labels):
-                """D's classification loss on windows [W, L, S] (the disc_loss variant)."""
-                if per_step:
-                    _, logits = D.apply(dp, states, method=TrajectoryDiscriminator.per_step)
-                    return cdan_losses.per_step_diversity_loss(logits, labels, mask, clip=cfg.disc_loss_clip)
-                return cdan_losses.diversity_loss(D.apply(dp, states, mask), labels, clip=cfg.disc_loss_clip)
+        def class_loss(dp, states, mask, labels):
+            """D's classification loss on windows [W, L, S] (the disc_loss variant)."""
+            if per_step:
+                _, logits = D.apply(dp, states, method=TrajectoryDiscriminator.per_step)
+                return cdan_losses.per_step_diversity_loss(logits, labels, mask, clip=cfg.disc_loss_clip)
+            return cdan_losses.diversity_loss(D.apply(dp, states, mask), labels, clip=cfg.disc_loss_clip)
 
-            def de_losses(p, dp, idx):
-                mask, labels = window_mask_main[idx], labels_main[idx]
-                # predicted states of W windows under the current state head: [W, L, S]
-                pred = net.state_apply(p, jnp.swapaxes(obs_n[:, idx], 0, 1))
-                # the discriminator's own loss, on real or (held fixed) predicted windows
-                d_in = real_windows[idx] if cfg.disc_input == "real" else jax.lax.stop_gradient(pred)
-                d_loss, d_metrics = class_loss(dp, d_in, mask, labels)
-                dp_sg = jax.lax.stop_gradient(dp)
-                pol_loss = jnp.zeros(())
-                if cfg.uses_de:  # the state head maximises log D too, through its predicted states
-                    pol_de, _ = class_loss(dp_sg, pred, mask, labels)
-                    pol_loss = pol_loss + stage.de_weight * pol_de
-                sc_metrics = {}
-                if R:
-                    new_pred = net.state_apply(p, rep_obs_n)  # [R, L, S]
-                    if cfg.sc_loss == "hidden_l2":  # authors: pull D's LSTM states toward the stored window's
-                        h_stored, _ = D.apply(dp_sg, stored_real_n, method=TrajectoryDiscriminator.per_step)
-                        h_new, _ = D.apply(dp_sg, new_pred, method=TrajectoryDiscriminator.per_step)
-                        sc_term, sc_metrics = cdan_losses.hidden_state_correction_loss(
-                            h_stored, h_new, stored.mask, rep_mask, better & rep_valid)
-                    else:  # the paper's eq. 5: D(tau') as a soft label; D maximises what the policy minimises
-                        p_label = D.apply(dp_sg, stored_real_n, stored.mask)
-                        sc_term, sc_metrics = cdan_losses.self_correction_loss(
-                            p_label, D.apply(dp_sg, new_pred, rep_mask), better, rep_valid)
-                        soft_disc, _ = cdan_losses.self_correction_loss(
-                            p_label, D.apply(dp, jax.lax.stop_gradient(new_pred), rep_mask), better, rep_valid)
-                        d_loss = d_loss - stage.sc_disc_weight * soft_disc  # min over phi of eq. 5
-                    pol_loss = pol_loss + stage.sc_weight * sc_term
-                return pol_loss + d_loss, {**d_metrics, **sc_metrics}
+        def correction_loss(p, dp, dp_sg):
+            """Eq. 5 on the replayed windows -> (policy-side term, discriminator-side term, metrics)."""
+            new_pred = net.state_apply(p, r_batch.obs)  # [R, L, S]
+            if cfg.sc_loss == "hidden_l2":  # authors: pull D's LSTM states toward the stored window's
+                h_stored, _ = D.apply(dp_sg, r_batch.stored_real, method=TrajectoryDiscriminator.per_step)
+                h_new, _ = D.apply(dp_sg, new_pred, method=TrajectoryDiscriminator.per_step)
+                term, metrics = cdan_losses.hidden_state_correction_loss(
+                    h_stored, h_new, r_batch.stored_mask, r_batch.mask, r_batch.better & r_batch.valid)
+                return term, jnp.zeros(()), metrics
+            # the paper's eq. 5: D(tau') as a soft label; D maximises what the policy minimises
+            p_label = D.apply(dp_sg, r_batch.stored_real, r_batch.stored_mask)
+            term, metrics = cdan_losses.self_correction_loss(
+                p_label, D.apply(dp_sg, new_pred, r_batch.mask), r_batch.better, r_batch.valid)
+            soft_disc, _ = cdan_losses.self_correction_loss(
+                p_label, D.apply(dp, jax.lax.stop_gradient(new_pred), r_batch.mask), r_batch.better, r_batch.valid)
+            return term, soft_disc, metrics
 
-            owner = net.state_owner
-            touches_head = cfg.uses_de or bool(R)
+        def loss(p, dp, idx):
+            mask, labels = d_batch.mask[idx], d_batch.labels[idx]
+            pred = net.state_apply(p, d_batch.obs[idx])  # predicted states of W windows: [W, L, S]
+            # the discriminator's own loss, on real or (held fixed) predicted windows
+            d_in = d_batch.real[idx] if cfg.disc_input == "real" else jax.lax.stop_gradient(pred)
+            d_loss, metrics = class_loss(dp, d_in, mask, labels)
+            dp_sg = jax.lax.stop_gradient(dp)
+            pol_loss = jnp.zeros(())
+            if cfg.uses_de:  # the state head maximises log D too, through its predicted states
+                pol_de, _ = class_loss(dp_sg, pred, mask, labels)
+                pol_loss = pol_loss + stage.de_weight * pol_de
+            if r_batch is not None:
+                sc_term, soft_disc, sc_metrics = correction_loss(p, dp, dp_sg)
+                if cfg.sc_loss != "hidden_l2":
+                    d_loss = d_loss - stage.sc_disc_weight * soft_disc  # min over phi of eq. 5
+                pol_loss = pol_loss + stage.sc_weight * sc_term
+                metrics = {**metrics, **sc_metrics}
+            return pol_loss + d_loss, metrics
 
-            def de_step(carry, k):
-                params, opt_state, aux, dp, dopt = carry
-                idx = jax.random.choice(k, B, (cfg.de_windows,), replace=False)
-                (g_pol, g_disc), m = jax.grad(de_losses, argnums=(0, 1), has_aux=True)(params, dp, idx)
-                if touches_head:  # only the state head's network has a gradient here
-                    if cfg.aux_optimizer == "shared":
-                        params, opt_state = _subtree_update(self.optimizer, g_pol, opt_state, params, owner)
-                    else:
-                        upd, aux = self.aux_optimizer.update(g_pol[owner], aux, params[owner])
-                        params = {**params, owner: optax.apply_updates(params[owner], upd)}
-                    m = {**m, "aux_grad_norm": optax.tree_utils.tree_norm(g_pol[owner])}
-                dupd, dopt = self.disc_optimizer.update(g_disc, dopt, dp)
-                return (params, opt_state, aux, optax.apply_updates(dp, dupd), dopt), m
+        def step(carry, k):
+            params, opt_state, aux, dp, dopt = carry
+            idx = jax.random.choice(k, cfg.num_envs, (cfg.de_windows,), replace=False)
+            (g_pol, g_disc), m = jax.grad(loss, argnums=(0, 1), has_aux=True)(params, dp, idx)
+            # only the state head's network has a policy-side gradient here
+            if cfg.aux_optimizer == "shared":
+                params, opt_state = _subtree_update(self.optimizer, g_pol, opt_state, params, owner)
+            else:
+                upd, aux = self.aux_optimizer.update(g_pol[owner], aux, params[owner])
+                params = {**params, owner: optax.apply_updates(params[owner], upd)}
+            m = {**m, "aux_grad_norm": optax.tree_utils.tree_norm(g_pol[owner])}
+            dupd, dopt = self.disc_optimizer.update(g_disc, dopt, dp)
+            return (params, opt_state, aux, optax.apply_updates(dp, dupd), dopt), m
 
-            (params, opt_state, aux_opt_state, disc_params, disc_opt_state), de_metrics = jax.lax.scan(
-                de_step, (params, opt_state, aux_opt_state, disc_params, disc_opt_state),
-                jax.random.split(k_de, cfg.de_updates))
-            metrics.update({f"disc/{k}": v.mean() for k, v in de_metrics.items()})
-
-        # ---- ring buffer: replace beaten entries, insert new windows
-        counter = ts.window_counter
-        if R:
-            new_windows = stored.replace(
-                real_states=rep["final_obs"][..., : self.state_size],
-                pred_states=rep["state_pred"], actions=rep["action"], rewards=rep["reward"],
-                mask=rep_mask, discounted_return=new_return)
-            buf = buffer_lib.buffer_replace(buf, rep_idx, new_windows, replaced)
-            ins = jax.random.choice(k_ins, B, (cfg.buffer_insert,), replace=False)
-            ps = start.pipeline_state
-            fresh = buffer_lib.Window(
-                qpos=ps.qpos[ins], qvel=ps.qvel[ins], maze_index=start.info["maze_index"][ins],
-                context=start.info["context"][ins], step_count=start.info["steps"][ins],
-                real_states=jnp.swapaxes(main["final_obs"][:, ins, : self.state_size], 0, 1),
-                pred_states=jnp.swapaxes(main["state_pred"][:, ins], 0, 1),
-                actions=jnp.swapaxes(main["action"][:, ins], 0, 1),
-                rewards=jnp.swapaxes(main["reward"][:, ins], 0, 1),
-                mask=window_mask_main[ins],
-                discounted_return=buffer_lib.discounted_return(
-                    jnp.swapaxes(main["reward"][:, ins], 0, 1), window_mask_main[ins], cfg.gamma),
-                window_id=counter + jnp.arange(cfg.buffer_insert, dtype=jnp.int32),
-                qacc_warmstart=ps.qacc_warmstart[ins])
-            buf = buffer_lib.buffer_insert(buf, fresh)
-            counter = counter + cfg.buffer_insert
-            metrics.update({"sc/rate": jnp.sum(better) / jnp.maximum(jnp.sum(rep_valid), 1),
-                            "sc/replaced": jnp.sum(replaced).astype(jnp.float32),
-                            "sc/buffer_size": buf.size.astype(jnp.float32),
-                            "sc/new_return": jnp.mean(new_return),
-                            "sc/stored_return": jnp.mean(stored.discounted_return)})
-
-        # ---- episode statistics of the training envs
-        def ep_step(acc, x):
-            r, d = x
-            acc = acc + r
-            return acc * (1.0 - d), acc * d
-
-        ep_return, finished = jax.lax.scan(ep_step, ts.episode_return, (main["reward"], main["done"]))
-        n_done = jnp.sum(main["done"])
-        metrics.update({
-            "episode/return": jnp.sum(finished) / jnp.maximum(n_done, 1.0),
-            "episode/count": n_done,
-            "episode/success": jnp.sum(main["success"]) / jnp.maximum(n_done, 1.0),
-            "episode/fell": jnp.sum(main["fell"]) / jnp.maximum(n_done, 1.0),
-            "env/nan_steps": jnp.sum(main["nan"]),
-            "env/slot_overflow": jnp.mean(main["overflow"]),
-            "env/reward_per_step": jnp.mean(main["reward"]),
-            "env/progress_per_step": jnp.mean(main["progress"]),
-            "train/learning_rate": lr,
-            "train/policy_log_std": jnp.mean(params["policy"]["params"]["log_std"]),
-        })
-        ts = ts.replace(params=params, opt_state=opt_state, disc_params=disc_params,
-                        disc_opt_state=disc_opt_state, aux_opt_state=aux_opt_state, obs_stats=obs_stats, env_state=new_env_state,
-                        buffer=buf, episode_return=ep_return, key=key,
-                        iteration=ts.iteration + 1, window_counter=counter)
-        return ts, metrics
+        carry, metrics = jax.lax.scan(step, carry, jax.random.split(key, cfg.de_updates))
+        return carry, {f"disc/{k}": v.mean() for k, v in metrics.items()}
 
     def _normalize_states(self, stats, states):
         """Normalise raw discriminator states [..., S] with the obs statistics' first S entries."""

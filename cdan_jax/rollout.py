@@ -1,0 +1,95 @@
+"""The trainer's rollout: L steps of a vmapped env batch under the current policy -> `Transition`."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from cdan_jax.networks import Networks, gaussian_log_prob, sample_action
+
+
+@flax.struct.dataclass
+class Transition:
+    """A rollout of N envs. Time-major ``[L, N, ...]`` as it leaves `rollout`; `batch_major`
+    gives the windows' layout ``[N, L, ...]`` (buffer, discriminator, self-correction).
+
+    ``obs`` is the observation the action was taken on; ``final_obs`` the next observation
+    before any auto-reset (the real next state s_t of eq. 4, GAE's truncation bootstrap).
+    """
+
+    obs: jax.Array  # [L, N, O] raw (unnormalised)
+    action: jax.Array  # [L, N, A]
+    log_prob: jax.Array  # [L, N]
+    value: jax.Array  # [L, N]
+    reward: jax.Array  # [L, N]
+    done: jax.Array  # [L, N]
+    truncation: jax.Array  # [L, N]
+    final_obs: jax.Array  # [L, N, O] raw
+    success: jax.Array  # [L, N]
+    fell: jax.Array  # [L, N]
+    nan: jax.Array  # [L, N]
+    overflow: jax.Array  # [L, N] wall-slot overflow
+    progress: jax.Array  # [L, N] progress reward
+    state_pred: Optional[jax.Array] = None  # [L, N, S] the state head's prediction (None: no head)
+
+    def envs(self, index) -> "Transition":
+        """The envs ``index`` (a slice or an index array) of a time-major rollout."""
+        return jax.tree.map(lambda x: x[:, index], self)
+
+    def batch_major(self) -> "Transition":
+        """[L, N, ...] -> [N, L, ...]."""
+        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), self)
+
+
+def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array], params: Any,
+            env_state, key: jax.Array, length: int):
+    """``length`` steps of the envs in ``env_state`` (auto-reset) -> (final env state, Transition [L, N]).
+
+    Actions are sampled from the policy on ``normalize(obs)`` (the rollout-time statistics,
+    which PPO's log-prob ratio and the values must then reuse).
+    """
+
+    def step(state, k):
+        obs_n = normalize(state.obs)
+        out = networks.policy_apply(params["policy"], obs_n)
+        action = sample_action(k, out)
+        nxt = jax.vmap(env.step)(state, action)
+        tr = Transition(
+            obs=state.obs, action=action, log_prob=gaussian_log_prob(out.mean, out.log_std, action),
+            value=networks.value_apply(params["value"], obs_n),
+            reward=nxt.reward, done=nxt.done, truncation=nxt.info["truncation"],
+            final_obs=nxt.info["final_obs"],
+            success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
+            overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics["reward/progress"],
+            state_pred=None if networks.state_owner is None else networks.state_apply(params, obs_n))
+        return nxt, tr
+
+    return jax.lax.scan(step, env_state, jax.random.split(key, length))
+
+
+def episode_metrics(tr: Transition, episode_return: jax.Array):
+    """Episode statistics of a time-major rollout -> (running return [N] after it, metrics).
+
+    ``episode_return`` [N] is each env's undiscounted return so far in its current episode.
+    """
+
+    def ep_step(acc, x):
+        r, d = x
+        acc = acc + r
+        return acc * (1.0 - d), acc * d
+
+    ep_return, finished = jax.lax.scan(ep_step, episode_return, (tr.reward, tr.done))
+    n_done = jnp.sum(tr.done)
+    return ep_return, {
+        "episode/return": jnp.sum(finished) / jnp.maximum(n_done, 1.0),
+        "episode/count": n_done,
+        "episode/success": jnp.sum(tr.success) / jnp.maximum(n_done, 1.0),
+        "episode/fell": jnp.sum(tr.fell) / jnp.maximum(n_done, 1.0),
+        "env/nan_steps": jnp.sum(tr.nan),
+        "env/slot_overflow": jnp.mean(tr.overflow),
+        "env/reward_per_step": jnp.mean(tr.reward),
+        "env/progress_per_step": jnp.mean(tr.progress),
+    }

@@ -80,7 +80,6 @@ class Scene:
     slots_per_sphere: int  # "nearest": M (the torso's); "union": num_slots (shared); "none": 0
     slot_geom_ids: np.ndarray  # int [num_slots]
     sphere_geom_ids: np.ndarray  # int [5] torso + feet, order of WALL_SPHERES
-    torso_body_id: int
     init_qpos: np.ndarray  # [nq] brax's init_qpos (torso at the origin, z 0.55)
     # "nearest": slots owned by each sphere of WALL_SPHERES (torso M, feet foot_slots or M)
     sphere_slot_counts: tuple[int, ...] = ()
@@ -192,7 +191,6 @@ def build_scene(
         ),
         slot_geom_ids=np.array([gid(n) for n in slot_names], dtype=np.int32),
         sphere_geom_ids=np.array([gid(n) for n in WALL_SPHERES], dtype=np.int32),
-        torso_body_id=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso"),
         init_qpos=init_qpos,
         sphere_slot_counts=counts if wall_mode == "nearest" else (),
     )

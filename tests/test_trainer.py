@@ -23,6 +23,7 @@ from cdan_jax.discriminator import TrajectoryDiscriminator
 from cdan_jax.experiment import Checkpoints, continual_metrics, run_training
 from cdan_jax.mazes import MAZES_DIR
 from cdan_jax.networks import make_networks
+from cdan_jax.self_correction import Replay, update_memory
 from cdan_jax.trainer import Trainer, stage_weights
 
 
@@ -108,9 +109,11 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     valid = jnp.array([True, True, True, False])
     better = cdan_losses.self_correction_mask(stored_ret, new_ret, valid)
     np.testing.assert_array_equal(better, [True, False, False, False])
-    replaced = valid & ~better
     new = batch.replace(discounted_return=new_ret, window_id=jnp.arange(4, dtype=jnp.int32) + 100)
-    buf = buffer_lib.buffer_replace(buf, jnp.arange(4), new, replaced)
+    replay = Replay(slots=jnp.arange(4), stored=batch, valid=valid, env_state=None)
+    buf, m_sc = update_memory(buf, replay, new, jnp.zeros((4, L)), better, jax.tree.map(lambda x: x[:0], batch),
+                              "beaten")
+    assert float(m_sc["sc/replaced"]) == 2
     np.testing.assert_array_equal(buf.data.window_id, [0, 101, 102, 3])
     np.testing.assert_allclose(buf.data.discounted_return, [5.0, 2.0, 3.0, 2.0])
     # the policy-side loss only sees the "stored better" window

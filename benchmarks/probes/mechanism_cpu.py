@@ -49,15 +49,15 @@ def measure(head: str, reduction: str, num_envs: int, iterations: int, curriculu
     ts, _ = tr.run_chunk(ts, tr.stage_data(1))  # a few iterations on stage 2 (line + corner1)
     ts1 = jax.tree.map(lambda x: x[0], ts)  # seed 0
     net = tr.networks
-    _, trj = jax.jit(tr._rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
-    obs_n = tr._normalize(ts1.obs_stats, trj["obs"])
-    next_n = tr._normalize(ts1.obs_stats, trj["final_obs"])
+    _, trj = jax.jit(tr.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
+    obs_n = tr._normalize(ts1.obs_stats, trj.obs)
+    next_n = tr._normalize(ts1.obs_stats, trj.final_obs)
     nv = net.value_apply(ts1.params["value"], next_n)
-    term = trj["done"] * (1 - trj["truncation"])
-    adv, ret = compute_gae(trj["reward"], trj["value"], nv, term, trj["done"], cfg.gamma, cfg.gae_lambda)
+    term = trj.done * (1 - trj.truncation)
+    adv, ret = compute_gae(trj.reward, trj.value, nv, term, trj.done, cfg.gamma, cfg.gae_lambda)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    batch = PPOBatch(obs=flat(obs_n), actions=flat(trj["action"]), log_probs=flat(trj["log_prob"]),
-                     values=flat(trj["value"]), advantages=flat(adv), returns=flat(ret))
+    batch = PPOBatch(obs=flat(obs_n), actions=flat(trj.action), log_probs=flat(trj.log_prob),
+                     values=flat(trj.value), advantages=flat(adv), returns=flat(ret))
     target = flat(next_n[..., : tr.state_size])
     p = ts1.params
 

@@ -393,11 +393,10 @@ class Trainer:
         windows = tr.batch_major()  # [B + R, L]: the layout of D, self-correction and the memory
         train = jax.tree.map(lambda x: x[:, :B], tr)  # GAE and PPO stay time-major
         train_windows = jax.tree.map(lambda x: x[:B], windows)
-        labels = start.info["maze_index"]  # [B]
         d_batch = WindowBatch(
             obs=self._normalize(ts.obs_stats, train_windows.obs),
             real=self._normalize(ts.obs_stats, train_windows.final_obs)[..., : self.state_size],
-            mask=buffer_lib.window_mask(train_windows.done), labels=labels)
+            mask=buffer_lib.window_mask(train_windows.done), labels=start.info["maze_index"])
         metrics = {}
 
         data, m = self._ppo_data(ts, train, d_batch)
@@ -412,13 +411,7 @@ class Trainer:
         r_batch = None
         if R:
             rep_windows = jax.tree.map(lambda x: x[B:], windows)
-            replayed = sc_lib.replayed_windows(replay, rep_windows, self.state_size, cfg.gamma)
-            better = cdan_losses.self_correction_mask(
-                replay.stored.discounted_return, replayed.discounted_return, replay.valid)
-            r_batch = ReplayBatch(
-                obs=self._normalize(ts.obs_stats, rep_windows.obs), mask=replayed.mask,
-                stored_real=self._normalize_states(ts.obs_stats, replay.stored.real_states),
-                stored_mask=replay.stored.mask, better=better, valid=replay.valid)
+            replayed, r_batch = self._replay_batch(ts, replay, rep_windows)
         if self._has_head:
             (params, opt_state, aux_opt_state, disc_params, disc_opt_state), m = self.discriminator_update(
                 (params, opt_state, aux_opt_state, disc_params, _set_lr(disc_opt_state, cfg.disc_learning_rate)),
@@ -431,7 +424,8 @@ class Trainer:
             fresh = sc_lib.make_windows(
                 sc_lib.env_starts(start, ins), jax.tree.map(lambda x: x[ins], train_windows), self.state_size,
                 cfg.gamma, counter + jnp.arange(cfg.buffer_insert, dtype=jnp.int32))
-            buf, m = sc_lib.update_memory(buf, replay, replayed, rep_windows.done, better, fresh, cfg.sc_replace)
+            buf, m = sc_lib.update_memory(buf, replay, replayed, rep_windows.done, r_batch.better, fresh,
+                                          cfg.sc_replace)
             metrics.update(m)
             counter = counter + cfg.buffer_insert
 
@@ -452,7 +446,7 @@ class Trainer:
         return rollout_lib.rollout(self.networks, self.env, lambda o: self._normalize(ts.obs_stats, o),
                                    ts.params, env_state, key, self.config.unroll_length)
 
-    def _ppo_data(self, ts: TrainState, train: Transition, d_batch: "WindowBatch"):
+    def _ppo_data(self, ts: TrainState, train: Transition, d_batch: WindowBatch):
         """Values and GAE of the training envs' rollout [L, B] -> (PPO's data [L, B, ...], metrics).
 
         Everything is normalised with the rollout-time statistics, as the log-probs were.
@@ -475,6 +469,16 @@ class Trainer:
         data = dict(obs=obs_n, action=train.action, log_prob=train.log_prob, value=train.value,
                     adv=advantages, ret=returns, target=next_obs_n[..., : self.state_size])
         return data, metrics
+
+    def _replay_batch(self, ts: TrainState, replay: sc_lib.Replay, rep_windows: Transition):
+        """The replay envs' rollout [R, L] -> (its memory windows, self-correction's `ReplayBatch`)."""
+        replayed = sc_lib.replayed_windows(replay, rep_windows, self.state_size, self.config.gamma)
+        better = cdan_losses.self_correction_mask(
+            replay.stored.discounted_return, replayed.discounted_return, replay.valid)
+        return replayed, ReplayBatch(
+            obs=self._normalize(ts.obs_stats, rep_windows.obs), mask=replayed.mask,
+            stored_real=self._normalize_states(ts.obs_stats, replay.stored.real_states),
+            stored_mask=replay.stored.mask, better=better, valid=replay.valid)
 
     def ppo_update(self, params, opt_state, data: dict, stage: StageData, key):
         """``update_epochs`` x ``num_minibatches`` PPO steps; a minibatch is M whole envs [L, M]
@@ -512,7 +516,7 @@ class Trainer:
             epoch, (params, opt_state), jax.random.split(key, cfg.update_epochs))
         return params, opt_state, {f"ppo/{k}": v.mean() for k, v in metrics.items()}
 
-    def discriminator_update(self, carry, d_batch: "WindowBatch", r_batch: "ReplayBatch | None",
+    def discriminator_update(self, carry, d_batch: WindowBatch, r_batch: ReplayBatch | None,
                              stage: StageData, key):
         """``de_updates`` steps, each on ``de_windows`` windows [W, L] of the training envs.
 

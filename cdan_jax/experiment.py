@@ -82,21 +82,22 @@ class _QuietLogs:
 
 
 def _drop_closed_loop_errors() -> None:
-    """After a failed restore, tensorstore's callbacks for the reads still in flight try to post
-    to orbax's event loop, which the failure closed: each prints a "RuntimeError: Event loop is
-    closed" traceback through ``sys.excepthook`` (seen in CI, timing-dependent). Drop exactly
-    those; every other exception still reaches the previous hook."""
-    previous = sys.excepthook
+    """Before restore attempts that may fail: when orbax's read of a truncated checkpoint fails,
+    tensorstore's callbacks for the reads still in flight try to post to orbax's event loop, which
+    the failure closed, and each "RuntimeError: Event loop is closed" goes to
+    ``sys.unraisablehook`` (hundreds of traceback lines on stderr; seen in CI). Drop exactly
+    those; every other unraisable exception still reaches the previous hook."""
+    previous = sys.unraisablehook
     if getattr(previous, "_cdan_drops_closed_loop", False):
         return
 
-    def hook(kind, value, tb):
-        if kind is RuntimeError and str(value) == "Event loop is closed":
+    def hook(u):
+        if isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed":
             return
-        previous(kind, value, tb)
+        previous(u)
 
     hook._cdan_drops_closed_loop = True
-    sys.excepthook = hook
+    sys.unraisablehook = hook
 
 
 def _weak_like(template_leaf, x):
@@ -199,13 +200,13 @@ class Checkpoints:
         moved to ``checkpoints.corrupt/`` next to the checkpoint directory (so that it neither
         shadows nor, through max_to_keep, deletes the good ones), and the previous one is tried.
         """
+        _drop_closed_loop_errors()
         for step in reversed(self.steps()):
             try:
                 with _QuietLogs():
                     state, progress = self.restore(step, template)
                 return state, progress, step
             except Exception as e:  # anything orbax / tensorstore / json raise for bad files
-                _drop_closed_loop_errors()
                 older = [s for s in self.steps() if s < step]
                 log(f"checkpoint {self.path(step)} is unreadable ({_first_line(e)}); "
                     + (f"falling back to checkpoint {older[-1]}" if older else "no older checkpoint"))

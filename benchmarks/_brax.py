@@ -23,7 +23,7 @@ import jax
 
 from cdan_jax.compat import ensure_device_put_replicated
 
-# brax's documented ant settings (brax's training colab / README table; CAM.md): the same
+# brax's documented ant settings (brax's training colab / README table): the same
 # numbers `train_throughput.py --brax` used on brax's own ant.
 BRAX_ANT_PPO = dict(
     num_timesteps=50_000_000, num_evals=10, reward_scaling=10, episode_length=1000,

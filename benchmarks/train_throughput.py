@@ -87,7 +87,7 @@ def time_env_only(tr: Trainer, calls: int) -> dict:
 
 
 def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
-    """brax's PPO on brax's ant (CAM.md's settings), timed after its first evaluation."""
+    """brax's PPO on brax's ant (its documented ant settings), timed after its first evaluation."""
     if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14 still calls it
         jax.device_put_replicated = lambda x, devices: jax.device_put(
             jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x), devices[0])
@@ -109,7 +109,7 @@ def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
     (s1, t1, _), (s2, t2, r2) = times[1], times[-1]
     return {"env_steps_per_s_after_first_eval": (s2 - s1) / (t2 - t1), "total_s": total,
             "num_timesteps": num_timesteps, "final_eval_return": r2,
-            "settings": "unroll 5, batch 2048, 32 minibatches, 4 updates/batch (CAM.md)"}
+            "settings": "unroll 5, batch 2048, 32 minibatches, 4 updates/batch (brax's ant settings)"}
 
 
 def main(argv=None):

@@ -2,8 +2,8 @@
 
 The memory of the paper (Algorithm 1, ``M <- M u {tau}``) holds fixed-length windows of
 experience together with the physics state at the window's first step, so that a second set of
-envs can be reset to exactly that state and the current policy rolled out from it (CAM.md,
-"Training settings": 10000 windows, 100 steps each, 64 sampled per update).
+envs can be reset to exactly that state and the current policy rolled out from it (the
+authors' code, ``cppo2/memory.py``: 10000 windows, 100 steps each, 64 sampled per update).
 
 Everything here is a pure function of pytrees with static shapes: no host syncs, no Python
 branching on array values, so every function can be called inside the trainer's jitted update.

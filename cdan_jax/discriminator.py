@@ -3,7 +3,7 @@
 D_phi recovers the task context from a window of (predicted or real) states: an LSTM runs over
 the window, a dense layer maps each step's hidden state to class logits, and the per-step
 logits are averaged over the valid steps of the window. The authors' code uses an LSTM of 128
-units followed by a dense layer to task logits (CAM.md, "Training settings").
+units followed by a dense layer to task logits (``cppo2/decoder.py`` in ZhuFengdaaa/baselines).
 """
 
 from __future__ import annotations

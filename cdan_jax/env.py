@@ -13,7 +13,7 @@ Shapes below are for one env; the trainer vmaps over envs.
   context   [C]         = [one-hot maze (num_mazes), random part (context_random_size)]
 
 Reward (paper section 4.1, ``r = d(p_t, g) - d(p_t+1, g) - eta``; the defaults
-are the authors' code, CAM.md): ``progress_scale * (d_prev - d) - time_penalty
+are the authors' code, ZhuFengdaaa/gym ``maze`` envs): ``progress_scale * (d_prev - d) - time_penalty
 - ctrl_cost * |a|^2 - contact_cost * sum(clip(cfrc_ext)^2) + goal_bonus *
 success + healthy_reward * (not fallen)`` (``healthy_reward`` is 0 in the authors'
 reward). Each term is in ``metrics['reward/<term>']``.

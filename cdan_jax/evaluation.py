@@ -4,7 +4,7 @@ Paper, section 4.1: the score of a trajectory is how much closer to the goal it
 ended than it started, ``SD = d(p_0, g) - d(p_n, g)``; Table 1 lists the mean SD
 per maze in 2 m units, and the "% NSD" column is the mean over mazes and
 trajectories of ``SD / d(p_0, g)`` (the authors' code averaged the unnormalised
-SD instead; CAM.md). Here ``d`` is the env's distance to the goal
+SD instead: the authors' evaluation code, ZhuFengdaaa/gym maze envs). Here ``d`` is the env's distance to the goal
 (`ContinualAntMaze.distance_to_goal`, metres, the grid metric of Table 1 by
 default), ``d(p_0, g)`` the maze's start distance (``env.start_distance``: every
 evaluation episode starts at the centre of the start cell) and ``p_n`` the torso

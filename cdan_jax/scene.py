@@ -2,7 +2,7 @@
 
 Why slots. MJX has no real broadphase: every geom pair that the contact filter
 (contype/conaffinity) allows is evaluated on every physics step, touching or
-not (CAM.md: 8 wall boxes that torso and feet may touch cost 0.32x of the plain
+not (measured on an H200: 8 wall boxes that torso and feet may touch cost 0.32x of the plain
 ant's speed). The scene therefore does not hold any particular maze. It holds a
 small, fixed number of box geoms ("slots") whose positions and sizes are
 per-env *model fields* (`geom_pos`, `geom_size`), batched like domain

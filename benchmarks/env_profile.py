@@ -46,6 +46,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from benchmarks._common import environment_stamp, timed, write_result
+from benchmarks.env_throughput import make_random_step
 from cdan_jax.env import ContinualAntMaze, EnvConfig
 from cdan_jax.scene import count_collision_pairs
 
@@ -77,26 +78,10 @@ def _partial_physics(mode):
 
 def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int, mode: str):
     maze_of_env = jnp.arange(num_envs) % env.num_mazes
-    lo = env._box_centre[..., :2] - env._box_half[..., :2]
-    hi = env._box_centre[..., :2] + env._box_half[..., :2]
     n_frames = env.config.n_frames
-    walls = env.config.wall_mode != "none"
 
-    def inside_wall(maze, xy):
-        inside = jnp.all((xy >= lo[maze]) & (xy <= hi[maze]), -1) & env._box_valid[maze]
-        return jnp.any(inside)
-
-    if mode == "step":
-        def body(carry, k):
-            s, acc = carry
-            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
-            s = jax.vmap(env.step)(s, a)
-            xy = jnp.stack([s.metrics["x"], s.metrics["y"]], -1)
-            in_wall = (jax.vmap(inside_wall)(s.info["maze_index"], xy) & (s.done == 0)
-                       if walls else jnp.zeros(num_envs, bool))
-            acc = acc + jnp.stack([s.metrics["nan"].sum(), s.metrics["wall/slot_overflow"].sum(),
-                                   in_wall.sum().astype(jnp.float32), s.done.sum()])
-            return (s, acc), None
+    if mode == "step":  # the env's own step, with the same accounting as env_throughput.py
+        body = make_random_step(env, num_envs)
     else:
         phys = _partial_physics(mode)
 

@@ -28,8 +28,9 @@ from benchmarks._common import environment_stamp, timed, write_result
 from cdan_jax.env import ContinualAntMaze, EnvConfig
 
 
-def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
-    maze_of_env = jnp.arange(num_envs) % env.num_mazes
+def make_random_step(env: ContinualAntMaze, num_envs: int):
+    """``body((state, acc), key)`` for `lax.scan`: one batched env step with uniform random
+    actions, adding [NaN steps, slot overflows, torso-in-wall steps, episode ends] to ``acc [4]``."""
     lo = env._box_centre[..., :2] - env._box_half[..., :2]
     hi = env._box_centre[..., :2] + env._box_half[..., :2]
 
@@ -37,23 +38,30 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
         inside = jnp.all((xy >= lo[maze]) & (xy <= hi[maze]), -1) & env._box_valid[maze]
         return jnp.any(inside)
 
+    def body(carry, k):
+        s, acc = carry
+        a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+        s = jax.vmap(env.step)(s, a)
+        xy = jnp.stack([s.metrics["x"], s.metrics["y"]], -1)
+        # the maze of the step is the pre-reset one: skip steps that ended an episode (their
+        # info already holds the next episode's maze)
+        walls = (jax.vmap(inside_wall)(s.info["maze_index"], xy) & (s.done == 0)
+                 if env.config.wall_mode != "none" else jnp.zeros(num_envs, bool))
+        acc = acc + jnp.stack([s.metrics["nan"].sum(), s.metrics["wall/slot_overflow"].sum(),
+                               walls.sum().astype(jnp.float32), s.done.sum()])
+        return (s, acc), None
+
+    return body
+
+
+def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
+    maze_of_env = jnp.arange(num_envs) % env.num_mazes
+    body = make_random_step(env, num_envs)
+
     @jax.jit
     def rollout(key):
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(env.reset_to_maze)(jax.random.split(k_reset, num_envs), maze_of_env)
-
-        def body(carry, k):
-            s, acc = carry
-            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
-            s = jax.vmap(env.step)(s, a)
-            xy = jnp.stack([s.metrics["x"], s.metrics["y"]], -1)
-            # the maze of the step is the pre-reset one: skip steps that ended an episode (their
-            # info already holds the next episode's maze)
-            walls = (jax.vmap(inside_wall)(s.info["maze_index"], xy) & (s.done == 0)
-                     if env.config.wall_mode != "none" else jnp.zeros(num_envs, bool))
-            acc = acc + jnp.stack([s.metrics["nan"].sum(), s.metrics["wall/slot_overflow"].sum(),
-                                   walls.sum().astype(jnp.float32), s.done.sum()])
-            return (s, acc), None
 
         (s, acc), _ = jax.lax.scan(body, (state, jnp.zeros(4)), jax.random.split(k_act, steps))
         return acc

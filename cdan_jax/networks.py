@@ -240,6 +240,14 @@ class Networks:
         """obs [..., obs_size] -> V [...]."""
         return self.value.apply(value_params, obs)[0]
 
+    def value_and_state_apply(self, params: dict, obs: jax.Array):
+        """(V [...], next-state prediction [..., S] or None) from the FULL params dict; with the
+        head on the critic one pass of the value MLP gives both."""
+        if self.state_owner == "value":
+            return self.value.apply(params["value"], obs)
+        v = self.value_apply(params["value"], obs)
+        return v, (None if self.state_owner is None else self.state_apply(params, obs))
+
     def state_apply(self, params: dict, obs: jax.Array) -> jax.Array:
         """Next-state prediction from the FULL params dict: obs [..., obs_size] -> [..., S]."""
         owner = self.state_owner

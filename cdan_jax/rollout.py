@@ -56,15 +56,16 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
         obs_n = normalize(state.obs)
         out = networks.policy_apply(params["policy"], obs_n)
         action = sample_action(k, out)
+        value, state_pred = networks.value_and_state_apply(params, obs_n)
         nxt = jax.vmap(env.step)(state, action)
         tr = Transition(
             obs=state.obs, action=action, log_prob=gaussian_log_prob(out.mean, out.log_std, action),
-            value=networks.value_apply(params["value"], obs_n),
+            value=value,
             reward=nxt.reward, done=nxt.done, truncation=nxt.info["truncation"],
             final_obs=nxt.info["final_obs"],
             success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
             overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics["reward/progress"],
-            state_pred=None if networks.state_owner is None else networks.state_apply(params, obs_n))
+            state_pred=state_pred)
         return nxt, tr
 
     return jax.lax.scan(step, env_state, jax.random.split(key, length))

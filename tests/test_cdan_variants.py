@@ -28,6 +28,9 @@ def test_state_head_placement_decides_which_network_the_l1_gradient_trains(head,
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4, OBS))
     pred = net.state_apply(p, obs)
     assert pred.shape == (3, 4, S)
+    v, pred2 = net.value_and_state_apply(p, obs)  # the rollout's one-pass form gives the same numbers
+    np.testing.assert_array_equal(pred2, pred)
+    np.testing.assert_array_equal(v, net.value_apply(p["value"], obs))
     g = jax.grad(lambda p: jnp.sum(jnp.abs(net.state_apply(p, obs) - 1.0)))(p)
     for k, sub in g.items():
         n = float(optax.tree_utils.tree_norm(sub))

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-UNIT_M = 2.0  # Table 1's distance unit: 2 m (the authors' sub-cells)
+from cdan_jax.paper import UNIT_M  # Table 1's distance unit, 2 m
 
 __all__ = [
     "UNIT_M",

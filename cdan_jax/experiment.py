@@ -27,9 +27,9 @@ from typing import Callable
 import jax
 import numpy as np
 
+from cdan_jax import runfiles
 from cdan_jax.config import ConfigError, TrainConfig
-
-PAPER_BASELINE_NSD = 57.87
+from cdan_jax.paper import BASELINE_NSD_PERCENT
 
 
 def default_run_dir(config: TrainConfig) -> Path:
@@ -285,7 +285,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "mean_return": float(last["mean_return"].mean()),
         "forgetting": {n: _f(v) for n, v in zip(maze_names, cm["forgetting"])},
         "zero_shot_transfer": {n: _f(v) for n, v in zip(maze_names, cm["zero_shot"])},
-        "paper_baseline_nsd_percent": PAPER_BASELINE_NSD,
+        "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
     }
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
@@ -299,24 +299,20 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         w.writerow(["after_stage"] + list(maze_names) + ["average"])
         for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
             w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
-    hdr = "| model | " + " | ".join(maze_names) + " | % NSD | reward |"
-    sep = "|---" * (len(maze_names) + 3) + "|"
-    sd_row = f"| {config.algo} (SD, 2 m units) | " + " | ".join(
-        f"{res['final'][n]['sd_units']:.2f}" for n in maze_names) + \
-        f" | {res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f} | {res['mean_return']:.2f} |"
+    sd_row = runfiles.sd_row_markdown(
+        f"{config.algo} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
+        f"{res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f}", f"{res['mean_return']:.2f}")
     lines = [f"# Results: {config.algo}, seeds {list(config.seeds)}", "", "Final shortened distance per maze (Table 1 layout):", "",
-             hdr, sep, sd_row, "", "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
-             "| after stage | " + " | ".join(maze_names) + " | avg |", "|---" * (len(maze_names) + 2) + "|"]
-    for s, row in enumerate(nsd_mean):
-        lines.append(f"| {s + 1} ({maze_names[s] if s < len(maze_names) else ''}) | " +
-                     " | ".join(f"{100 * v:.1f}" for v in row) + f" | {100 * row.mean():.1f} |")
+             *runfiles.md_header(["model", *maze_names, "% NSD", "reward"]), sd_row, "",
+             "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
+             *runfiles.nsd_matrix_markdown(nsd_mean, maze_names)]
     ci = res["average_nsd_percent_ci95"]
     lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
               + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
-    lines += ["", "Forgetting (best NSD before the end minus final, %): " + ", ".join(
-        f"{n} {100 * v:.1f}" for n, v in zip(maze_names, cm["forgetting"]) if not np.isnan(v)),
-              "Zero-shot transfer (NSD on maze i just before stage i, %): " + ", ".join(
-        f"{n} {100 * v:.1f}" for n, v in zip(maze_names, cm["zero_shot"]) if not np.isnan(v)), ""]
+    lines += ["", "Forgetting (best NSD before the end minus final, %): "
+              + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True),
+              "Zero-shot transfer (NSD on maze i just before stage i, %): "
+              + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
     (run_dir / "results.md").write_text("\n".join(lines))
     return res
 
@@ -552,8 +548,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                         lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
                 evals.append(ev_d)
                 last_nsd = ev_d["nsd"].mean() * 100
-                log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze " + ", ".join(
-                    f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%"
+                log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze "
+                    + runfiles.named_percents(names, ev_d["nsd"].mean(0)) + f"; average {last_nsd:.1f}%"
                     + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else ""))
                 progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
                             "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
@@ -577,5 +573,5 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     if not main_process:
         return None
     res = json.loads((run_dir / "results.json").read_text())
-    log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {PAPER_BASELINE_NSD}%)")
+    log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {BASELINE_NSD_PERCENT}%)")
     return res

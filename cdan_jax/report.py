@@ -52,12 +52,13 @@ from typing import Sequence
 import numpy as np
 
 from cdan_jax import mazes as mazes_lib
+from cdan_jax import paper, runfiles
 
 __all__ = ["ReportError", "RunData", "load_run", "make_report", "main", "DPI", "CELL_SIZE"]
 
 DPI = 100
 CELL_SIZE = 4.0  # metres per maze cell: EnvConfig's default (not stored in config.json)
-UNIT_M = 2.0  # Table 1's distance unit
+UNIT_M = paper.UNIT_M  # Table 1's distance unit
 # Figure sizes in inches. Every size is a multiple of 1/4 inch so that size x DPI is an
 # exact integer number of pixels (the tests check the PNGs' pixel sizes).
 PANEL_IN = 3.5
@@ -766,11 +767,11 @@ def load_table1(directory) -> Table1Data:
                 notes.append(f"{sub}/config.json is not valid JSON")
     models: dict[str, dict] = {}
     names: list[str] = []
-    paper: dict[str, dict] = {}
+    paper_rows: dict[str, dict] = {}
     if (d / "table1.json").is_file():
         payload = json.loads((d / "table1.json").read_text())
         names = list(payload.get("mazes", []))
-        paper = dict(payload.get("paper") or {})
+        paper_rows = dict(payload.get("paper") or {})
         for algo, m in (payload.get("models") or {}).items():
             models[algo] = {k: m.get(k) for k in ("sd_units", "nsd_percent", "nsd_percent_per_seed",
                                                    "nsd_percent_std", "reward")}
@@ -788,15 +789,10 @@ def load_table1(directory) -> Table1Data:
                             "nsd_percent_std": r.get("average_nsd_percent_std"), "reward": r.get("mean_return")}
     if not models:
         raise ReportError(f"{d} has neither table1.json nor model subdirectories with results.json")
-    if len(names) != 7:
-        paper = {}  # the paper's numbers are for the seven Table 1 mazes only
-    elif not paper:
-        try:
-            from cdan_jax.experiments.table1 import PAPER
-
-            paper = {k: {"sd_units": v[0], "nsd_percent": v[1], "reward": v[2]} for k, v in PAPER.items()}
-        except Exception:
-            pass
+    if tuple(names) != paper.TABLE1_MAZES:
+        paper_rows = {}  # the paper's numbers are for Table 1's seven mazes in its order only
+    elif not paper_rows:
+        paper_rows = paper.table1_json()
     for algo, m in models.items():
         sub = subdirs.get(algo)
         if sub is None:
@@ -817,7 +813,7 @@ def load_table1(directory) -> Table1Data:
                     notes.append(str(e))
     models = dict(sorted(models.items(), key=lambda kv: _algo_key(kv[0])))
     table_md = (d / "table1.md").read_text() if (d / "table1.md").is_file() else None
-    return Table1Data(directory=d, maze_names=names, models=models, paper=paper, table_md=table_md, notes=notes)
+    return Table1Data(directory=d, maze_names=names, models=models, paper=paper_rows, table_md=table_md, notes=notes)
 
 
 def plot_table1(t1: Table1Data, out: Path) -> Path:
@@ -899,13 +895,10 @@ def _demote(md: str, levels: int = 2) -> str:
 
 
 def _fallback_results_md(run: RunData) -> str:
-    mat = 100 * run.nsd_matrix()
-    names = run.maze_names
-    lines = ["NSD[stage, maze] (%, mean over seeds; computed from eval/stage_*.npz):", "",
-             "| after stage | " + " | ".join(names) + " | avg |", "|---" * (len(names) + 2) + "|"]
-    for (i, _), row in zip(run.stages, mat):
-        lines.append(f"| {i} | " + " | ".join(f"{v:.1f}" for v in row) + f" | {np.nanmean(row):.1f} |")
-    return "\n".join(lines)
+    """The NSD matrix of a run without results.md (from results.json or eval/stage_*.npz)."""
+    return "\n".join(["NSD[stage, maze] (%, mean over seeds; computed from eval/stage_*.npz):", "",
+                      *runfiles.nsd_matrix_markdown(run.nsd_matrix(), run.maze_names,
+                                                    stages=[i + 1 for i, _ in run.stages])])
 
 
 def _img(path: Path, out: Path, alt: str) -> str:
@@ -933,7 +926,8 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
              else f"| env steps per stage | {cfg.get('stage_steps', '?')} |",
              f"| envs x unroll | {cfg.get('num_envs', '?')} x {cfg.get('unroll_length', '?')} |",
              f"| evaluation episodes per maze | {np.asarray(ev['trajectories']).shape[2]} |",
-             f"| average NSD (final) | {avg:.2f}% (paper baseline 57.87%, CDAN 76.22%) |", ""]
+             f"| average NSD (final) | {avg:.2f}% (paper baseline {paper.BASELINE_NSD_PERCENT:.2f}%, "
+             f"CDAN {paper.CDAN_NSD_PERCENT:.2f}%) |", ""]
     notes = run.notes + [c for c in curve_notes if "steps/s" in c or "TensorBoard" in c]
     if notes:
         lines += ["Notes:", ""] + [f"- {x}" for x in notes] + [""]
@@ -984,12 +978,11 @@ def _table1_sections(t1: Table1Data, out: Path, log=print) -> list[str]:
     if t1.table_md:
         lines += [_demote(t1.table_md, 1), ""]
     else:
-        lines += ["| model | " + " | ".join(t1.maze_names) + " | % NSD | reward |",
-                  "|---" * (len(t1.maze_names) + 3) + "|"]
+        lines += runfiles.md_header(["model", *t1.maze_names, "% NSD", "reward"])
         for a, m in t1.models.items():
-            lines.append(f"| {a} | " + " | ".join(f"{v:.2f}" for v in m["sd_units"]) +
-                         f" | {float(m['nsd_percent']):.2f} ± {float(m.get('nsd_percent_std') or 0):.2f} | "
-                         f"{float(m.get('reward') or float('nan')):.2f} |")
+            lines.append(runfiles.sd_row_markdown(
+                a, m["sd_units"], f"{float(m['nsd_percent']):.2f} ± {float(m.get('nsd_percent_std') or 0):.2f}",
+                runfiles.fmt(m.get("reward"), 2)))
         lines.append("")
     links = []
     for a, m in t1.models.items():

@@ -24,16 +24,10 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
+from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
+from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
 
-PAPER = {  # Table 1 of the paper: SD per maze (2 m units), % NSD, reward
-    "baseline": ([5.38, 5.13, 10.42, 5.83, 9.68, 2.55, 4.27], 57.87, 1.16),
-    "de": ([6.16, 6.24, 9.28, 5.99, 9.55, 3.84, 3.26], 61.50, 1.44),
-    "sc": ([6.03, 7.03, 11.85, 6.99, 9.85, 2.61, 4.66], 66.41, 1.57),
-    "de+sc": ([6.64, 6.98, 12.04, 7.21, 10.36, 4.00, 10.74], 76.22, 1.77),
-}
 EXTRA_PRESETS = {
     "paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9, checkpoint_every=1000)),
     # the paper's budget with about the authors' number of gradient steps per stage (156 iterations x
@@ -55,23 +49,23 @@ def resolve(preset: str, **overrides):
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
+    """OUT/table1.md and OUT/table1.json from each model's results.json dict; returns the JSON."""
     names = next(iter(results.values()))["mazes"]
     lines = ["# Table 1 (reproduction)", "",
              "Shortened distance (SD) per maze in 2 m units, % NSD and mean episode return; "
              "ours: mean over seeds, ± the 95% Student-t interval of the per-seed average NSD "
              "(the std where there is one seed only: then no interval); % NSD with sampled actions "
              "(the authors' evaluation) and average forgetting beside it. Paper rows from Table 1.", "",
-             "| model | " + " | ".join(names) + " | % NSD | % NSD sampled | forgetting | reward |",
-             "|---" * (len(names) + 5) + "|"]
+             *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "forgetting", "reward"])]
     dist = None
     try:
         from cdan_jax import mazes as mazes_lib
-        cur = {m.name: mazes_lib.start_goal_distance(m) / 2 for m in mazes_lib.load_curriculum()}
+        cur = {m.name: mazes_lib.start_goal_distance(m) / UNIT_M for m in mazes_lib.load_curriculum()}
         dist = [cur.get(n) for n in names]
     except Exception:
         pass
     if dist and all(d is not None for d in dist):
-        lines.append("| distance | " + " | ".join(f"{d:.2f}" for d in dist) + " | - | - |")
+        lines.append(runfiles.sd_row_markdown("distance", dist, "-", "-", "-", "-"))
     table = {}
     for algo, res in results.items():
         sds = [res["final"][n]["sd_units"] for n in names]
@@ -79,27 +73,24 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         spread = f"± {ci:.2f}" if ci is not None else f"(std {res['average_nsd_percent_std']:.2f})"
         samp = res.get("average_nsd_sampled_percent")
         fg = res.get("average_forgetting_percent")
-        lines.append(f"| {algo} (ours) | " + " | ".join(f"{v:.2f}" for v in sds) +
-                     f" | {res['average_nsd_percent']:.2f} {spread} | " + ("-" if samp is None else f"{samp:.2f}") +
-                     " | " + ("-" if fg is None else f"{fg:.2f}") + f" | {res['mean_return']:.2f} |")
+        lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
+                                            runfiles.fmt(samp, 2), runfiles.fmt(fg, 2), f"{res['mean_return']:.2f}"))
         table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
                        "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
                        "nsd_percent_std": res["average_nsd_percent_std"], "nsd_percent_ci95": ci,
                        "nsd_sampled_percent": samp, "average_forgetting_percent": fg,
                        "reward": res["mean_return"], "nsd_matrix": res["nsd_matrix"]}
-    if len(names) == 7:
+    if tuple(names) == TABLE1_MAZES:  # the paper's numbers are for Table 1's seven mazes in this order
         for algo in results:
-            if algo in PAPER:
-                sd, nsd, rew = PAPER[algo]
-                lines.append(f"| {algo} (paper) | " + " | ".join(f"{v:.2f}" for v in sd) + f" | {nsd:.2f} | - | - | {rew:.2f} |")
+            if algo in TABLE1:
+                row = TABLE1[algo]
+                lines.append(runfiles.sd_row_markdown(f"{algo} (paper)", row.sd_units, f"{row.nsd_percent:.2f}",
+                                                    "-", "-", f"{row.reward:.2f}"))
     for algo, res in results.items():
         lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
-                  "| after stage | " + " | ".join(names) + " | avg |", "|---" * (len(names) + 2) + "|"]
-        for s, row in enumerate(res["nsd_matrix"]):
-            lines.append(f"| {s} | " + " | ".join(f"{100 * v:.1f}" for v in row) + f" | {100 * np.mean(row):.1f} |")
+                  *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
-    payload = {"mazes": names, "models": table, "paper": {k: {"sd_units": v[0], "nsd_percent": v[1], "reward": v[2]}
-                                                         for k, v in PAPER.items()}}
+    payload = {"mazes": names, "models": table, "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload
 

@@ -1,0 +1,70 @@
+"""What a run directory's files hold, shared by the writer (cdan_jax/experiment.py, the Table 1
+driver) and the readers (the report): the one formatter of each text table (results.md,
+table1.md, report.md and the console's stage-end line).
+
+Table numbers come in as fractions (NSD 1.0 = reached the goal) and are shown in percent; SD is in
+Table 1's 2 m units. A value that is missing or undefined (NaN, None) is shown as ``-``.
+Stages count from 1, as everywhere a user sees them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["md_row", "md_header", "fmt", "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
+
+def md_row(cells: Sequence[str]) -> str:
+    """One Markdown table row: ``| a | b |``."""
+    return "| " + " | ".join(cells) + " |"
+
+
+def md_header(columns: Sequence[str]) -> list[str]:
+    """The header row and its separator."""
+    return [md_row(columns), "|---" * len(columns) + "|"]
+
+
+def fmt(value, digits: int, scale: float = 1.0) -> str:
+    """``value * scale`` with ``digits`` decimals, or ``-`` for None / NaN / inf."""
+    if value is None or not math.isfinite(float(value)):
+        return "-"
+    return f"{float(value) * scale:.{digits}f}"
+
+
+def nsd_matrix_markdown(nsd_matrix, maze_names: Sequence[str], stages: Sequence[int] | None = None) -> list[str]:
+    """NSD[after stage, maze] as a Markdown table in percent (one decimal), last column the row's
+    mean over the mazes that have a value.
+
+    ``nsd_matrix``: [n_rows, n_mazes] fractions (None allowed); ``stages``: the 1-based stage after
+    which each row was evaluated (default 1..n_rows). A row is labelled ``"<stage> (<maze trained
+    in it>)"``.
+    """
+    mat = np.array([[np.nan if v is None else float(v) for v in row] for row in nsd_matrix], float)
+    mat = mat.reshape(-1, len(maze_names))
+    stages = list(range(1, mat.shape[0] + 1)) if stages is None else list(stages)
+    lines = md_header(["after stage", *maze_names, "avg"])
+    for s, row in zip(stages, mat):
+        trained = maze_names[s - 1] if 1 <= s <= len(maze_names) else ""
+        avg = float(np.mean(row[np.isfinite(row)])) if np.isfinite(row).any() else None
+        lines.append(md_row([f"{s} ({trained})", *(fmt(v, 1, 100) for v in row), fmt(avg, 1, 100)]))
+    return lines
+
+
+def sd_row_markdown(label: str, sd_units: Sequence, *tail: str) -> str:
+    """A row in Table 1's layout: the label, SD per maze (2 m units, two decimals), then ``tail``
+    (already formatted: % NSD, reward, ...)."""
+    return md_row([label, *(fmt(v, 2) for v in sd_units), *tail])
+
+
+def named_percents(names: Sequence[str], fractions, skip_undefined: bool = False) -> str:
+    """``"line 12.3, corner1 4.5"``: each name with its value in percent (one decimal). With
+    ``skip_undefined`` NaN / None entries are left out (forgetting of a maze not yet trained)."""
+    parts = []
+    for n, v in zip(names, fractions):
+        text = fmt(v, 1, 100)
+        if text == "-" and skip_undefined:
+            continue
+        parts.append(f"{n} {text}")
+    return ", ".join(parts)

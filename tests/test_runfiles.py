@@ -1,0 +1,97 @@
+"""cdan_jax.runfiles (the one formatter of each NSD table) and cdan_jax.paper (the paper's numbers),
+on hand-made numbers; and the Table 1 writer that uses both."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from cdan_jax import paper
+from cdan_jax.experiment import write_results
+from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
+
+NAMES = ("line", "corner1", "corner2")
+
+
+def test_nsd_matrix_markdown_exact():
+    mat = [[0.5, 0.25, -0.125],
+           [0.8, float("nan"), 0.1],
+           [None, 1.0, 0.0]]
+    assert nsd_matrix_markdown(mat, NAMES) == [
+        "| after stage | line | corner1 | corner2 | avg |",
+        "|---|---|---|---|---|",
+        "| 1 (line) | 50.0 | 25.0 | -12.5 | 20.8 |",
+        "| 2 (corner1) | 80.0 | - | 10.0 | 45.0 |",  # the mean of the mazes that have a value
+        "| 3 (corner2) | - | 100.0 | 0.0 | 50.0 |",
+    ]
+    # rows of a partial run, stages given: one row after stage 2 only; a stage past the mazes has no name
+    assert nsd_matrix_markdown(np.array([[0.1, 0.2, 0.3]]), NAMES, stages=[2])[2] == "| 2 (corner1) | 10.0 | 20.0 | 30.0 | 20.0 |"
+    assert nsd_matrix_markdown([[0.1, 0.2, 0.3]], NAMES, stages=[4])[2] == "| 4 () | 10.0 | 20.0 | 30.0 | 20.0 |"
+    assert nsd_matrix_markdown([[None, None, None]], NAMES)[2] == "| 1 (line) | - | - | - | - |"
+
+
+def test_row_formatters_exact():
+    assert md_header(["a", "b"]) == ["| a | b |", "|---|---|"]
+    assert sd_row_markdown("de (ours)", [5.384, None, 10.0], "61.50 ± 1.25", "1.44") == \
+        "| de (ours) | 5.38 | - | 10.00 | 61.50 ± 1.25 | 1.44 |"
+    assert fmt(0.12345, 1, 100) == "12.3" and fmt(None, 2) == "-" and fmt(math.inf, 2) == "-"
+    assert named_percents(NAMES, [0.123, -0.05, float("nan")]) == "line 12.3, corner1 -5.0, corner2 -"
+    assert named_percents(NAMES, [float("nan"), 0.25, None], skip_undefined=True) == "corner1 25.0"
+
+
+def test_paper_numbers():
+    assert paper.BASELINE_NSD_PERCENT == 57.87 and paper.CDAN_NSD_PERCENT == 76.22
+    assert [paper.TABLE1[a].nsd_percent for a in ("baseline", "de", "sc", "de+sc")] == [57.87, 61.50, 66.41, 76.22]
+    assert all(len(r.sd_units) == len(paper.TABLE1_MAZES) == 7 for r in paper.TABLE1.values())
+    assert paper.table1_json()["de+sc"] == {"sd_units": [6.64, 6.98, 12.04, 7.21, 10.36, 4.00, 10.74],
+                                            "nsd_percent": 76.22, "reward": 1.77}
+
+
+def _results(names, nsd_rows, sd_final) -> dict:
+    """A results.json dict as write_results makes it (one seed), from hand-made numbers."""
+    return {"mazes": list(names), "nsd_matrix": nsd_rows,
+            "final": {n: {"sd_units": v} for n, v in zip(names, sd_final)},
+            "average_nsd_percent": 100 * float(np.mean(nsd_rows[-1])), "average_nsd_percent_per_seed": [0.0],
+            "average_nsd_percent_std": 0.0, "average_nsd_percent_ci95": None, "mean_return": 1.5}
+
+
+def test_table1_md_exact(tmp_path):
+    from cdan_jax.experiments.table1 import write_table
+
+    names = paper.TABLE1_MAZES
+    nsd = [[0.5] * 7, [0.25] * 7]
+    payload = write_table(tmp_path, {"baseline": _results(names, nsd, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.125])})
+    md = (tmp_path / "table1.md").read_text().splitlines()
+    assert "| model | line | corner1 | corner2 | square1 | square2 | maze1 | maze2 | % NSD | % NSD sampled | " \
+           "forgetting | reward |" in md
+    assert "| baseline (ours) | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.12 | 25.00 (std 0.00) | - | - | 1.50 |" in md
+    # the paper's row, from cdan_jax.paper: Table 1's seven mazes in its order
+    assert "| baseline (paper) | 5.38 | 5.13 | 10.42 | 5.83 | 9.68 | 2.55 | 4.27 | 57.87 | - | - | 1.16 |" in md
+    dist = [r for r in md if r.startswith("| distance |")]
+    header = next(r for r in md if r.startswith("| model |"))
+    assert len(dist) == 1 and dist[0].endswith("| - | - | - | - |") and dist[0].count("|") == header.count("|")
+    assert "| 2 (corner1) | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 |" in md
+    assert payload["paper"] == paper.table1_json()
+    assert json.loads((tmp_path / "table1.json").read_text())["paper"]["sc"]["nsd_percent"] == 66.41
+
+
+def test_results_md_exact(tmp_path):
+    import dataclasses
+
+    from cdan_jax.config import apply_preset
+
+    cfg = dataclasses.replace(apply_preset("smoke"), algo="de", seeds=(0,))
+    names = ("line", "corner1")
+    ev = lambda nsd: {"nsd": np.array([nsd]), "sd_m": np.array([[4.0, 2.0]]), "sd_units": np.array([[2.0, 1.0]]),
+                      "success_rate": np.zeros((1, 2)), "mean_return": np.full((1, 2), 3.0),
+                      "mean_length": np.full((1, 2), 10.0)}
+    res = write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg)
+    md = (tmp_path / "results.md").read_text().splitlines()
+    assert "| de (SD, 2 m units) | 2.00 | 1.00 | 50.00 ± 0.00 | 3.00 |" in md
+    i = md.index("| after stage | line | corner1 | avg |")
+    assert md[i + 2:i + 4] == ["| 1 (line) | 50.0 | 12.5 | 31.2 |", "| 2 (corner1) | 25.0 | 75.0 | 50.0 |"]
+    assert "Forgetting (best NSD before the end minus final, %): line 25.0" in md
+    assert "Zero-shot transfer (NSD on maze i just before stage i, %): corner1 12.5" in md
+    assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT

@@ -2,8 +2,9 @@
 
 The run directory holds:
   config.json       the resolved TrainConfig
-  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns)
-  events.*          TensorBoard scalars (tensorboardX)
+  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns); the last
+                    iteration of each compiled call also has its env steps/s (runfiles.STEPS_PER_SECOND)
+  events.*          TensorBoard scalars (tensorboardX): the same numbers, for TensorBoard only
   eval/stage_<i>.npz   evaluation after stage i (i = 1, 2, ...): per-seed per-maze SD/NSD/success/return and
                        the x-y trajectories the report draws
   results.json / results.csv / results.md   NSD[stage, maze], final per-maze numbers,
@@ -30,6 +31,7 @@ import numpy as np
 from cdan_jax import runfiles
 from cdan_jax.config import ConfigError, TrainConfig
 from cdan_jax.paper import BASELINE_NSD_PERCENT
+from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
 
 
 def default_run_dir(config: TrainConfig) -> Path:
@@ -352,9 +354,6 @@ class _StopOnSigint:
         return False
 
 
-EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
-
-
 def _mask_episode_metrics(m: dict) -> dict:
     """The trainer reports 0 for episode statistics of an iteration in which no episode ended;
     make those NaN (per seed and iteration) so that logs and curves show a gap, not a 0."""
@@ -488,6 +487,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         state, m = step_fn(state, data)
                     m = _mask_episode_metrics(jax.device_get(m))
                     dt = time.time() - t0
+                    sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
                     for j in range(active):
                         g = progress["iteration"] + j + 1
                         row = {"stage": stage + 1, "maze": names[stage], "iteration": g,
@@ -499,6 +499,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                             else:
                                 row[k] = float(np.mean(col))
                         row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
+                        if j == active - 1:  # one timing per compiled call: its iterations share it
+                            row[STEPS_PER_SECOND] = sps
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:
                             for k, v in row.items():
@@ -511,9 +513,6 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     done_here += active
                     train_seconds += dt
                     train_iters += active
-                    sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
-                    if tb is not None:
-                        tb.add_scalar("train/steps_per_second", sps, progress["iteration"] * config.steps_per_iteration)
                     eta = (total_iters - progress["iteration"]) * train_seconds / max(train_iters, 1)
                     ret = m["episode/return"][:, active - 1]
                     ret_txt = f"{np.nanmean(ret):.2f}" if np.isfinite(ret).any() else "- (no episode ended yet)"

@@ -16,7 +16,8 @@ with relative links:
                              one, else the final maze evaluations
   curves.png                 training curves vs env steps with stage boundaries: return,
                              policy entropy, discriminator accuracy, self-correction rate,
-                             steps/s, learning rate
+                             steps/s, learning rate (all from metrics.jsonl; runs written
+                             before steps/s was logged there show that panel empty)
   nsd_matrix.png             NSD[after stage i, maze] heat map in percent
   table1.png                 (--table1) % NSD per model with the seed spread, per-maze SD
   video_<maze>.gif           (--video) the final policy in each maze, MuJoCo offscreen
@@ -44,7 +45,6 @@ import dataclasses
 import json
 import math
 import re
-import struct
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -53,6 +53,7 @@ import numpy as np
 
 from cdan_jax import mazes as mazes_lib
 from cdan_jax import paper, runfiles
+from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
 
 __all__ = ["ReportError", "RunData", "load_run", "make_report", "main", "DPI", "CELL_SIZE"]
 
@@ -71,11 +72,9 @@ CURVE_PANELS = (  # (metrics key(s), title, y-axis label); the first key present
     (("ppo/entropy",), "policy entropy", "entropy (nats)"),
     (("disc/disc_accuracy",), "discriminator accuracy", "accuracy (fraction)"),
     (("sc/rate", "disc/sc_rate"), "self-correction rate", "fraction of replayed windows"),
-    (("train/steps_per_second",), "env steps / s", "env steps / s"),
+    ((STEPS_PER_SECOND,), "env steps / s", "env steps / s (one point per compiled call)"),
     (("train/learning_rate",), "learning rate", "learning rate"),
 )
-# a value that the trainer reports as 0 while no episode has ended yet (shown as a gap instead)
-EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
 ALGO_ORDER = ("baseline", "de", "sc", "de+sc")
 
 
@@ -409,6 +408,8 @@ def plot_diversity(run: RunData, out: Path) -> tuple[Path, str]:
 
 # ---------------------------------------------------------------------------------- curves
 def _series(rows: Sequence[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(env steps, values) of the rows that hold ``key``; an episode statistic of an iteration in
+    which no episode ended is NaN (runs written before the loop masked it logged 0 there)."""
     xs, ys = [], []
     for r in rows:
         if key in r and isinstance(r[key], (int, float)) and "env_steps" in r:
@@ -428,37 +429,6 @@ def _smooth(y: np.ndarray, window: int) -> np.ndarray:
     den = np.convolve(ok.astype(float), k, mode="same")
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / np.maximum(den, 1), np.nan)
-
-
-def read_tensorboard_scalars(run_dir: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, values) of one scalar tag from the run's events.* files (best effort, no CRC check)."""
-    try:
-        from tensorboardX.proto import event_pb2
-    except Exception:
-        return np.array([]), np.array([])
-    steps, values = [], []
-    for path in sorted(Path(run_dir).glob("events.*")):
-        try:
-            data = path.read_bytes()
-        except OSError:
-            continue
-        pos = 0
-        while pos + 12 <= len(data):
-            (length,) = struct.unpack_from("<Q", data, pos)
-            start, end = pos + 12, pos + 12 + length
-            if end + 4 > len(data):
-                break  # truncated last record
-            try:
-                ev = event_pb2.Event.FromString(data[start:end])
-            except Exception:
-                break
-            for v in ev.summary.value:
-                if v.tag == tag:
-                    steps.append(float(ev.step))
-                    values.append(float(v.simple_value))
-            pos = end + 4
-    order = np.argsort(steps, kind="stable")
-    return np.asarray(steps)[order], np.asarray(values)[order]
 
 
 def stage_boundaries(rows: Sequence[dict]) -> list[tuple[int, float, float, str]]:
@@ -491,16 +461,11 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
             if x.size:
                 src = key
                 break
-        if not x.size and keys[0] == "train/steps_per_second":
-            x, y = read_tensorboard_scalars(run.run_dir, keys[0])
-            if x.size:
-                src = f"{keys[0]} (TensorBoard events)"
-                notes.append("steps/s is read from the TensorBoard events file (one value per compiled call)")
         if not x.size:
-            if keys[0] == "train/steps_per_second":
-                why = "not recorded\n(steps/s is only in TensorBoard,\nno readable events file)"
-            elif not rows:
+            if not rows:
                 why = "no metrics.jsonl rows"
+            elif keys[0] == STEPS_PER_SECOND:  # run directories written before it was logged there
+                why = "not in metrics.jsonl\n(the run predates\nsteps/s logging)"
             else:
                 why = f"not recorded for this algo\n({run.algo})"
             ax.text(0.5, 0.5, why, ha="center", va="center", transform=ax.transAxes, fontsize=10, color="0.4")
@@ -522,7 +487,7 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
         ax.plot(x, y, "-", color="tab:blue", linewidth=0.8, alpha=0.45 if window > 1 else 1.0,
                 marker="." if x.size < 30 else None, label=src)
         if window > 1:
-            ax.plot(x, _smooth(y, window), "-", color="tab:blue", linewidth=1.8, label=f"moving mean, {window} iterations")
+            ax.plot(x, _smooth(y, window), "-", color="tab:blue", linewidth=1.8, label=f"moving mean over {window} points")
         for s, x0, x1, _ in bounds[1:]:
             prev = [b for b in bounds if b[0] == s - 1]
             xb = prev[0][2] if prev else x0
@@ -928,9 +893,8 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
              f"| evaluation episodes per maze | {np.asarray(ev['trajectories']).shape[2]} |",
              f"| average NSD (final) | {avg:.2f}% (paper baseline {paper.BASELINE_NSD_PERCENT:.2f}%, "
              f"CDAN {paper.CDAN_NSD_PERCENT:.2f}%) |", ""]
-    notes = run.notes + [c for c in curve_notes if "steps/s" in c or "TensorBoard" in c]
-    if notes:
-        lines += ["Notes:", ""] + [f"- {x}" for x in notes] + [""]
+    if run.notes:
+        lines += ["Notes:", ""] + [f"- {x}" for x in run.notes] + [""]
     lines += ["## Results", "", _demote(run.results_md, 2) if run.results_md else _fallback_results_md(run), "",
               "## NSD after each stage", "",
               "NSD[after stage i, maze] in percent, mean over seeds; the last column is the average over mazes.",
@@ -948,9 +912,8 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
               "## Training curves", "",
               "Per training iteration (mean over seeds; thin lines: single seeds) against env steps, dashed "
               "lines at the stage boundaries.", ""]
-    missing = [c for c in curve_notes if "TensorBoard events" not in c]
-    if missing:
-        lines += ["Missing panels: " + "; ".join(missing) + ".", ""]
+    if curve_notes:
+        lines += ["Missing panels: " + "; ".join(curve_notes) + ".", ""]
     lines += [_img(curves_path, out, "training curves"), ""]
     if video:
         said: list[str] = []

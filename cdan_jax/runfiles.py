@@ -1,6 +1,7 @@
 """What a run directory's files hold, shared by the writer (cdan_jax/experiment.py, the Table 1
-driver) and the readers (the report): the one formatter of each text table (results.md,
-table1.md, report.md and the console's stage-end line).
+driver) and the readers (cdan_jax/analysis/): the metrics.jsonl column names that both sides
+name, and the one formatter of each text table (results.md, table1.md, report.md and the
+console's stage-end line).
 
 Table numbers come in as fractions (NSD 1.0 = reached the goal) and are shown in percent; SD is in
 Table 1's 2 m units. A value that is missing or undefined (NaN, None) is shown as ``-``.
@@ -14,7 +15,16 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["md_row", "md_header", "fmt", "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
+__all__ = ["EPISODE_KEYS", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
+           "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
+
+# metrics.jsonl: episode statistics of the training envs; NaN in an iteration in which no episode ended
+EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
+# env steps per second of wall-clock time (all seeds) over one compiled call, in the row of the call's
+# last iteration (its iterations share one timing). Run directories written before it have none.
+STEPS_PER_SECOND = "train/steps_per_second"
+TIMING_KEYS = (STEPS_PER_SECOND,)  # the columns that differ between two runs of one config
+
 
 def md_row(cells: Sequence[str]) -> str:
     """One Markdown table row: ``| a | b |``."""

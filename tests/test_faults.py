@@ -3,8 +3,9 @@
 Each run is a train.py subprocess on the smoke preset (shrunk further) over two mazes,
 3 iterations per stage (6 in all), no diversity rollout. The subprocesses share the session's persistent XLA cache
 (tests/conftest.py), so only the first one pays the compiles. The reference is one
-uninterrupted run; a faulted run, once resumed, must write byte-identical metrics.jsonl and
-results.json (seeded runs are deterministic on one device).
+uninterrupted run; a faulted run, once resumed, must write the same metrics.jsonl to the bit but
+for its wall-clock steps/s, and a byte-identical results.json (seeded runs are deterministic on one
+device).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import pytest
 
 from cdan_jax.experiment import Checkpoints
 from cdan_jax.mazes import MAZES_DIR
+from cdan_jax.runfiles import TIMING_KEYS
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,8 +67,17 @@ def full(args, tmp_path_factory) -> Path:
     return run
 
 
+def _metrics_rows(run: Path) -> list[dict]:
+    """metrics.jsonl's rows without the wall-clock columns (steps/s: every run times itself)."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    for row in rows:  # one compiled call per iteration here: every row has its timing
+        assert all(row.pop(k) > 0 for k in TIMING_KEYS), row
+    return rows
+
+
 def _same_as_full(run: Path, full: Path) -> None:
-    assert (run / "metrics.jsonl").read_text() == (full / "metrics.jsonl").read_text()
+    # every other column is the same to the bit (json writes floats exactly), NaN included
+    assert json.dumps(_metrics_rows(run)) == json.dumps(_metrics_rows(full))
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 6
     assert (run / "results.json").read_text() == (full / "results.json").read_text()
     for i in (1, 2):

@@ -24,14 +24,22 @@ from cdan_jax import mazes as mazes_lib
 from cdan_jax import report
 from cdan_jax.config import apply_preset
 from cdan_jax.experiment import write_results
+from cdan_jax.runfiles import STEPS_PER_SECOND
 
 REPO = Path(__file__).resolve().parents[1]
 MAZES = ("line", "corner1")
 S, N, T = 2, 3, 8  # seeds, episodes per maze, recorded points per trajectory
 
 
-def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int = 5) -> Path:
-    """A fake run directory with `stages` finished stages."""
+def sps_of(iteration: int) -> float:
+    """The fake steps/s of the compiled call that ended with ``iteration``."""
+    return 1000.0 + 10.0 * iteration
+
+
+def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int = 5,
+              steps_per_second: bool = True) -> Path:
+    """A fake run directory with `stages` finished stages; without ``steps_per_second`` its
+    metrics.jsonl is that of a run written before steps/s was logged there."""
     d.mkdir(parents=True)
     cur = d.parent / f"{d.name}.curriculum"
     cur.write_text("; test curriculum\n" + "".join(f"{mazes_lib.MAZES_DIR / n}.maze\n" for n in MAZES))
@@ -54,6 +62,8 @@ def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int
                     row["disc/disc_accuracy"] = float(rng.uniform(0.3, 1.0))
                 if algo in ("sc", "de+sc"):
                     row["sc/rate"] = float(rng.uniform(0, 0.5))
+                if steps_per_second and it % 2 == 0:  # two iterations per compiled call
+                    row[STEPS_PER_SECOND] = sps_of(it)
                 fh.write(json.dumps(row) + "\n")  # NaN is written as NaN
     (d / "eval").mkdir()
     start = np.array([m.cell_center(m.start) for m in mazes])  # [n, 2]
@@ -134,24 +144,32 @@ def test_baseline_panels_say_not_recorded(tmp_path):
     md = report.make_report(d).read_text()
     assert "discriminator accuracy: not recorded for this algo" in md
     assert "self-correction rate: not recorded for this algo" in md
-    assert "env steps / s: not recorded" in md
+    assert "env steps / s:" not in md  # recorded: not among the missing panels
     with Image.open(d / "curves.png") as im:
         assert im.size == px(report.CURVES_FIGSIZE)
 
 
-def test_steps_per_second_from_metrics_or_tensorboard(tmp_path):
+def test_steps_per_second_comes_from_metrics_jsonl(tmp_path, monkeypatch):
     d = write_run(tmp_path / "sps", algo="baseline")
-    from tensorboardX import SummaryWriter
-
-    w = SummaryWriter(str(d))
-    for i in range(1, 4):
-        w.add_scalar("train/steps_per_second", 100.0 * i, i * 320)
-    w.close()
-    steps, vals = report.read_tensorboard_scalars(d, "train/steps_per_second")
-    np.testing.assert_allclose(steps, [320, 640, 960])
-    np.testing.assert_allclose(vals, [100, 200, 300])
+    figs = _capture_figures(monkeypatch)
     md = report.make_report(d).read_text()
-    assert "TensorBoard events" in md and "env steps / s: not recorded" not in md
+    assert "env steps / s:" not in md
+    ax = next(a for a in figs["curves.png"].axes if a.get_title() == "env steps / s")
+    line = ax.lines[0]  # one point per compiled call: iterations 2, 4, ..., 10
+    per_iteration = apply_preset("smoke").steps_per_iteration
+    np.testing.assert_array_equal(line.get_xdata(), [it * per_iteration for it in (2, 4, 6, 8, 10)])
+    np.testing.assert_array_equal(line.get_ydata(), [1020.0, 1040.0, 1060.0, 1080.0, 1100.0])
+
+
+def test_a_run_without_steps_per_second_still_reports(tmp_path, monkeypatch):
+    """Run directories written before steps/s was logged to metrics.jsonl: that panel alone is empty."""
+    d = write_run(tmp_path / "old", steps_per_second=False)
+    figs = _capture_figures(monkeypatch)
+    md = report.make_report(d).read_text()
+    assert "Missing panels: env steps / s: not in metrics.jsonl (train/steps_per_second)." in md
+    ax = next(a for a in figs["curves.png"].axes if a.get_title() == "env steps / s")
+    assert not ax.lines and "predates" in " ".join(t.get_text() for t in ax.texts)
+    assert all(a.lines for a in figs["curves.png"].axes if a.get_title() != "env steps / s")
 
 
 def test_partial_run(tmp_path):
@@ -254,9 +272,17 @@ def test_table1(tmp_path):
 def test_real_smoke_run_and_video(tmp_path):
     run = tmp_path / "smoke"
     env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    # 3 iterations per stage, 2 per compiled call: calls of 2 and 1 iterations
     r = subprocess.run([sys.executable, "train.py", "--preset", "smoke", "--run-dir", str(run),
-                        "--stage-steps", "320"], cwd=REPO, env=env, capture_output=True, text=True, timeout=1800)
+                        "--stage-steps", "960"], cwd=REPO, env=env, capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    n_stages = len(mazes_lib.load_curriculum())
+    assert [r["iteration"] for r in rows] == list(range(1, 3 * n_stages + 1))
+    # steps/s once per compiled call, in the row of its last iteration
+    timed = [r["iteration"] for r in rows if STEPS_PER_SECOND in r]
+    assert timed == [3 * s + k for s in range(n_stages) for k in (2, 3)], timed
+    assert all(r[STEPS_PER_SECOND] > 0 for r in rows if STEPS_PER_SECOND in r)
     env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
     r = subprocess.run([sys.executable, "-m", "cdan_jax.report", str(run), "--video"], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=900)

@@ -13,7 +13,8 @@ that the env undid) or at the step limit.
 
 `make_evaluate` rolls ``episodes_per_maze`` episodes in every maze of
 ``env.maze_list`` at once (one batch, one compiled program, no auto-reset) and
-returns per-maze means; `eval_to_dict` turns them into JSON.
+returns per-maze means (and, on request, every step's qpos, e.g. to render a video of
+exactly the episodes it scored); `eval_to_dict` turns them into JSON.
 """
 
 from __future__ import annotations
@@ -66,6 +67,9 @@ class EvalResult:
     trajectories: jax.Array  # [n_mazes, N, T_rec, 2] torso x-y at steps 0, r, 2r, ... (r = record_every)
     final_xy: jax.Array  # [n_mazes, N, 2] torso x-y where the episode ended
     lengths: jax.Array  # int [n_mazes, N]
+    # [n_mazes, N, max_steps + 1, nq] every step's qpos (the first: the start pose), frozen after the
+    # first done like the rest; only with make_evaluate(record_qpos=True), else None
+    qpos: jax.Array | None = None
 
     @property
     def nsd_percent(self) -> jax.Array:
@@ -80,7 +84,7 @@ def _select(mask: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
 
 def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Array],
                   episodes_per_maze: int, max_steps: int | None = None, record_every: int = 10,
-                  layout_maze: int | None = None):
+                  layout_maze: int | None = None, record_qpos: bool = False):
     """Returns a jitted ``evaluate(params, key) -> EvalResult``.
 
     Args:
@@ -98,6 +102,8 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
       layout_maze: if given, every env stands in this one maze (e.g. an open room) and only
         its *context* is that of maze ``b // episodes_per_maze``: the paper's diversity plot
         (trajectories by context in one open square). Per-"maze" numbers then describe contexts.
+      record_qpos: also return every step's full ``qpos`` (``EvalResult.qpos``), e.g. to render
+        the episodes; off by default, since it holds ``max_steps + 1`` x B x nq floats.
 
     Each episode starts from the centre of its maze's start cell with a random pose
     (``env.reset_to_maze``). Once an episode is done its state is frozen (``jnp.where``), so
@@ -128,7 +134,8 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
             ctx = jax.vmap(env.sample_context)(jax.random.split(k_ctx, batch), context_index)
             state = state.replace(obs=jnp.concatenate([env.disc_observation(state.obs), ctx], -1),
                                   info={**state.info, "context": ctx})
-        p0 = state.pipeline_state.qpos[:, :2]
+        q0 = state.pipeline_state.qpos  # [B, nq]
+        p0 = q0[:, :2]
 
         def body(carry, k):
             state, done, ret, length = carry
@@ -139,11 +146,13 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
             length = length + alive.astype(jnp.int32)
             state = jax.tree.map(lambda new, old: _select(done, old, new), nxt, state)
             done = done | (nxt.done > 0)
-            return (state, done, ret, length), state.pipeline_state.qpos[:, :2]
+            qpos = state.pipeline_state.qpos
+            return (state, done, ret, length), qpos if record_qpos else qpos[:, :2]
 
         carry0 = (state, jnp.zeros(batch, bool), jnp.zeros(batch), jnp.zeros(batch, jnp.int32))
-        (state, done, ret, length), xy = jax.lax.scan(
-            body, carry0, jax.random.split(k_policy, horizon))
+        (state, done, ret, length), recorded = jax.lax.scan(
+            body, carry0, jax.random.split(k_policy, horizon))  # [horizon, B, nq or 2]
+        xy = recorded[..., :2]
         final_xy = state.pipeline_state.qpos[:, :2]
         end_d = jax.vmap(env.distance_to_goal)(maze_index, final_xy)
         start_d = start_distance[maze_index]
@@ -152,6 +161,9 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
         traj = jnp.concatenate([p0[None], xy], axis=0)[::record_every]  # [T_rec, B, 2]
         traj = per_maze(jnp.swapaxes(traj, 0, 1))
         mean = lambda x: jnp.mean(per_maze(x.astype(jnp.float32)), axis=1)
+        qpos = None
+        if record_qpos:  # [horizon + 1, B, nq] -> [n_mazes, N, horizon + 1, nq]
+            qpos = per_maze(jnp.swapaxes(jnp.concatenate([q0[None], recorded], axis=0), 0, 1))
         sd_m = mean(sd)
         return EvalResult(
             sd_m=sd_m,
@@ -165,6 +177,7 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
             trajectories=traj,
             final_xy=per_maze(final_xy),
             lengths=per_maze(length),
+            qpos=qpos,
         )
 
     return jax.jit(evaluate)

@@ -547,7 +547,7 @@ def plot_nsd_matrix(run: RunData, out: Path) -> Path:
 
 # ---------------------------------------------------------------------------------- video
 class _Skip(Exception):
-    pass
+    """A reason to skip the video (one line for the log)."""
 
 
 def _make_renderer(model, height: int, width: int):
@@ -584,7 +584,7 @@ def _render_model(maze: mazes_lib.Maze, cell: float):
 
 
 def _restore_state(run: RunData):
-    """(Trainer, TrainState [S seeds]) from the run's latest orbax checkpoint."""
+    """(Trainer, TrainState [S seeds]) from the run's latest readable orbax checkpoint."""
     import jax
 
     from cdan_jax.config import TrainConfig
@@ -611,40 +611,25 @@ def _restore_state(run: RunData):
     return trainer, state
 
 
-def _rollout(trainer, state, steps: int, seed_index: int = 0):
-    """qpos [steps+1, n_mazes, nq] and done [steps, n_mazes]: one deterministic episode per maze
-    with the policy of seed ``seed_index`` (frozen after its first done, like the evaluation)."""
+def final_policy_qpos(trainer, state, steps: int, seed_index: int = 0, seed: int = 12345):
+    """One evaluation episode per maze with the deterministic policy of seed ``seed_index``.
+
+    Returns ``qpos`` [n_mazes, steps + 1, nq] (row 0: the start pose; frozen after the first
+    done) and ``lengths`` int [n_mazes] (control steps until the first done, or ``steps``): the
+    episode is ``qpos[m, :lengths[m] + 1]``. Every seed is evaluated (one vmapped program, as in
+    training); the others are dropped.
+    """
     import jax
-    import jax.numpy as jnp
 
-    params = jax.tree.map(lambda x: x[seed_index], trainer.eval_params(state))
-    env = trainer.env
-    n = env.num_mazes
-
-    @jax.jit
-    def roll(params, key):
-        k_reset, k_pol = jax.random.split(key)
-        st = jax.vmap(env.reset_to_maze, in_axes=(0, 0, None))(
-            jax.random.split(k_reset, n), jnp.arange(n, dtype=jnp.int32), env.default_maze_weights)
-
-        def body(carry, k):
-            st, done = carry
-            nxt = jax.vmap(env.step_no_reset)(st, trainer._eval_policy(params, st.obs, k))
-            st = jax.tree.map(lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), nxt, st)
-            done = done | (nxt.done > 0)
-            return (st, done), (st.pipeline_state.qpos, done)
-
-        q0 = st.pipeline_state.qpos
-        _, (qs, dones) = jax.lax.scan(body, (st, jnp.zeros(n, bool)), jax.random.split(k_pol, steps))
-        return jnp.concatenate([q0[None], qs]), dones
-
-    qpos, done = roll(params, jax.random.PRNGKey(12345))
-    return np.asarray(qpos), np.asarray(done)
+    ev = jax.device_get(trainer.evaluate(state, jax.random.PRNGKey(seed), episodes=1, steps=steps,
+                                         record_qpos=True))
+    return np.asarray(ev.qpos[seed_index, :, 0]), np.asarray(ev.lengths[seed_index, :, 0])
 
 
 def make_videos(run: RunData, out: Path, steps: int = 200, every: int = 2,
                 size: tuple[int, int] = (240, 320), log=print) -> list[Path]:
-    """video_<maze>.gif per maze; on any failure one line is logged and nothing is written."""
+    """video_<maze>.gif per maze (every ``every``-th control step, ``size`` = (height, width)
+    pixels); on any failure one line is logged and nothing is written."""
     gl = os.environ.get("MUJOCO_GL", "")
     try:
         import mujoco
@@ -662,15 +647,14 @@ def make_videos(run: RunData, out: Path, steps: int = 200, every: int = 2,
         limit = int(run.config.get("episode_length") or 0)  # the env's time limit ends the episode
         steps = max(1, min(steps, limit) if limit > 0 else steps)
         trainer, state = _restore_state(run)
-        qpos, done = _rollout(trainer, state, steps)
+        qpos, lengths = final_policy_qpos(trainer, state, steps)
         paths = []
         for m, maze in enumerate(run.mazes):
             model = _render_model(maze, run.cell_size)
             if model.nq != qpos.shape[-1]:
                 raise _Skip(f"render model has nq {model.nq}, the policy's states {qpos.shape[-1]}")
             data = mujoco.MjData(model)
-            ended = np.flatnonzero(done[:, m])
-            last = int(ended[0]) + 1 if ended.size else steps
+            last = int(lengths[m])
             cam = mujoco.MjvCamera()
             cam.type = mujoco.mjtCamera.mjCAMERA_FREE
             cam.distance, cam.elevation, cam.azimuth = 12.0, -60.0, 90.0
@@ -678,16 +662,17 @@ def make_videos(run: RunData, out: Path, steps: int = 200, every: int = 2,
             renderer = _make_renderer(model, *size)
             try:
                 for t in list(range(0, last + 1, every)) + ([last] if last % every else []):
-                    data.qpos[:] = qpos[t, m]
+                    data.qpos[:] = qpos[m, t]
                     mujoco.mj_kinematics(model, data)
-                    cam.lookat[:] = [qpos[t, m, 0], qpos[t, m, 1], 0.3]
+                    cam.lookat[:] = [qpos[m, t, 0], qpos[m, t, 1], 0.3]
                     renderer.update_scene(data, camera=cam)
                     frames.append(Image.fromarray(np.asarray(renderer.render())))
             finally:
                 renderer.close()
             path = out / f"video_{maze.name}.gif"
-            dt_ms = int(round(1000 * 0.05 * every))  # 0.05 s per control step (5 x 0.01 s)
-            frames[0].save(path, save_all=True, append_images=frames[1:], duration=dt_ms, loop=0)
+            # real-time pace: env.dt seconds per control step (5 physics steps of 0.01 s by default)
+            frames[0].save(path, save_all=True, append_images=frames[1:],
+                           duration=int(round(1000 * float(trainer.env.dt) * every)), loop=0)
             paths.append(path)
         return paths
     except Exception as e:  # the video is optional: never fail the report

@@ -332,15 +332,16 @@ class Trainer:
         return int(np.argmax([(~m.walls).sum() for m in self.maze_list]))
 
     def _rollout_eval(self, ts: TrainState, key: jax.Array, episodes: int, steps: int,
-                      layout_maze: int | None = None, sampled: bool = False):
+                      layout_maze: int | None = None, sampled: bool = False, record_qpos: bool = False):
         """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program."""
-        spec = (episodes, steps, layout_maze, sampled)
+        spec = (episodes, steps, layout_maze, sampled, record_qpos)
         if spec not in self._eval_programs:
             from cdan_jax.evaluation import make_evaluate
 
             policy = self._eval_policy_sampled if sampled else self._eval_policy
             self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(
-                self.env, policy, episodes, steps, layout_maze=layout_maze), in_axes=(0, 0)))
+                self.env, policy, episodes, steps, layout_maze=layout_maze, record_qpos=record_qpos),
+                in_axes=(0, 0)))
         keys = jax.random.split(key, ts.iteration.shape[0])
         return self._eval_programs[spec](self.eval_params(ts), keys)
 
@@ -352,10 +353,14 @@ class Trainer:
     def eval_params(self, ts: TrainState):
         return (ts.params["policy"], ts.obs_stats)
 
-    def evaluate(self, ts: TrainState, key: jax.Array, sampled: bool = False):
+    def evaluate(self, ts: TrainState, key: jax.Array, sampled: bool = False, *, episodes: int | None = None,
+                 steps: int | None = None, record_qpos: bool = False):
         """EvalResult with a leading [S] seed axis: every maze of the curriculum; the mean
-        action, or with ``sampled`` an action drawn from the policy (the authors' evaluation)."""
-        return self._rollout_eval(ts, key, self.config.eval_episodes, self._eval_steps, sampled=sampled)
+        action, or with ``sampled`` an action drawn from the policy (the authors' evaluation).
+        ``episodes`` / ``steps`` default to the config's evaluation; ``record_qpos`` also returns
+        every step's qpos (the report's video renders those)."""
+        return self._rollout_eval(ts, key, episodes or self.config.eval_episodes, steps or self._eval_steps,
+                                  sampled=sampled, record_qpos=record_qpos)
 
     # ------------------------------------------------------------------ one iteration
     def _chunk(self, ts: TrainState, stage: StageData):

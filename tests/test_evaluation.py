@@ -123,3 +123,38 @@ def test_evaluate_teleport_to_goal(evaluation):
     np.testing.assert_allclose(np.asarray(res.mean_return), expected, rtol=0.01)
     d = eval_to_dict(res, [m.name for m in env.maze_list])
     assert d["nsd_percent"] > 98.0 and d["mean_success_rate"] == 1.0
+
+
+def test_recorded_qpos_is_what_the_evaluation_stepped(evaluation):
+    """``record_qpos=True`` (the report's video renders these states) changes no number, and its
+    states are the loop's own: the recorded trajectory every RECORD steps, the end position at the
+    episode's length, and that position's distance gives the NSD the evaluation reports."""
+    env, evaluate = evaluation
+
+    def policy(params, obs, key):
+        del key
+        return jnp.full((obs.shape[0], env.action_size), params, jnp.float32)
+
+    evaluate_qpos = make_evaluate(env, policy, episodes_per_maze=N_EPS, max_steps=MAX_STEPS, record_every=RECORD,
+                                  record_qpos=True)
+    n, nq = env.num_mazes, int(env.mj_model.nq)
+    maze = np.repeat(np.arange(n), N_EPS)
+    for action, seed, length in ((0.0, 0, MAX_STEPS), (1.0, 1, 1)):  # standing: never done; teleport: done at once
+        plain = evaluate(jnp.float32(action), jax.random.PRNGKey(seed))
+        res = evaluate_qpos(jnp.float32(action), jax.random.PRNGKey(seed))
+        assert plain.qpos is None
+        q = np.asarray(res.qpos)
+        assert q.shape == (n, N_EPS, MAX_STEPS + 1, nq)
+        for f in ("sd_m", "nsd", "success_rate", "mean_return", "trajectories", "final_xy", "lengths"):
+            np.testing.assert_array_equal(np.asarray(getattr(res, f)), np.asarray(getattr(plain, f)), err_msg=f)
+        np.testing.assert_array_equal(q[:, :, ::RECORD, :2], np.asarray(res.trajectories))
+        lengths = np.asarray(res.lengths)
+        np.testing.assert_array_equal(lengths, length)
+        end = np.take_along_axis(q, lengths[:, :, None, None], axis=2)[:, :, 0]  # [n, N, nq]: the state after the last step
+        np.testing.assert_array_equal(end[..., :2], np.asarray(res.final_xy))
+        np.testing.assert_array_equal(q[:, :, length:], np.broadcast_to(end[:, :, None], q[:, :, length:].shape))  # frozen
+        end_d = jax.vmap(env.distance_to_goal)(jnp.asarray(maze), jnp.asarray(end[..., :2].reshape(-1, 2)))
+        nsd = normalized_shortened_distance(np.asarray(env.start_distance)[maze], np.asarray(end_d))
+        np.testing.assert_allclose(nsd.reshape(n, N_EPS).mean(axis=1), np.asarray(res.nsd), rtol=1e-6, atol=1e-7)
+    # the teleporting episodes ended at the goal: NSD about 1, from the recorded end states
+    assert (np.asarray(res.nsd) > 0.98).all()

@@ -1,10 +1,10 @@
-"""cdan_jax.report on fake but schema-correct run directories (no training; CPU, seconds).
+"""cdan_jax.analysis (the report) on fake but schema-correct run directories (no training; CPU, seconds).
 
 The run directories are written by hand: config.json from TrainConfig (two mazes from a
-temporary curriculum that lists line and corner1 by path), ~10 metrics.jsonl rows,
-eval/stage_<i>.npz with random arrays of the trainer's shapes, results.json/.md from
-cdan_jax.experiment.write_results. One opt-in test (CDAN_SLOW_TESTS=1) trains the smoke
-preset for real and reports on it, video included.
+temporary curriculum that lists line and corner1 by path), ~10 metrics.jsonl rows (steps/s in
+every second one, as a run with two iterations per compiled call writes it), eval/stage_<i>.npz
+with random arrays of the trainer's shapes, results.json/.md from cdan_jax.experiment.write_results.
+Two opt-in tests (CDAN_SLOW_TESTS=1) render videos and train the smoke preset for real.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ import pytest
 from PIL import Image
 
 from cdan_jax import mazes as mazes_lib
-from cdan_jax import report
+from cdan_jax.analysis import figures, report, rundir, video
 from cdan_jax.config import apply_preset
 from cdan_jax.experiment import write_results
-from cdan_jax.runfiles import STEPS_PER_SECOND
+from cdan_jax.runfiles import STEPS_PER_SECOND, nsd_matrix_markdown
 
 REPO = Path(__file__).resolve().parents[1]
 MAZES = ("line", "corner1")
@@ -90,26 +90,26 @@ def run_dir(tmp_path) -> Path:
 
 def px(figsize) -> tuple[int, int]:
     """PIL (width, height) of a figure of `figsize` inches."""
-    return int(round(figsize[0] * report.DPI)), int(round(figsize[1] * report.DPI))
+    return int(round(figsize[0] * figures.DPI)), int(round(figsize[1] * figures.DPI))
 
 
 def expected_figures(n_stages: int = 2) -> dict[str, tuple[int, int]]:
     n = len(MAZES)
-    figs = {"trajectories_final.png": px(report.traj_figsize(n)),
-            "diversity.png": px(report.DIVERSITY_FIGSIZE),
-            "curves.png": px(report.CURVES_FIGSIZE),
-            "nsd_matrix.png": px(report.nsd_figsize(n_stages, n))}
+    figs = {"trajectories_final.png": px(figures.traj_figsize(n)),
+            "diversity.png": px(figures.DIVERSITY_FIGSIZE),
+            "curves.png": px(figures.CURVES_FIGSIZE),
+            "nsd_matrix.png": px(figures.nsd_figsize(n_stages, n))}
     for i in range(n_stages):
-        figs[f"trajectories_stage_{i + 1}.png"] = px(report.traj_figsize(min(i, n - 1) + 1))
+        figs[f"trajectories_stage_{i + 1}.png"] = px(figures.traj_figsize(min(i, n - 1) + 1))
     return figs
 
 
 def test_figure_sizes_are_whole_pixels():
-    assert px(report.traj_figsize(2)) == (700, 425)
-    assert px(report.traj_figsize(7)) == (1400, 775)  # 4 columns, 2 rows
-    assert px(report.nsd_figsize(2, 2)) == (625, 250)
-    for size in (report.traj_figsize(5), report.nsd_figsize(7, 7), report.CURVES_FIGSIZE):
-        assert all(float(v * report.DPI).is_integer() for v in size)
+    assert px(figures.traj_figsize(2)) == (700, 425)
+    assert px(figures.traj_figsize(7)) == (1400, 775)  # 4 columns, 2 rows
+    assert px(figures.nsd_figsize(2, 2)) == (625, 250)
+    for size in (figures.traj_figsize(5), figures.nsd_figsize(7, 7), figures.CURVES_FIGSIZE):
+        assert all(float(v * figures.DPI).is_integer() for v in size)
 
 
 def test_report_writes_every_figure(run_dir):
@@ -129,6 +129,10 @@ def test_report_writes_every_figure(run_dir):
     assert "Final shortened distance per maze" in md and "### Results: de+sc" in md
     assert "uses the final maze evaluations" in md and "not an empty-square rollout" in md
     assert md.startswith("# Report: de+sc")
+    # stages count from 1, as in the console and the file names
+    assert "(last: after stage 2, corner1)" in md
+    assert "After stage 1 (line):" in md and "After stage 2 (corner1):" in md
+    assert "| average NSD (final) |" in md and "(paper baseline 57.87%, CDAN 76.22%) |" in md
 
 
 def test_out_dir_leaves_the_run_alone(run_dir, tmp_path):
@@ -146,7 +150,7 @@ def test_baseline_panels_say_not_recorded(tmp_path):
     assert "self-correction rate: not recorded for this algo" in md
     assert "env steps / s:" not in md  # recorded: not among the missing panels
     with Image.open(d / "curves.png") as im:
-        assert im.size == px(report.CURVES_FIGSIZE)
+        assert im.size == px(figures.CURVES_FIGSIZE)
 
 
 def test_steps_per_second_comes_from_metrics_jsonl(tmp_path, monkeypatch):
@@ -192,25 +196,25 @@ def test_diversity_npz_is_used_when_present(run_dir):
 
 
 def test_missing_pieces_are_named(run_dir, tmp_path):
-    with pytest.raises(report.ReportError, match="does not exist"):
+    with pytest.raises(rundir.ReportError, match="does not exist"):
         report.make_report(tmp_path / "nope")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(report.ReportError, match="config.json"):
+    with pytest.raises(rundir.ReportError, match="config.json"):
         report.make_report(empty)
     for f in (run_dir / "eval").iterdir():
         f.unlink()
-    with pytest.raises(report.ReportError, match=r"eval/stage_\*\.npz"):
+    with pytest.raises(rundir.ReportError, match=r"eval/stage_\*\.npz"):
         report.make_report(run_dir)
     (run_dir / "eval").rmdir()
-    with pytest.raises(report.ReportError, match=r"no eval/stage_\*\.npz \(run not finished a stage\?\)"):
+    with pytest.raises(rundir.ReportError, match=r"no eval/stage_\*\.npz \(run not finished a stage\?\)"):
         report.make_report(run_dir)
 
 
 def test_truncated_npz_is_a_report_error(run_dir):
     p = run_dir / "eval" / "stage_2.npz"
     p.write_bytes(p.read_bytes()[:100])
-    with pytest.raises(report.ReportError, match="stage_2.npz"):
+    with pytest.raises(rundir.ReportError, match="stage_2.npz"):
         report.make_report(run_dir)
 
 
@@ -222,11 +226,20 @@ def test_main_exit_codes(run_dir, tmp_path, capsys):
     assert (tmp_path / "o" / "report.md").is_file()
 
 
+def test_old_command_runs_the_report(run_dir, tmp_path):
+    """``python -m cdan_jax.report`` (README before the split, older notes) is the same command."""
+    out = tmp_path / "old"
+    r = subprocess.run([sys.executable, "-m", "cdan_jax.report", str(run_dir), "--out", str(out)], cwd=REPO,
+                       env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip() == f"wrote {out / 'report.md'}" and (out / "curves.png").is_file()
+
+
 def test_video_without_gl_is_skipped(run_dir, monkeypatch, capsys):
     def no_gl(*args, **kwargs):
         raise RuntimeError("no OpenGL here")
 
-    monkeypatch.setattr(report, "_make_renderer", no_gl)
+    monkeypatch.setattr(video, "_make_renderer", no_gl)
     assert report.main([str(run_dir), "--video"]) == 0
     out = capsys.readouterr().out
     skip = [line for line in out.splitlines() if "video skipped" in line]
@@ -246,12 +259,17 @@ def test_table1(tmp_path):
         d = write_run(t1 / algo.replace("+", "_"), algo=algo)
         results[algo] = json.loads((d / "results.json").read_text())
     write_table(t1, results)
+    table_md = (t1 / "table1.md").read_text()
+    for algo in results:  # each model's NSD matrix, through the one formatter: rows "1 (line)", "2 (corner1)"
+        assert "\n".join(nsd_matrix_markdown(results[algo]["nsd_matrix"], MAZES)) in table_md
+    assert "| 1 (line) |" in table_md and "| 0 |" not in table_md
+    assert "(paper)" not in table_md  # the paper's rows are for Table 1's seven mazes only
     # a Table 1 directory given as RUN_DIR is recognised
     assert report.main([str(t1)]) == 0
     md = (t1 / "report.md").read_text()
     assert "](table1.png)" in md and "# Table 1" in md
     with Image.open(t1 / "table1.png") as im:
-        assert im.size == px(report.TABLE1_FIGSIZE)
+        assert im.size == px(figures.TABLE1_FIGSIZE)
     for sub in ("baseline", "de_sc"):
         assert f"]({sub}/report.md)" in md
         assert (t1 / sub / "report.md").is_file() and (t1 / sub / "curves.png").is_file()
@@ -262,10 +280,18 @@ def test_table1(tmp_path):
     assert "# Report: de+sc" in md and "# Table 1" in md and (out / "table1.png").is_file()
     # without table1.json the numbers come from the models' results.json
     (t1 / "table1.json").unlink()
-    t = report.load_table1(t1)
+    t = rundir.load_table1(t1)
     assert list(t.models) == ["baseline", "de+sc"] and t.models["de+sc"]["sd_units_per_seed"].shape == (S, 2)
-    with pytest.raises(report.ReportError, match="neither table1.json"):
-        report.load_table1(tmp_path / "combined")
+    assert t.paper == {}
+    # and without table1.md the report writes the Table 1 rows itself
+    (t1 / "table1.md").unlink()
+    md = report.make_report(table1_dir=t1, out_dir=tmp_path / "bare").read_text()
+    r = results["baseline"]
+    sd = " | ".join(f"{r['final'][n]['sd_units']:.2f}" for n in MAZES)
+    assert (f"| baseline | {sd} | {r['average_nsd_percent']:.2f} ± {r['average_nsd_percent_std']:.2f} | "
+            f"{r['mean_return']:.2f} |") in md
+    with pytest.raises(rundir.ReportError, match="neither table1.json"):
+        rundir.load_table1(tmp_path / "combined")
 
 
 @pytest.mark.skipif(os.environ.get("CDAN_SLOW_TESTS") != "1", reason="set CDAN_SLOW_TESTS=1 (trains the smoke preset)")
@@ -284,7 +310,7 @@ def test_real_smoke_run_and_video(tmp_path):
     assert timed == [3 * s + k for s in range(n_stages) for k in (2, 3)], timed
     assert all(r[STEPS_PER_SECOND] > 0 for r in rows if STEPS_PER_SECOND in r)
     env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
-    r = subprocess.run([sys.executable, "-m", "cdan_jax.report", str(run), "--video"], cwd=REPO, env=env,
+    r = subprocess.run([sys.executable, "-m", "cdan_jax.analysis.report", str(run), "--video"], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     md = (run / "report.md").read_text()
@@ -300,7 +326,7 @@ def test_real_smoke_run_and_video(tmp_path):
 VIDEO_SCRIPT = """
 import sys
 from pathlib import Path
-from cdan_jax import report
+from cdan_jax.analysis import report, video
 from cdan_jax.config import TrainConfig
 from cdan_jax.trainer import Trainer
 
@@ -308,7 +334,7 @@ def fresh(run):  # a freshly initialised policy instead of a checkpoint
     t = Trainer(TrainConfig.from_dict(run.config))
     return t, t.init()
 
-report._restore_state = fresh
+video._restore_state = fresh
 print(report.make_report(Path(sys.argv[1]), video=True))
 """
 
@@ -337,7 +363,7 @@ def _capture_figures(monkeypatch) -> dict:
         fig.canvas.draw()  # lay out text so that extents are final
         return Path(path)
 
-    monkeypatch.setattr(report, "_save", save)
+    monkeypatch.setattr(figures, "_save", save)
     return figs
 
 
@@ -368,5 +394,5 @@ def test_run_dirs_with_0_based_stage_files_still_load(run_dir):
         (run_dir / "eval" / f"stage_{i}.npz").rename(run_dir / "eval" / f"stage_{i - 1}.npz.tmp")
     for p in (run_dir / "eval").glob("*.tmp"):
         p.rename(p.with_suffix(""))
-    run = report.load_run(run_dir)
+    run = rundir.load_run(run_dir)
     assert [i for i, _ in run.stages] == [0, 1] and not any("partial" in n for n in run.notes)

@@ -2,8 +2,9 @@
 
 The run directory holds:
   config.json       the resolved TrainConfig
-  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns)
-  events.*          TensorBoard scalars (tensorboardX)
+  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns); the last
+                    iteration of each compiled call also has its env steps/s (runfiles.STEPS_PER_SECOND)
+  events.*          TensorBoard scalars (tensorboardX): the same numbers, for TensorBoard only
   eval/stage_<i>.npz   evaluation after stage i (i = 1, 2, ...): per-seed per-maze SD/NSD/success/return and
                        the x-y trajectories the report draws
   results.json / results.csv / results.md   NSD[stage, maze], final per-maze numbers,
@@ -27,9 +28,10 @@ from typing import Callable
 import jax
 import numpy as np
 
+from cdan_jax import runfiles
 from cdan_jax.config import ConfigError, TrainConfig
-
-PAPER_BASELINE_NSD = 57.87
+from cdan_jax.paper import BASELINE_NSD_PERCENT
+from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
 
 
 def default_run_dir(config: TrainConfig) -> Path:
@@ -285,7 +287,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "mean_return": float(last["mean_return"].mean()),
         "forgetting": {n: _f(v) for n, v in zip(maze_names, cm["forgetting"])},
         "zero_shot_transfer": {n: _f(v) for n, v in zip(maze_names, cm["zero_shot"])},
-        "paper_baseline_nsd_percent": PAPER_BASELINE_NSD,
+        "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
     }
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
@@ -299,24 +301,20 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         w.writerow(["after_stage"] + list(maze_names) + ["average"])
         for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
             w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
-    hdr = "| model | " + " | ".join(maze_names) + " | % NSD | reward |"
-    sep = "|---" * (len(maze_names) + 3) + "|"
-    sd_row = f"| {config.algo} (SD, 2 m units) | " + " | ".join(
-        f"{res['final'][n]['sd_units']:.2f}" for n in maze_names) + \
-        f" | {res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f} | {res['mean_return']:.2f} |"
+    sd_row = runfiles.sd_row_markdown(
+        f"{config.algo} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
+        f"{res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f}", f"{res['mean_return']:.2f}")
     lines = [f"# Results: {config.algo}, seeds {list(config.seeds)}", "", "Final shortened distance per maze (Table 1 layout):", "",
-             hdr, sep, sd_row, "", "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
-             "| after stage | " + " | ".join(maze_names) + " | avg |", "|---" * (len(maze_names) + 2) + "|"]
-    for s, row in enumerate(nsd_mean):
-        lines.append(f"| {s + 1} ({maze_names[s] if s < len(maze_names) else ''}) | " +
-                     " | ".join(f"{100 * v:.1f}" for v in row) + f" | {100 * row.mean():.1f} |")
+             *runfiles.md_header(["model", *maze_names, "% NSD", "reward"]), sd_row, "",
+             "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
+             *runfiles.nsd_matrix_markdown(nsd_mean, maze_names)]
     ci = res["average_nsd_percent_ci95"]
     lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
               + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
-    lines += ["", "Forgetting (best NSD before the end minus final, %): " + ", ".join(
-        f"{n} {100 * v:.1f}" for n, v in zip(maze_names, cm["forgetting"]) if not np.isnan(v)),
-              "Zero-shot transfer (NSD on maze i just before stage i, %): " + ", ".join(
-        f"{n} {100 * v:.1f}" for n, v in zip(maze_names, cm["zero_shot"]) if not np.isnan(v)), ""]
+    lines += ["", "Forgetting (best NSD before the end minus final, %): "
+              + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True),
+              "Zero-shot transfer (NSD on maze i just before stage i, %): "
+              + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
     (run_dir / "results.md").write_text("\n".join(lines))
     return res
 
@@ -354,9 +352,6 @@ class _StopOnSigint:
         if self._old is not None:
             signal.signal(signal.SIGINT, self._old)
         return False
-
-
-EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
 
 
 def _mask_episode_metrics(m: dict) -> dict:
@@ -492,6 +487,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         state, m = step_fn(state, data)
                     m = _mask_episode_metrics(jax.device_get(m))
                     dt = time.time() - t0
+                    sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
                     for j in range(active):
                         g = progress["iteration"] + j + 1
                         row = {"stage": stage + 1, "maze": names[stage], "iteration": g,
@@ -503,6 +499,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                             else:
                                 row[k] = float(np.mean(col))
                         row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
+                        if j == active - 1:  # one timing per compiled call: its iterations share it
+                            row[STEPS_PER_SECOND] = sps
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:
                             for k, v in row.items():
@@ -515,9 +513,6 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     done_here += active
                     train_seconds += dt
                     train_iters += active
-                    sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
-                    if tb is not None:
-                        tb.add_scalar("train/steps_per_second", sps, progress["iteration"] * config.steps_per_iteration)
                     eta = (total_iters - progress["iteration"]) * train_seconds / max(train_iters, 1)
                     ret = m["episode/return"][:, active - 1]
                     ret_txt = f"{np.nanmean(ret):.2f}" if np.isfinite(ret).any() else "- (no episode ended yet)"
@@ -552,8 +547,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                         lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
                 evals.append(ev_d)
                 last_nsd = ev_d["nsd"].mean() * 100
-                log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze " + ", ".join(
-                    f"{n} {100 * v:.1f}" for n, v in zip(names, ev_d["nsd"].mean(0))) + f"; average {last_nsd:.1f}%"
+                log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze "
+                    + runfiles.named_percents(names, ev_d["nsd"].mean(0)) + f"; average {last_nsd:.1f}%"
                     + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else ""))
                 progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
                             "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
@@ -577,5 +572,5 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     if not main_process:
         return None
     res = json.loads((run_dir / "results.json").read_text())
-    log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {PAPER_BASELINE_NSD}%)")
+    log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {BASELINE_NSD_PERCENT}%)")
     return res

@@ -462,9 +462,6 @@ class ContinualAntMaze(Env):
         """[..., obs_size] -> [..., disc_size]: the observation without the context (no task id)."""
         return obs[..., : self.disc_observation_size]
 
-    def context_of(self, obs: jax.Array) -> jax.Array:
-        return obs[..., self.disc_observation_size:]
-
     def wall_rays(self, data: mjx.Data, maze_index: jax.Array) -> jax.Array:
         """[R] wall ranges / ray_range in [0, 1], rays over a span of pi around the torso's heading."""
         cfg = self.config
@@ -504,11 +501,9 @@ def register() -> None:
 
     Call it before ``brax.envs.get_environment("continual_ant_maze", ...)``; for brax's own
     trainers pass ``brax_wrappers=True`` (see `EnvConfig.brax_wrappers` and the README's
-    "brax's trainers on this env").
+    "brax's trainers on this env"). Importing this module registers nothing: brax's registry
+    is global state, and this package's trainer builds the env directly.
     """
     from brax import envs
 
     envs.register_environment("continual_ant_maze", ContinualAntMaze)
-
-
-register()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import B, MAZE_NAMES, TEST_CONFIG
 
-from cdan_jax.env import PROPRIO_SIZE, XY_SIZE, ContinualAntMaze
+from cdan_jax.env import PROPRIO_SIZE, XY_SIZE, ContinualAntMaze, register
 
 REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")
 LINE, CORNER1, SQUARE1 = (MAZE_NAMES.index(n) for n in ("line", "corner1", "square1"))
@@ -71,9 +71,10 @@ def test_goal_ends_episode_with_success_and_auto_resets(cam):
     new_maze = np_(s1.info["maze_index"])
     np.testing.assert_allclose(np_(s1.obs[:, XY]) / scale, cam.start_xy[new_maze], atol=1e-4)
     assert (np_(s1.info["steps"]) == 0).all()
-    # the new episode's context one-hot names its maze
-    np.testing.assert_array_equal(np_(cam.env.context_of(s1.obs))[:, : cam.env.num_mazes],
-                                  np.eye(cam.env.num_mazes)[new_maze])
+    # the new episode's context (info['context'], what the env puts in obs) names its maze
+    context = np_(s1.info["context"])
+    np.testing.assert_array_equal(context[:, : cam.env.num_mazes], np.eye(cam.env.num_mazes)[new_maze])
+    np.testing.assert_array_equal(np_(s1.obs)[:, cam.env.disc_observation_size:], context)
 
 
 def test_fall_ends_episode(cam):
@@ -254,9 +255,22 @@ def test_auto_reset_samples_from_maze_weights(cam):
 
 
 # ----------------------------------------------------------------------------- API
+def test_importing_the_env_registers_nothing():
+    """brax's registry is global: `import cdan_jax.env` leaves it alone (fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = ("import cdan_jax.env\nfrom brax import envs\n"
+            "try:\n    envs.get_environment('continual_ant_maze')\nexcept KeyError:\n    print('absent')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "absent", r.stderr[-2000:]
+
+
 def test_brax_registry_and_sizes(cam):
     from brax import envs
 
+    register()  # explicit, idempotent
+    register()
     env = envs.get_environment("continual_ant_maze")
     assert isinstance(env, ContinualAntMaze)
     assert env.num_mazes == 7  # the paper's curriculum
@@ -277,8 +291,9 @@ def test_brax_registry_and_sizes(cam):
     disc = np_(c.disc_observation(s.obs))
     assert disc.shape == (B, c.disc_observation_size)
     np.testing.assert_array_equal(disc, np.broadcast_to(disc[0], disc.shape))  # no task id in it
-    context = np_(c.context_of(s.obs))
+    context = np_(s.obs)[:, c.disc_observation_size:]  # obs = [disc obs, context]
     assert context.shape == (B, c.context_size)
+    np.testing.assert_array_equal(np_(s.info["context"]), context)
     np.testing.assert_array_equal(context, ctx)
     np.testing.assert_array_equal(context[:, : c.num_mazes], np.eye(c.num_mazes))
 

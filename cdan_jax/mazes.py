@@ -89,7 +89,6 @@ __all__ = [
     "DistanceField",
     "distance_field",
     "lookup_distance",
-    "stack_distance_fields",
     "start_goal_distance",
     "main",
 ]
@@ -461,10 +460,6 @@ class DistanceField:
     def shape(self) -> tuple[int, int]:
         return tuple(self.values.shape)
 
-    def lookup(self, xy):
-        """:func:`lookup_distance` on this field; xy ``[..., 2]`` -> ``[...]``."""
-        return lookup_distance(self.values, self.spacing, xy)
-
 
 def _fine_free(maze: Maze, spc: int) -> np.ndarray:
     """bool ``[H, W]`` free mask of the fine grid, bottom-up (row i=0 is y=0)."""
@@ -655,8 +650,8 @@ def lookup_distance(values, spacing, xy) -> "jax.Array":
 
     Returns:
         ``[...]`` interpolated distances (float32 for float32 inputs). Points outside the sample
-        grid are clamped to its edge. For fields stacked to a common padded shape, pad with edge
-        values (see :func:`stack_distance_fields`) so the clamp stays continuous.
+        grid are clamped to its edge. The env stacks its mazes' fields into one padded table
+        (`cdan_jax.env.build_maze_tables`) and passes the traced maze's row.
     """
     import jax.numpy as jnp
 
@@ -678,25 +673,6 @@ def lookup_distance(values, spacing, xy) -> "jax.Array":
     v10 = values[i1, j0]
     v11 = values[i1, j1]
     return (v00 * (1 - fu) + v01 * fu) * (1 - fv) + (v10 * (1 - fu) + v11 * fu) * fv
-
-
-def stack_distance_fields(fields: Sequence[DistanceField]) -> tuple[np.ndarray, float]:
-    """Stack fields of equal spacing into float32 ``[N, H_max, W_max]``, padded with edge values.
-
-    Padding extends each field up (higher y) and right (higher x), so world coordinates of the
-    real samples are unchanged; edge padding keeps lookups continuous past a field's own edge.
-    Returns ``(stacked, spacing)``; index with a (traced) maze id and pass to lookup_distance.
-    """
-    spacings = {round(f.spacing, 12) for f in fields}
-    if len(spacings) != 1:
-        raise ValueError(f"fields must share one spacing, got {sorted(spacings)}")
-    H = max(f.values.shape[0] for f in fields)
-    W = max(f.values.shape[1] for f in fields)
-    stacked = np.stack([
-        np.pad(f.values, ((0, H - f.values.shape[0]), (0, W - f.values.shape[1])), mode="edge")
-        for f in fields
-    ]).astype(np.float32)
-    return stacked, float(fields[0].spacing)
 
 
 def start_goal_distance(maze: Maze, cell_size: float = 4.0, metric: str = "grid",

@@ -20,7 +20,6 @@ from cdan_jax.mazes import (
     lookup_distance,
     parse_maze,
     resolve_maze,
-    stack_distance_fields,
     start_goal_distance,
     wall_boxes,
     wall_rectangles,
@@ -168,18 +167,20 @@ def test_lookup_at_centres_continuity_jit_vmap(curriculum, fields):
                                                  f.values[-1, 0]], atol=1e-6)
 
 
-def test_lookup_padded_stack_with_traced_maze_id(curriculum, fields):
-    fl = [fields[n] for n in CAM_ORDER]
-    stacked, spacing = stack_distance_fields(fl)
-    assert stacked.shape == (7, 63, 63)  # line (27x63) padded up to 7x7-cell mazes
-    starts = jnp.asarray(np.stack([m.cell_center(m.start) for m in curriculum]))
+def test_lookup_in_the_env_field_table_with_traced_maze_id(curriculum):
+    """The env's field table (`build_maze_tables`: [n_mazes, H_max, W_max], each maze padded with its
+    own largest distance), indexed by a traced maze id, gives Table 1's start distances."""
+    from cdan_jax.env import EnvConfig, build_maze_tables
+
+    tables = build_maze_tables(curriculum, EnvConfig())
+    assert tables.field.shape == (7, 63, 63)  # line (27x63) padded up to 7x7-cell mazes
 
     @jax.jit
     def dist(all_fields, maze_id, xy, sp):  # field, id and spacing all traced
         return lookup_distance(all_fields[maze_id], sp, xy)
 
-    got = jax.vmap(dist, in_axes=(None, 0, 0, None))(jnp.asarray(stacked), jnp.arange(7), starts,
-                                                      jnp.float32(spacing))
+    got = jax.vmap(dist, in_axes=(None, 0, 0, None))(jnp.asarray(tables.field), jnp.arange(7),
+                                                      jnp.asarray(tables.start_xy), jnp.float32(tables.field_spacing))
     np.testing.assert_allclose(np.asarray(got), [2.0 * u for u in TABLE1_UNITS], atol=1e-4)
 
 

@@ -124,7 +124,9 @@ class TrainConfig:
 
     # ------------------------------------------------------------------
     @property
-    def uses_state_head(self) -> bool:
+    def uses_discriminator(self) -> bool:
+        """Every algo but baseline: the discriminator, and with it the next-state head that feeds it
+        predicted windows (DE's gradient and self-correction both go through the head)."""
         return self.algo != "baseline"
 
     @property
@@ -134,10 +136,6 @@ class TrainConfig:
     @property
     def uses_sc(self) -> bool:
         return self.algo in ("sc", "de+sc")
-
-    @property
-    def uses_discriminator(self) -> bool:
-        return self.algo != "baseline"
 
     @property
     def steps_per_iteration(self) -> int:

@@ -189,7 +189,7 @@ class Trainer:
         self.env = ContinualAntMaze(self.maze_list, self.env_config)
         # the algo's switches, resolved once: a next-state head (and with it the discriminator and
         # its update phase: every algo but baseline), and R replay envs of self-correction (0: none)
-        self._has_head = cfg.uses_state_head
+        self._has_head = cfg.uses_discriminator
         self._replays = cfg.replay_batch if cfg.uses_sc else 0
         self.num_mazes = self.env.num_mazes
         self.num_stages = self.num_mazes

@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import typing
 from pathlib import Path
 
-from cdan_jax.config import PRESETS, ConfigError, TrainConfig, apply_preset
+from cdan_jax.config import PRESETS, ConfigError, TrainConfig, apply_preset, parse_bool
 
 HELP = {
     "algo": "baseline (PPO with context), de (diversity exploration), sc (self-correction), de+sc (CDAN)",
@@ -88,12 +87,10 @@ SHOWN_DEFAULT = {"curriculum": "mazes/cam.curriculum", "run_dir": "a fresh dated
 
 
 def _parse_bool(s: str) -> bool:
-    v = s.strip().lower()
-    if v in ("1", "true", "yes", "on"):
-        return True
-    if v in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+    try:
+        return parse_bool(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}") from None
 
 
 def _tuple_of(kind):
@@ -168,31 +165,15 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
     return dataclasses.replace(cfg, **_overrides(args)).validate(), note
 
 
-def check_run_dir(run_dir: Path, overwrite: bool) -> None:
-    """Refuses a run directory that cannot be used, before anything is created or compiled."""
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
-    parent = run_dir
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if parent.exists() and not parent.is_dir():
-        raise ConfigError(f"--run-dir {run_dir}: {parent} is a file, not a directory")
-    if parent.exists() and not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(f"--run-dir {run_dir}: {parent} is not writable")
-    if run_dir.is_dir() and any(run_dir.iterdir()) and not overwrite:
-        raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it or --resume to continue it")
-
-
 def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The saved config of --resume DIR; refuses flags that would change the run."""
+    from cdan_jax.experiment import check_run_dir
+
     run_dir = Path(args.resume)
     if args.overwrite:
         raise ConfigError("--resume and --overwrite exclude each other")
-    if not run_dir.is_dir():
-        raise ConfigError(f"--resume {run_dir}: no such run directory")
+    check_run_dir(run_dir, resume=True)
     path = run_dir / "config.json"
-    if not path.is_file():
-        raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
     try:
         cfg = TrainConfig.from_dict(json.loads(path.read_text()))
     except (ValueError, TypeError) as e:
@@ -225,7 +206,7 @@ def main(argv=None) -> int:
         print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
     from cdan_jax import mazes as mazes_lib
     from cdan_jax.config import check_devices
-    from cdan_jax.experiment import TrainingInterrupted, default_run_dir, run_training
+    from cdan_jax.experiment import TrainingInterrupted, check_run_dir, default_run_dir, run_training
 
     try:
         if args.resume:
@@ -240,7 +221,7 @@ def main(argv=None) -> int:
                 return 0
             run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
-            check_run_dir(run_dir, args.overwrite)
+            check_run_dir(run_dir, overwrite=args.overwrite)
         mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
         check_devices(cfg)
     except (ConfigError, ValueError) as e:  # MazeError is a ValueError

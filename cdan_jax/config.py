@@ -328,6 +328,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def parse_bool(text: str) -> bool:
+    """true/false, 1/0, yes/no, on/off (any case, spaces around) -> bool; ValueError otherwise."""
+    low = text.strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected true or false, got {text!r}")
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``"field=value"`` -> (field, value typed like the field's default); ConfigError if unknown.
 
@@ -342,10 +352,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     default = getattr(TrainConfig(), name)
     try:
         if isinstance(default, bool):
-            low = raw.strip().lower()
-            if low not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-                raise ValueError(raw)
-            return name, low in ("1", "true", "yes", "on")
+            return name, parse_bool(raw)
         if isinstance(default, tuple):
             return name, tuple(int(x) for x in raw.split(",") if x.strip())
         return name, type(default)(raw)

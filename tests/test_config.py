@@ -45,3 +45,13 @@ def test_table1_bad_set_is_one_line_error(capsys, tmp_path):
     assert table1.main(["--preset", "smoke", "--set", "num_envs=lots", "--out", str(tmp_path / "t")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "error: --set num_envs: cannot read 'lots' as int"
+
+
+def test_table1_refuses_a_used_model_dir_like_train_py(capsys, tmp_path):
+    used = tmp_path / "t" / "baseline"
+    used.mkdir(parents=True)
+    (used / "config.json").write_text("{}")
+    assert table1.main(["--preset", "smoke", "--algos", "baseline", "--out", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"error: run directory {used} exists; pass --overwrite to replace it, or continue it "
+                   f"with: python train.py --resume {used}\n")

@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         write_table(out, found)
         print((out / "table1.md").read_text())
         return 0
-    from cdan_jax.experiment import TrainingInterrupted, run_training
+    from cdan_jax.experiment import TrainingInterrupted, check_run_dir, run_training
 
     out = Path(args.out)
     algos = [a for a in args.algos.split(",") if a]
@@ -132,9 +132,7 @@ def main(argv=None) -> int:
         cfgs = {a: resolve(args.preset, **{**extra, **flags, "algo": a, "seeds": seeds,
                                            "run_dir": str(out / a.replace("+", "_"))}) for a in algos}
         for a in algos:
-            d = Path(cfgs[a].run_dir)
-            if d.exists() and any(d.iterdir()) and not args.overwrite:
-                raise ConfigError(f"{d} exists; pass --overwrite")
+            check_run_dir(Path(cfgs[a].run_dir), overwrite=args.overwrite)
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -79,7 +79,7 @@ HELP = {
     "checkpoint_every": "checkpoint every N iterations (and at every stage end)",
     "devices": "local devices (GPUs) to spread the envs over; 0 = all of them",
     "run_dir": "run directory",
-    "preset": "smoke | paper | gpu",
+    "preset": "the preset the run started from",
 }
 
 # how a default is shown in --help where the raw value would say nothing
@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, epilog=_presets_epilog(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="smoke (CPU, minutes), paper (the paper's settings), gpu (one GPU) (default: gpu on a GPU, smoke on a CPU)")
+                   help=f"one of {', '.join(PRESETS)}; what each changes is listed below "
+                        "(default: gpu on a GPU, smoke on a CPU)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its last good checkpoint, with its saved settings "

@@ -309,22 +309,35 @@ def check_devices(config: "TrainConfig") -> None:
                           f"({jax.default_backend()}) {'are' if n != 1 else 'is'} present")
 
 
-# Presets: a name -> the fields it changes from the defaults.
+# Presets: a name -> the fields it changes from the defaults (train.py's --preset and table1's).
+# CPU, a few minutes: tiny batch, short episodes, two mazes' worth of steps per stage;
+# eval_sampled off: one evaluation program, not two (a CPU compile saved)
+_SMOKE = dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
+              episode_length=100, eval_episodes=2, eval_steps=60, iterations_per_call=2,
+              checkpoint_every=2, hidden_sizes=(32, 32), disc_hidden=16, de_windows=4, de_updates=1,
+              buffer_capacity=64, replay_batch=4, buffer_insert=8, diversity_episodes=2,
+              eval_sampled=False)
+# the paper / authors where they fit: 8 envs, lr 1e-3, 10 epochs, 1e6 steps per stage. Unrolls are
+# 100 steps (not 2048): the unroll is also the discriminator / self-correction window.
+_PAPER = dict(num_envs=8, unroll_length=100, num_minibatches=4, update_epochs=10, learning_rate=1e-3,
+              stage_steps=1_000_000, iterations_per_call=50, checkpoint_every=250,
+              de_windows=8, buffer_insert=8)
+# one GPU: thousands of envs, the same per-stage budget semantics scaled up
+_GPU = dict(num_envs=4096, unroll_length=100, num_minibatches=32, update_epochs=4, learning_rate=3e-4,
+            stage_steps=20_480_000, iterations_per_call=10, checkpoint_every=50)
 PRESETS: dict[str, dict[str, Any]] = {
-    # CPU, a few minutes: tiny batch, short episodes, two mazes' worth of steps per stage
-    "smoke": dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
-                  episode_length=100, eval_episodes=2, eval_steps=60, iterations_per_call=2,
-                  checkpoint_every=2, hidden_sizes=(32, 32), disc_hidden=16, de_windows=4, de_updates=1,
-                  buffer_capacity=64, replay_batch=4, buffer_insert=8, diversity_episodes=2,
-                  eval_sampled=False),  # one evaluation program, not two: a CPU compile saved
-    # the paper / authors where they fit: 8 envs, lr 1e-3, 10 epochs, 1e6 steps per stage. Unrolls are
-    # 100 steps (not 2048): the unroll is also the discriminator / self-correction window.
-    "paper": dict(num_envs=8, unroll_length=100, num_minibatches=4, update_epochs=10, learning_rate=1e-3,
-                  stage_steps=1_000_000, iterations_per_call=50, checkpoint_every=250,
-                  de_windows=8, buffer_insert=8),
-    # one GPU: thousands of envs, the same per-stage budget semantics scaled up
-    "gpu": dict(num_envs=4096, unroll_length=100, num_minibatches=32, update_epochs=4, learning_rate=3e-4,
-                stage_steps=20_480_000, iterations_per_call=10, checkpoint_every=50),
+    "smoke": _SMOKE,
+    "paper": _PAPER,
+    "gpu": _GPU,
+    # Table 1 at the paper's budget (1e6 env steps per stage) with GPU parallelism: 1024 envs, only 9
+    # iterations per stage, far fewer gradient steps than the authors'
+    "paper-gpu": dict(_GPU, num_envs=1024, stage_steps=1_000_000, iterations_per_call=9, checkpoint_every=1000),
+    # the paper's budget with about the authors' number of gradient steps per stage (156 iterations x
+    # 16 minibatches x 10 epochs = 25k; authors: 61 x 32 x 10 = 20k): 64 envs, so it runs on a CPU
+    # (timings: benchmarks/results/table1_paper_budget_cpu/) as well as on a GPU
+    "paper-cpu": dict(_PAPER, num_envs=64, num_minibatches=16, learning_rate=3e-4, buffer_insert=8,
+                      de_windows=8, replay_batch=16, iterations_per_call=4, checkpoint_every=1000,
+                      eval_episodes=10),
 }
 
 

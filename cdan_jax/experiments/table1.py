@@ -9,10 +9,11 @@ Each model is one `train.py`-equivalent run (seeds vmapped in one program) in
 (Table 1's 2 m units), % NSD and reward with the spread over seeds, the paper's
 rows beside them, and each model's NSD[stage, maze] matrix.
 
-Presets: those of train.py, plus ``paper-gpu``: the paper's budget (1e6 env steps
-per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed; only 9
-iterations per stage, far fewer gradient steps than the authors'), and ``paper-cpu``: the same
-budget with 64 envs, 16 minibatches and 10 epochs, about the authors' gradient steps per stage.
+Presets: train.py's (`cdan_jax.config.PRESETS`), among them ``paper-gpu``: the paper's budget
+(1e6 env steps per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed;
+only 9 iterations per stage, far fewer gradient steps than the authors'), and ``paper-cpu``: the
+same budget with 64 envs, 16 minibatches and 10 epochs, about the authors' gradient steps per
+stage.
 ``--set FIELD=VALUE`` overrides any config field for every model.
 """
 
@@ -28,23 +29,10 @@ from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
 
-EXTRA_PRESETS = {
-    "paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9, checkpoint_every=1000)),
-    # the paper's budget with about the authors' number of gradient steps per stage (156 iterations x
-    # 16 minibatches x 10 epochs = 25k; authors: 61 x 32 x 10 = 20k): 64 envs, so it runs on a CPU
-    # (the four models at once on 2 cores: 71 min for baseline, 95 min for de+sc) as well as on a GPU
-    "paper-cpu": ("paper", dict(num_envs=64, num_minibatches=16, learning_rate=3e-4, buffer_insert=8,
-                                de_windows=8, replay_batch=16, iterations_per_call=4, checkpoint_every=1000,
-                                eval_episodes=10)),
-}
-
 
 def resolve(preset: str, **overrides):
-    if preset in EXTRA_PRESETS:
-        base, extra = EXTRA_PRESETS[preset]
-        cfg = dataclasses.replace(apply_preset(base), preset=preset, **extra)
-    else:
-        cfg = apply_preset(preset)
+    """The preset (config.PRESETS, train.py's table) with the given fields on top."""
+    cfg = apply_preset(preset)
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None}).validate()
 
 
@@ -97,7 +85,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS) + sorted(EXTRA_PRESETS))
+    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
     p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated subset of " + ", ".join(ALGOS))
     p.add_argument("--seeds", default="0,1", help="comma-separated seeds (vmapped within each model)")
     p.add_argument("--stage-steps", type=int, default=None, help="env steps per stage (a larger budget)")

@@ -5,8 +5,9 @@
     python train.py --preset gpu --algo de+sc --seeds 0,1,2,3
     python train.py --resume runs/XYZ     # continue a killed run where it stopped
 
-Every field of cdan_jax.config.TrainConfig is a flag (--num-envs 4096, --lr-decay false,
---hidden-sizes 64,64, ...). Bad settings are refused before anything compiles.
+Every setting of cdan_jax.config.TrainConfig is a flag (--num-envs 4096, --lr-decay false,
+--hidden-sizes 64,64, ...; the env's ENV_FLAGS too: --episode-length 500, --healthy-reward 0),
+with the help text its field carries. Bad settings are refused before anything compiles.
 """
 
 from __future__ import annotations
@@ -15,98 +16,27 @@ import argparse
 import dataclasses
 import json
 import sys
-import typing
 from pathlib import Path
 
-from cdan_jax.config import PRESETS, ConfigError, TrainConfig, apply_preset, parse_bool
-
-HELP = {
-    "algo": "baseline (PPO with context), de (diversity exploration), sc (self-correction), de+sc (CDAN)",
-    "curriculum": "curriculum file listing the mazes in stage order",
-    "task_distribution": "p(T_i) of stage i: current (maze i only), seen (uniform over mazes 1..i, the authors'), mix",
-    "mix_weight": "for --task-distribution mix: weight on the current maze",
-    "stage_steps": "env steps per curriculum stage",
-    "seeds": "comma-separated seeds, vmapped in one program (e.g. 0,1,2,3)",
-    "wall_mode": "wall collision layout: nearest (fast), union, none (no walls)",
-    "episode_length": "time limit in control steps (truncation; at least 1)",
-    "context_random_size": "size of the random part of the context c (the one-hot maze part is always there)",
-    "wall_rays": "number of wall-range rays in the observation (0 = off; authors: 20)",
-    "progress_scale": "reward per metre of geodesic progress (authors: 66 per 2 m unit = 33)",
-    "time_penalty": "eta, per-step time penalty",
-    "ctrl_cost": "weight of |a|^2",
-    "goal_bonus": "reward on reaching the goal cell",
-    "healthy_reward": "reward per step while the torso height is in the healthy range (gym/brax ant's bonus; authors: 0; see README)",
-    "init_log_std": "initial log std of the Gaussian policy (0 = std 1, as in the authors' baselines; see README)",
-    "num_envs": "parallel training envs",
-    "unroll_length": "rollout length per iteration; also the discriminator / self-correction window",
-    "num_minibatches": "PPO minibatches per epoch (split over envs)",
-    "update_epochs": "PPO epochs per iteration",
-    "learning_rate": "Adam learning rate of policy and value",
-    "lr_decay": "linear learning-rate decay to 0 within each stage (true/false)",
-    "max_grad_norm": "global gradient-norm clip of policy and value",
-    "gamma": "discount", "gae_lambda": "GAE lambda", "clip_eps": "PPO clip range",
-    "entropy_coef": "entropy bonus weight", "value_coef": "value loss weight",
-    "normalize_observations": "running mean/std observation normalisation (true/false)",
-    "hidden_sizes": "policy/value MLP widths, comma-separated",
-    "activation": "tanh | relu | swish | elu",
-    "state_loss_weight": "weight of the L1 next-state loss (eq. 4; authors 10)",
-    "de_weight": "policy-side weight of the diversity objective (eq. 3)",
-    "disc_hidden": "discriminator LSTM units (authors 128)",
-    "disc_learning_rate": "discriminator Adam learning rate (authors 1e-3)",
-    "disc_grad_clip": "discriminator gradient-norm clip (authors 1.5)",
-    "disc_loss_clip": "per-example clip of the discriminator cross entropy (authors 5; 0 = none: clipped examples get no gradient)",
-    "de_windows": "windows per discriminator update (authors 32)",
-    "de_updates": "discriminator / DE updates per iteration",
-    "sc_weight": "policy-side weight of self-correction (eq. 5; authors 0.0033)",
-    "sc_disc_weight": "discriminator-side weight of self-correction",
-    "buffer_capacity": "ring-buffer capacity in windows (authors 10000)",
-    "replay_batch": "stored windows replayed per iteration (authors 64)",
-    "buffer_insert": "windows inserted into the buffer per iteration",
-    "eval_episodes": "evaluation episodes per maze at each stage end (paper 50)",
-    "eval_sampled": "also evaluate with sampled actions (the authors' evaluation) beside the mean action",
-    "state_head": "next-state head on the critic's trunk (authors' code), a separate MLP, or the actor's trunk (paper text)",
-    "state_loss_reduction": "L1 of eq. 4 as the mean (authors' code) or sum (paper) over the state's dimensions",
-    "aux_optimizer": "policy-side DE / self-correction steps: PPO's Adam moments (shared, authors) or their own (separate)",
-    "grad_clip_scope": "PPO gradient-norm clip over all networks together (global) or each network alone (per_network)",
-    "disc_input": "the discriminator trains on real next-state windows (authors' code) or on predicted ones",
-    "disc_loss": "discriminator cross entropy at every step (authors' code) or on window-mean logits",
-    "sc_loss": "self-correction: L2 between D's LSTM states (authors' code) or the paper's soft-label eq. 5",
-    "sc_replace": "replace a memory window when the new rollout is not worse and its episode ended (authors) or whenever not worse",
-    "diversity_reward": "beyond the paper: weight of the intrinsic reward log q(context | real states) + log K (0 = off)",
-    "eval_steps": "evaluation episode length (0 = --episode-length)",
-    "diversity_episodes": "episodes per context in the open room after training, for the diversity plot (0 = skip)",
-    "iterations_per_call": "iterations per compiled call (the host syncs once per call)",
-    "checkpoint_every": "checkpoint every N iterations (and at every stage end)",
-    "devices": "local devices (GPUs) to spread the envs over; 0 = all of them",
-    "run_dir": "run directory",
-    "preset": "the preset the run started from",
-}
-
-# how a default is shown in --help where the raw value would say nothing
-SHOWN_DEFAULT = {"curriculum": "mazes/cam.curriculum", "run_dir": "a fresh dated one under runs/"}
+from cdan_jax.config import (PRESETS, ConfigError, TrainConfig, apply_preset, flag_fields, parse_value,
+                             type_name)
 
 
-def _parse_bool(s: str) -> bool:
-    try:
-        return parse_bool(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}") from None
-
-
-def _tuple_of(kind):
-    def parse(s: str):
+def _flag_type(name: str):
+    """argparse's ``type=`` for a setting: `config.parse_value`, its error as argparse's message."""
+    def parse(text: str):
         try:
-            return tuple(kind(x) for x in s.split(",") if x.strip())
+            return parse_value(name, text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected comma-separated {kind.__name__}s, got {s!r}")
+            raise argparse.ArgumentTypeError(f"cannot read {text!r} as {type_name(name)}") from None
+    parse.__name__ = type_name(name)
     return parse
 
 
 def _presets_epilog() -> str:
     lines = ["presets (the fields each changes from the defaults shown above):"]
     for name, changes in PRESETS.items():
-        shown = " ".join(f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, tuple) else v}"
-                         for k, v in changes.items())
+        shown = " ".join(f"--{k.replace('_', '-')} {_show(v)}" for k, v in changes.items())
         lines.append(f"  {name}: {shown}")
     lines.append("python train.py --preset P [flags] --print-config shows the resolved configuration.")
     return "\n".join(lines)
@@ -127,29 +57,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distributed", action="store_true",
                    help="several hosts: call jax.distributed.initialize() (coordinator, process count and id "
                         "from the environment, e.g. a SLURM or TPU pod launch) and train on every device of every host")
-    hints = typing.get_type_hints(TrainConfig)
     defaults = TrainConfig()
-    for f in dataclasses.fields(TrainConfig):
-        if f.name == "preset":
+    for name, f in flag_fields().items():  # the help is the field's own (config.py)
+        if name == "preset":
             continue
-        hint = hints[f.name]
-        default = getattr(defaults, f.name)
-        if hint is bool:
-            kind = _parse_bool
-        elif isinstance(default, tuple):
-            kind = _tuple_of(int)
-        else:
-            kind = type(default)
-        shown = SHOWN_DEFAULT.get(f.name, ",".join(map(str, default)) if isinstance(default, tuple) else default)
-        text = HELP.get(f.name, "")
-        p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=None,
-                       help=f"{text}{' ' if text else ''}(default: {shown})")
+        default = defaults.get(name)
+        shown = f.metadata.get("shown_default", _show(default))
+        p.add_argument("--" + name.replace("_", "-"), dest=name, type=_flag_type(name), default=None,
+                       help=f"{f.metadata['help']} (default: {shown})")
     return p
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-            if f.name != "preset" and getattr(args, f.name, None) is not None}
+    return {name: getattr(args, name) for name in flag_fields()
+            if name != "preset" and getattr(args, name, None) is not None}
 
 
 def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
@@ -163,7 +84,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
         preset = "gpu" if on_gpu else "smoke"
         note = f"no --preset given: using '{preset}' ({'a GPU is present' if on_gpu else 'no GPU found, CPU smoke size'})"
     cfg = apply_preset(preset)
-    return dataclasses.replace(cfg, **_overrides(args)).validate(), note
+    return cfg.replace(**_overrides(args)).validate(), note
 
 
 def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
@@ -179,8 +100,8 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         cfg = TrainConfig.from_dict(json.loads(path.read_text()))
     except (ValueError, TypeError) as e:
         raise ConfigError(f"--resume {run_dir}: cannot read {path} ({str(e).splitlines()[0]})") from None
-    changed = [f"--{k.replace('_', '-')} {_show(v)} (saved: {_show(getattr(cfg, k))})"
-               for k, v in _overrides(args).items() if k != "run_dir" and v != getattr(cfg, k)]
+    changed = [f"--{k.replace('_', '-')} {_show(v)} (saved: {_show(cfg.get(k))})"
+               for k, v in _overrides(args).items() if k != "run_dir" and v != cfg.get(k)]
     if args.preset is not None and args.preset != cfg.preset:
         changed.insert(0, f"--preset {args.preset} (saved: {cfg.preset or 'none'})")
     if args.run_dir is not None and Path(args.run_dir).resolve() != run_dir.resolve():

@@ -86,7 +86,8 @@ def main(argv=None):
     union_sizes = [int(s) for s in args.union_sizes.split(",")] if args.union_sizes else sizes
     designs = args.designs.split(",")
     rays = [int(r) for r in args.wall_rays.split(",")]
-    from cdan_jax.scene import PhysicsConfig, count_collision_pairs
+    from cdan_jax.config import PhysicsConfig
+    from cdan_jax.scene import count_collision_pairs
 
     results = []
     for design in designs:

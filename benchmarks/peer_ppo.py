@@ -84,9 +84,9 @@ def main(argv=None):
     cfg = apply_preset("gpu")
     brax_kw = dict(BRAX_ANT_PPO, num_envs=args.num_envs, num_evals=3, run_evals=False)
     if args.tiny:
-        cfg = dataclasses.replace(cfg, num_envs=32, unroll_length=10, num_minibatches=4, update_epochs=2,
-                                  hidden_sizes=(16, 16), episode_length=50, iterations_per_call=2,
-                                  buffer_insert=8, de_windows=4, replay_batch=4, buffer_capacity=64)
+        cfg = cfg.replace(num_envs=32, unroll_length=10, num_minibatches=4, update_epochs=2,
+                          hidden_sizes=(16, 16), episode_length=50, iterations_per_call=2,
+                          buffer_insert=8, de_windows=4, replay_batch=4, buffer_capacity=64)
         from brax.training.agents.ppo import networks as ppo_networks
 
         brax_kw.update(num_envs=32, batch_size=32, num_minibatches=4, num_updates_per_batch=2,

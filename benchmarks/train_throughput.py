@@ -177,8 +177,8 @@ def main(argv=None):
         from cdan_jax import mazes as mazes_lib
 
         open_room = mazes_lib.parse_maze("#####\n#S..#\n#...#\n#..G#\n#####", name="open")
-        cfg = dataclasses.replace(base, algo="baseline", num_envs=args.brax_envs, wall_mode="none",
-                                  stage_steps=10 * args.brax_envs * base.unroll_length)
+        cfg = base.replace(algo="baseline", num_envs=args.brax_envs, wall_mode="none",
+                           stage_steps=10 * args.brax_envs * base.unroll_length)
         ours, _ = time_trainer(cfg, args.calls, maze_list=[open_room])
         brax_rows["ours_plain_ant"] = ours
         write_result(args.name, {**environment_stamp(), "partial": True, "results": rows,

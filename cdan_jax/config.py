@@ -1,9 +1,19 @@
-"""Training configuration: one frozen dataclass, presets, and validation before any compile.
+"""Configuration: the env's and the trainer's settings in one frozen dataclass, presets, validation.
+
+`TrainConfig` holds the run's settings and, in its field ``env``, the `EnvConfig` the trainer
+builds its env from (one source: nothing is copied between the two). Every field documents
+itself in its metadata (``metadata["help"]``); train.py's ``--help`` is generated from it.
+`flag_fields` lists the settings a flag or ``--set`` names: TrainConfig's own fields and the
+env fields of ``ENV_FLAGS`` under their flat names (``--episode-length``, ``--set
+healthy_reward=0``).
 
 Static fields (shapes, switches) are part of the compiled program; coefficients
 that a stage or sweep may change (learning rate, loss weights, maze weights)
 enter the jitted step as traced values (rejax's split), so every curriculum
 stage reuses one compiled program.
+
+This module imports neither jax nor mujoco: train.py validates a configuration and prints
+its help without loading them.
 """
 
 from __future__ import annotations
@@ -15,8 +25,14 @@ from pathlib import Path
 from typing import Any
 
 ALGOS = ("baseline", "de", "sc", "de+sc")
+TASK_DISTRIBUTIONS = ("current", "seen", "mix")
+WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/scene.py
 # string fields with a fixed set of values (validated in TrainConfig.validate)
 CHOICES: dict[str, tuple[str, ...]] = {
+    "algo": ALGOS,
+    "task_distribution": TASK_DISTRIBUTIONS,
+    "wall_mode": WALL_MODES,
+    "activation": ("tanh", "relu", "swish", "elu"),
     "state_head": ("critic", "separate", "actor"),
     "state_loss_reduction": ("mean", "sum"),
     "aux_optimizer": ("shared", "separate"),
@@ -26,101 +42,189 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "sc_loss": ("hidden_l2", "soft_label"),
     "sc_replace": ("ended", "beaten"),
 }
-TASK_DISTRIBUTIONS = ("current", "seen", "mix")
 
 
 class ConfigError(ValueError):
     """A configuration that cannot run; the message is one line naming the field."""
 
 
+def _field(default, help: str, **metadata):  # noqa: A002 (help, as argparse names it)
+    """A dataclass field that carries its own help text (and, optionally, ``shown_default``:
+    how --help shows a default whose raw value would say nothing)."""
+    return dataclasses.field(default=default, metadata={"help": help, **metadata})
+
+
+# ---------------------------------------------------------------------- the env's settings
+@dataclasses.dataclass(frozen=True)
+class PhysicsConfig:
+    """MJX solver settings. brax's ant uses Newton, 1 iteration, 4 line-search steps."""
+
+    timestep: float = _field(0.01, "physics time step in seconds")
+    solver_iterations: int = _field(1, "Newton iterations per physics step")
+    ls_iterations: int = _field(4, "line-search steps per Newton iteration")
+    disable_eulerdamp: bool = _field(True, "skip the implicit joint-damping step (brax's ant)")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static settings of the CAM env (`cdan_jax.env.ContinualAntMaze`; hashable: a field change
+    is a new program). The defaults are the trainer's env; the reward's are the authors' code
+    except ``healthy_reward`` (README "Reward and exploration")."""
+
+    cell_size: float = _field(4.0, "metres per maze cell")
+    wall_height: float = _field(1.0, "wall box height in metres")
+    distance_metric: str = _field("grid", "geodesic distance of reward and NSD: grid (Table 1) | euclidean")
+    samples_per_cell: int = _field(9, "distance-field samples per cell side (odd: one sits at the centre)")
+    wall_mode: str = _field("nearest", "wall collision layout: nearest (fast), union, none (no walls)")
+    slots_per_sphere: int = _field(2, '"nearest": wall slots of each colliding sphere (M)')
+    foot_slots: int = _field(0, '"nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M')
+    # 1 is cheaper: one constraint row per contact instead of four
+    wall_condim: int = _field(3, "sphere-wall contacts: 3 with friction (the ant's), 1 frictionless")
+    physics: PhysicsConfig = _field(PhysicsConfig(), "MJX solver settings")
+    n_frames: int = _field(5, "physics steps per control step")
+    episode_length: int = _field(1000, "time limit in control steps (truncation; the trainer needs >= 1); "
+                                        "0 = none, for brax's EpisodeWrapper")
+    auto_reset: bool = _field(True, "a finished episode restarts in a new maze inside `step` (the trainer's)")
+    # --- reward
+    progress_scale: float = _field(33.0, "reward per metre of geodesic progress (authors: 66 per 2 m unit = 33)")
+    time_penalty: float = _field(0.0033, "eta, per-step time penalty")
+    ctrl_cost: float = _field(0.5, "weight of |a|^2")
+    contact_cost: float = _field(0.0, "weight of the clipped external contact forces (> 0 is slower: "
+                                      "it runs mjx.rne_postconstraint)")
+    goal_bonus: float = _field(1.0, "reward on reaching the goal cell")
+    # above the authors' 0: with their reward every step costs more than it earns, so PPO learns to fall
+    healthy_reward: float = _field(1.0, "reward per step while the torso height is in the healthy range "
+                                        "(gym/brax ant's bonus; authors: 0; see README)")
+    healthy_z_range: tuple[float, float] = _field((0.2, 1.0), "torso heights (m) that count as not fallen")
+    # --- reset pose
+    random_yaw: bool = _field(True, "random torso heading at each reset")
+    reset_joint_noise: float = _field(0.1, "uniform noise on the joint angles at reset")
+    reset_vel_noise: float = _field(0.1, "std of the Gaussian noise on the velocities at reset")
+    # --- observation
+    xy_scale: float = _field(0.1, "factor on the torso's x-y position in the observation")
+    wall_rays: int = _field(0, "number of wall-range rays in the observation (0 = off; authors: 20)")
+    ray_range: float = _field(10.0, "metres at which a wall ray reads 1")
+    # the authors' context has no random part (0)
+    context_random_size: int = _field(4, "size of the random part of the context c (the one-hot maze "
+                                         "part is always there)")
+    overflow_margin: float = _field(0.6, '"nearest": a sphere within this distance of more boxes than it '
+                                         'has slots counts as an overflow')
+    # brax's AutoResetWrapper swaps the physics state back to the first one but not the info: the
+    # previous distance to the goal is then taken from the physics state
+    brax_wrappers: bool = _field(False, "brax's training wrappers own the episode: no own auto-reset or time "
+                                        "limit (auto_reset False, episode_length 0), info['steps'] left to "
+                                        "brax's EpisodeWrapper")
+
+    def __post_init__(self):
+        if self.brax_wrappers:
+            object.__setattr__(self, "auto_reset", False)
+            object.__setattr__(self, "episode_length", 0)
+        if self.distance_metric not in ("grid", "euclidean"):
+            raise ValueError(f"distance_metric must be 'grid' or 'euclidean', got {self.distance_metric!r}")
+        if self.n_frames < 1:
+            raise ValueError("n_frames must be >= 1")
+
+
+# EnvConfig fields that a training run sets by a flat flag or --set name (--episode-length,
+# --set healthy_reward=0); the env's other settings are set in code (TrainConfig(env=EnvConfig(...)))
+ENV_FLAGS = ("wall_mode", "episode_length", "context_random_size", "wall_rays", "progress_scale",
+             "time_penalty", "ctrl_cost", "goal_bonus", "healthy_reward")
+
+
+# ---------------------------------------------------------------------- the run's settings
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
+    """A run's settings: what to train, PPO, DE, self-correction, evaluation and checkpoints, and the
+    env's settings in ``env``. Saved as the run directory's config.json (`to_json`, `from_dict`)."""
+
     # --- what to train
-    algo: str = "baseline"  # baseline | de | sc | de+sc
-    curriculum: str = ""  # curriculum file; "" = the shipped mazes/cam.curriculum
-    task_distribution: str = "seen"  # p(T_i): current (maze i) | seen (uniform 1..i, authors) | mix
-    mix_weight: float = 0.5  # "mix": weight on the current maze, the rest spread over earlier ones
-    stage_steps: int = 1_000_000  # env steps per curriculum stage (authors: 1e6 per stage)
-    seeds: tuple[int, ...] = (0,)  # several seeds are vmapped in one program
-    # --- environment (see cdan_jax.env.EnvConfig)
-    wall_mode: str = "nearest"
-    episode_length: int = 1000
-    context_random_size: int = 4
-    wall_rays: int = 0
-    progress_scale: float = 33.0
-    time_penalty: float = 0.0033
-    ctrl_cost: float = 0.5
-    goal_bonus: float = 1.0
-    # Two departures from the authors' settings (0.0 and 0.0 there): with their reward every step
-    # costs more than it earns, so falling early is the best policy PPO finds. CPU probe, line maze,
-    # 1e6 steps, 64 envs (README "Reward and exploration"): authors' 0/0: 5.1% NSD, every episode ends
-    # in a fall within ~15 steps; healthy 1 alone: 3.7%; std 0.37 alone: still falls; both: 9.6%
-    # NSD, episodes of hundreds of steps. --healthy-reward 0 --init-log-std 0 restores the authors'.
-    healthy_reward: float = 1.0  # per step while not fallen (gym/brax ant's bonus)
+    algo: str = _field("baseline", "baseline (PPO with context), de (diversity exploration), "
+                                   "sc (self-correction), de+sc (CDAN)")
+    curriculum: str = _field("", "curriculum file listing the mazes in stage order",
+                             shown_default="mazes/cam.curriculum")
+    task_distribution: str = _field("seen", "p(T_i) of stage i: current (maze i only), seen (uniform over "
+                                            "mazes 1..i, the authors'), mix")
+    mix_weight: float = _field(0.5, "for --task-distribution mix: weight on the current maze (the rest "
+                                    "spread over earlier ones)")
+    stage_steps: int = _field(1_000_000, "env steps per curriculum stage (authors: 1e6)")
+    seeds: tuple[int, ...] = _field((0,), "comma-separated seeds, vmapped in one program (e.g. 0,1,2,3)")
+    # --- environment: its flat flags are ENV_FLAGS
+    env: EnvConfig = _field(EnvConfig(), "the env's settings (cdan_jax.config.EnvConfig)")
     # --- PPO
-    num_envs: int = 2048
-    unroll_length: int = 100  # also the discriminator / self-correction window length L
-    num_minibatches: int = 32
-    update_epochs: int = 4
-    learning_rate: float = 3e-4
-    lr_decay: bool = True  # linear to 0 over each stage (baselines' annealing, per stage as the authors)
-    max_grad_norm: float = 0.5
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    entropy_coef: float = 0.0
-    value_coef: float = 0.5
-    normalize_observations: bool = True
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "tanh"
-    init_log_std: float = -1.0  # initial log std of the Gaussian (std 0.37; baselines: 0, std 1 on [-1, 1])
+    num_envs: int = _field(2048, "parallel training envs")
+    unroll_length: int = _field(100, "rollout length per iteration; also the discriminator / "
+                                     "self-correction window L")
+    num_minibatches: int = _field(32, "PPO minibatches per epoch (split over envs)")
+    update_epochs: int = _field(4, "PPO epochs per iteration")
+    learning_rate: float = _field(3e-4, "Adam learning rate of policy and value")
+    # per stage, as the authors anneal (baselines' schedule restarted at each stage)
+    lr_decay: bool = _field(True, "linear learning-rate decay to 0 within each stage (true/false)")
+    max_grad_norm: float = _field(0.5, "gradient-norm clip of PPO's step (see --grad-clip-scope)")
+    gamma: float = _field(0.99, "discount")
+    gae_lambda: float = _field(0.95, "GAE lambda")
+    clip_eps: float = _field(0.2, "PPO clip range")
+    entropy_coef: float = _field(0.0, "entropy bonus weight")
+    value_coef: float = _field(0.5, "value loss weight")
+    normalize_observations: bool = _field(True, "running mean/std observation normalisation (true/false)")
+    hidden_sizes: tuple[int, ...] = _field((64, 64), "policy/value MLP widths, comma-separated")
+    activation: str = _field("tanh", "tanh | relu | swish | elu")
+    # below baselines' 0 (std 1 on [-1, 1]): early actions cost less and tip the torso over less
+    init_log_std: float = _field(-1.0, "initial log std of the Gaussian policy (-1: std 0.37; 0 = std 1, "
+                                       "as in the authors' baselines; see README)")
     # --- diversity exploration (DE)
-    # where the next-state head sits: critic (value trunk; authors' code) | separate (own MLP) |
-    # actor (policy trunk; the paper's wording). Unless actor, the actor gets PPO's gradient only.
-    state_head: str = "critic"
-    state_loss_reduction: str = "mean"  # L1 over the state's dims: mean (authors' code) | sum (paper's ||.||_1)
-    state_loss_weight: float = 10.0  # equation 4, L1 (authors: 10)
-    de_weight: float = 1.0  # equation 3 weight on the policy side
-    # the policy-side DE / self-correction steps: shared (PPO's Adam moments, authors' code) | separate Adam
-    aux_optimizer: str = "shared"
-    # gradient-norm clip of PPO's step: global (over actor + critic + head, baselines) | per_network
-    # (each network clipped alone, so a large L1 gradient on the critic cannot shrink the actor's step)
-    grad_clip_scope: str = "global"
-    disc_input: str = "real"  # what D trains on: real (next-state windows; authors' code) | pred (predicted)
-    disc_loss: str = "per_step"  # cross entropy at every step (authors' code) | window (window-mean logits)
-    disc_hidden: int = 128
-    disc_learning_rate: float = 1e-3
-    disc_grad_clip: float = 1.5
-    # per-example CE clip (authors: 5). 0 = none: a clipped example has no gradient, so a discriminator
-    # confidently wrong about a new stage's maze never learns it (tests/test_cdan_losses.py)
-    disc_loss_clip: float = 0.0
-    de_windows: int = 32  # windows per discriminator update (authors: 32)
-    de_updates: int = 4  # discriminator / DE updates per iteration
+    # unless actor, the actor gets PPO's gradient only
+    state_head: str = _field("critic", "next-state head on the critic's trunk (authors' code), a separate "
+                                       "MLP, or the actor's trunk (paper text)")
+    state_loss_reduction: str = _field("mean", "L1 of eq. 4 as the mean (authors' code) or sum (paper's "
+                                               "||.||_1) over the state's dimensions")
+    state_loss_weight: float = _field(10.0, "weight of the L1 next-state loss (eq. 4; authors 10)")
+    de_weight: float = _field(1.0, "policy-side weight of the diversity objective (eq. 3)")
+    aux_optimizer: str = _field("shared", "policy-side DE / self-correction steps: PPO's Adam moments "
+                                          "(shared, authors) or their own (separate)")
+    # per_network: a large L1 gradient on the critic cannot shrink the actor's step
+    grad_clip_scope: str = _field("global", "PPO gradient-norm clip over actor + critic + head together "
+                                            "(global, baselines) or each network alone (per_network)")
+    disc_input: str = _field("real", "the discriminator trains on real next-state windows (authors' code) "
+                                     "or on predicted ones (pred)")
+    disc_loss: str = _field("per_step", "discriminator cross entropy at every step (authors' code) or on "
+                                        "window-mean logits (window)")
+    disc_hidden: int = _field(128, "discriminator LSTM units (authors 128)")
+    disc_learning_rate: float = _field(1e-3, "discriminator Adam learning rate (authors 1e-3)")
+    disc_grad_clip: float = _field(1.5, "discriminator gradient-norm clip (authors 1.5)")
+    # a clipped example has no gradient: a discriminator confidently wrong about a new stage's
+    # maze would never learn it (tests/test_cdan_variants.py)
+    disc_loss_clip: float = _field(0.0, "per-example clip of the discriminator cross entropy (authors 5; "
+                                        "0 = none: a clipped example gets no gradient)")
+    de_windows: int = _field(32, "windows per discriminator update (authors 32)")
+    de_updates: int = _field(4, "discriminator / DE updates per iteration")
     # --- adversarial self-correction (ASC)
-    sc_weight: float = 0.0033  # policy side of equation 5 (authors: 0.0033)
-    sc_disc_weight: float = 0.0033  # discriminator side (it maximises the soft cross-entropy)
-    buffer_capacity: int = 10_000  # windows (authors: 10000)
-    replay_batch: int = 64  # stored windows replayed per iteration (authors: 64)
-    buffer_insert: int = 256  # windows inserted per iteration
-    # the self-correction term: hidden_l2 (L2 between D's LSTM states on the stored real window and the
-    # new predicted one; authors' code) | soft_label (eq. 5 of the paper, D(tau') as a soft label, minimax)
-    sc_loss: str = "hidden_l2"
-    # when a replayed window replaces its memory entry: ended (new rollout not worse AND its episode ended
-    # in the window; authors' code) | beaten (whenever the new rollout is not worse)
-    sc_replace: str = "ended"
-    # --- beyond the paper: intrinsic reward w * (log q(c | real states so far) + log K) per step (DIAYN /
-    # VALOR style), which makes the actor itself diverse; needs a discriminator (algo != baseline)
-    diversity_reward: float = 0.0
+    sc_weight: float = _field(0.0033, "policy-side weight of self-correction (eq. 5; authors 0.0033)")
+    # the discriminator maximises the soft cross-entropy
+    sc_disc_weight: float = _field(0.0033, "discriminator-side weight of self-correction")
+    buffer_capacity: int = _field(10_000, "ring-buffer capacity in windows (authors 10000)")
+    replay_batch: int = _field(64, "stored windows replayed per iteration (authors 64)")
+    buffer_insert: int = _field(256, "windows inserted into the buffer per iteration")
+    sc_loss: str = _field("hidden_l2", "self-correction: L2 between D's LSTM states on the stored real "
+                                       "window and the new predicted one (authors' code) or the paper's "
+                                       "soft-label eq. 5 (soft_label, minimax)")
+    sc_replace: str = _field("ended", "replace a memory window when the new rollout is not worse and its "
+                                      "episode ended in the window (ended, authors) or whenever not worse "
+                                      "(beaten)")
+    # --- beyond the paper (DIAYN / VALOR style): it makes the actor itself diverse
+    diversity_reward: float = _field(0.0, "weight of the intrinsic reward log q(context | real states so far) "
+                                          "+ log K per step (0 = off; needs a discriminator)")
     # --- evaluation, logging, checkpoints
-    eval_episodes: int = 50  # per maze (paper: 50)
-    eval_sampled: bool = True  # also evaluate with sampled actions (authors' evaluation) beside the mean action
-    eval_steps: int = 0  # 0 = episode_length
-    diversity_episodes: int = 10  # per context, in the open room at the end of training (0 = skip)
-    iterations_per_call: int = 10  # host syncs once per this many iterations
-    checkpoint_every: int = 50  # iterations; and at every stage end
-    devices: int = 0  # GPUs (local devices) to spread the env batch over; 0 = all local devices
-    run_dir: str = ""
-    preset: str = ""
+    eval_episodes: int = _field(50, "evaluation episodes per maze at each stage end (paper 50)")
+    eval_sampled: bool = _field(True, "also evaluate with sampled actions (the authors' evaluation) beside "
+                                      "the mean action")
+    eval_steps: int = _field(0, "evaluation episode length (0 = --episode-length)")
+    diversity_episodes: int = _field(10, "episodes per context in the open room after training, for the "
+                                         "diversity plot (0 = skip)")
+    iterations_per_call: int = _field(10, "iterations per compiled call (the host syncs once per call)")
+    checkpoint_every: int = _field(50, "checkpoint every N iterations (and at every stage end)")
+    devices: int = _field(0, "local devices (GPUs) to spread the envs over; 0 = all of them")
+    run_dir: str = _field("", "run directory", shown_default="a fresh dated one under runs/")
+    preset: str = _field("", "the preset the run started from (PRESETS)")
 
     # ------------------------------------------------------------------
     @property
@@ -150,19 +254,34 @@ class TrainConfig:
         """Envs (whole unrolls) per PPO minibatch: minibatches split the env axis."""
         return self.num_envs // self.num_minibatches
 
+    def get(self, name: str) -> Any:
+        """The value of a setting by its flat name (a `flag_fields` key: ``"episode_length"`` reads
+        ``self.env.episode_length``)."""
+        return getattr(self.env, name) if name in ENV_FLAGS else getattr(self, name)
+
+    def replace(self, **changes) -> "TrainConfig":
+        """`dataclasses.replace` that also takes the ENV_FLAGS under their flat names
+        (``cfg.replace(num_envs=8, episode_length=40)``)."""
+        env = {k: changes.pop(k) for k in ENV_FLAGS if k in changes}
+        if env:
+            changes["env"] = dataclasses.replace(changes.get("env", self.env), **env)
+        return dataclasses.replace(self, **changes)
+
     def validate(self) -> "TrainConfig":
         """Raises ConfigError (one line naming the option) for a configuration that cannot run.
 
-        Numeric ranges come from the table ``RANGES`` (a new field adds a row there); float
-        fields without a row must still be finite. Nothing here imports jax or compiles.
+        Numeric ranges come from the table ``RANGES`` and string choices from ``CHOICES`` (a
+        new field adds a row there); float fields without a row must still be finite. Nothing
+        here imports jax or compiles.
         """
         def bad(msg):
             raise ConfigError(msg)
 
-        if self.algo not in ALGOS:
-            bad(f"--algo must be one of {', '.join(ALGOS)}; got {self.algo!r}")
-        if self.task_distribution not in TASK_DISTRIBUTIONS:
-            bad(f"--task-distribution must be one of {', '.join(TASK_DISTRIBUTIONS)}; got {self.task_distribution!r}")
+        for name, allowed in CHOICES.items():
+            if self.get(name) not in allowed:
+                bad(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {self.get(name)!r}")
+        if not self.env.auto_reset:  # brax_wrappers=True turns it off (and episode_length to 0) too
+            bad("the trainer's env resets itself: env.auto_reset must be true and env.brax_wrappers false")
         check_ranges(self)
         if not self.hidden_sizes:
             bad("--hidden-sizes needs at least one layer width (e.g. 64,64)")
@@ -185,20 +304,14 @@ class TrainConfig:
             bad(f"--seeds has duplicates: {self.seeds}")
         if any(not 0 <= s < 2 ** 32 for s in self.seeds):
             bad(f"--seeds must be in [0, 2^32); got {','.join(map(str, self.seeds))}")
-        if self.wall_mode not in ("nearest", "union", "none"):
-            bad(f"--wall-mode must be nearest, union or none; got {self.wall_mode!r}")
         if self.curriculum and not Path(self.curriculum).is_file():
             bad(f"--curriculum: no such file: {self.curriculum}")
-        for name, allowed in CHOICES.items():
-            if getattr(self, name) not in allowed:
-                bad(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
         if self.diversity_reward != 0 and not self.uses_discriminator:
             bad("--diversity-reward needs a discriminator: use --algo de, sc or de+sc")
-        if self.activation not in ("tanh", "relu", "swish", "elu"):
-            bad(f"--activation must be tanh, relu, swish or elu; got {self.activation!r}")
         return self
 
     def to_dict(self) -> dict[str, Any]:
+        """Nested like the dataclasses: the env's settings under ``"env"``."""
         return dataclasses.asdict(self)
 
     def to_json(self) -> str:
@@ -206,15 +319,50 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(d) - set(fields)
-        if unknown:
-            raise ConfigError(f"unknown config fields: {', '.join(sorted(unknown))}")
+        """The inverse of `to_dict` (JSON lists back to tuples). A config.json written before the env
+        settings were nested holds them as flat top-level keys: those move into ``env``."""
         d = dict(d)
-        for k in ("seeds", "hidden_sizes"):
-            if k in d:
-                d[k] = tuple(d[k])
-        return cls(**d)
+        env_names = {f.name for f in dataclasses.fields(EnvConfig)}
+        flat = [k for k in d if k in env_names]
+        if flat:
+            env = dict(d.get("env") or {})
+            both = sorted(k for k in flat if k in env)
+            if both:
+                raise ConfigError(f"config fields both flat and under env: {', '.join(both)}")
+            env.update((k, d.pop(k)) for k in flat)
+            d["env"] = env
+        return _dataclass_from_dict(cls, d)
+
+
+def _dataclass_from_dict(cls, d: dict[str, Any]):
+    """``cls(**d)`` with nested dataclass fields built from their dicts and lists made tuples."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} fields: {', '.join(sorted(unknown))}")
+    kw = {}
+    for name, value in d.items():
+        default = fields[name].default
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            value = _dataclass_from_dict(type(default), value)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        kw[name] = value
+    return cls(**kw)
+
+
+def flag_fields() -> dict[str, dataclasses.Field]:
+    """Flat name -> field of every setting a train.py flag or ``--set`` names, in --help order:
+    TrainConfig's fields, with ``env`` standing for its ENV_FLAGS (``preset`` included: train.py
+    gives it a flag of its own)."""
+    env = {f.name: f for f in dataclasses.fields(EnvConfig)}
+    out = {}
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == "env":
+            out.update((name, env[name]) for name in ENV_FLAGS)
+        else:
+            out[f.name] = f
+    return out
 
 
 # Allowed ranges of the numeric fields: "[a, b]" / "(a, b)" intervals, inf for no bound, and an
@@ -282,15 +430,15 @@ def range_message(name: str, value, spec: str, note: str = "") -> str | None:
 
 
 def check_ranges(config: "TrainConfig") -> None:
-    """The RANGES table, plus finiteness of every other float field."""
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
+    """The RANGES table, plus finiteness of every other float setting (`flag_fields`)."""
+    for name in flag_fields():
+        value = config.get(name)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             continue
-        if f.name in RANGES:
-            msg = range_message(f.name, value, *RANGES[f.name])
+        if name in RANGES:
+            msg = range_message(name, value, *RANGES[name])
         elif isinstance(value, float) and not math.isfinite(value):
-            msg = f"--{f.name.replace('_', '-')} must be a finite number; got {value}"
+            msg = f"--{name.replace('_', '-')} must be a finite number; got {value}"
         else:
             msg = None
         if msg:
@@ -309,7 +457,7 @@ def check_devices(config: "TrainConfig") -> None:
                           f"({jax.default_backend()}) {'are' if n != 1 else 'is'} present")
 
 
-# Presets: a name -> the fields it changes from the defaults (train.py's --preset and table1's).
+# Presets: a name -> the settings it changes from the defaults (flat names, as the flags).
 # CPU, a few minutes: tiny batch, short episodes, two mazes' worth of steps per stage;
 # eval_sampled off: one evaluation program, not two (a CPU compile saved)
 _SMOKE = dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
@@ -351,29 +499,42 @@ def parse_bool(text: str) -> bool:
     raise ValueError(f"expected true or false, got {text!r}")
 
 
-def parse_override(text: str) -> tuple[str, Any]:
-    """``"field=value"`` -> (field, value typed like the field's default); ConfigError if unknown.
+def parse_value(name: str, text: str) -> Any:
+    """A setting's text (a flag's or ``--set``'s) -> its value, typed like its default.
 
-    Tuples are comma-separated ints (``seeds=0,1``, ``hidden_sizes=64,64``); booleans
-    take true/false/1/0.
+    Tuples are comma-separated ints (``0,1``, ``64,64``); booleans go through `parse_bool`.
+    ValueError if the text cannot be read so.
+    """
+    default = TrainConfig().get(name)
+    if isinstance(default, bool):
+        return parse_bool(text)
+    if isinstance(default, tuple):
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    return type(default)(text)
+
+
+def type_name(name: str) -> str:
+    """What a setting's text must be: int, float, str, bool or ints (comma-separated)."""
+    default = TrainConfig().get(name)
+    return "comma-separated ints" if isinstance(default, tuple) else type(default).__name__
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"field=value"`` -> (flat name, value typed like the setting's default); ConfigError if unknown.
+
+    The names are those of `flag_fields` (``num_envs``, ``healthy_reward``; ``-`` for ``_``).
     """
     name, sep, raw = text.partition("=")
     name = name.strip().replace("-", "_")
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    if not sep or name not in fields:
+    if not sep or name not in flag_fields() or name == "preset":
         raise ConfigError(f"--set expects FIELD=VALUE with a TrainConfig field; got {text!r}")
-    default = getattr(TrainConfig(), name)
     try:
-        if isinstance(default, bool):
-            return name, parse_bool(raw)
-        if isinstance(default, tuple):
-            return name, tuple(int(x) for x in raw.split(",") if x.strip())
-        return name, type(default)(raw)
+        return name, parse_value(name, raw)
     except ValueError:
-        raise ConfigError(f"--set {name}: cannot read {raw!r} as {type(default).__name__}") from None
+        raise ConfigError(f"--set {name}: cannot read {raw!r} as {type_name(name)}") from None
 
 
 def apply_preset(name: str, base: TrainConfig | None = None) -> TrainConfig:
     if name not in PRESETS:
         raise ConfigError(f"--preset must be one of {', '.join(PRESETS)}; got {name!r}")
-    return dataclasses.replace(base or TrainConfig(), preset=name, **PRESETS[name])
+    return (base or TrainConfig()).replace(preset=name, **PRESETS[name])

@@ -15,8 +15,9 @@ Shapes below are for one env; the trainer vmaps over envs.
 Reward (paper section 4.1, ``r = d(p_t, g) - d(p_t+1, g) - eta``; the defaults
 are the authors' code, ZhuFengdaaa/gym ``maze`` envs): ``progress_scale * (d_prev - d) - time_penalty
 - ctrl_cost * |a|^2 - contact_cost * sum(clip(cfrc_ext)^2) + goal_bonus *
-success + healthy_reward * (not fallen)`` (``healthy_reward`` is 0 in the authors'
-reward). Each term is in ``metrics['reward/<term>']``.
+success + healthy_reward * (not fallen)`` (``healthy_reward``: 1 by default, gym's and brax's
+ant bonus; 0 in the authors' reward). Each term is in ``metrics['reward/<term>']``. The
+settings are `cdan_jax.config.EnvConfig`.
 
 Episode end: ``terminated`` on goal (torso inside the goal cell), fall (torso
 height outside ``healthy_z_range``) or a NaN in the physics state (the step is
@@ -38,64 +39,11 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from cdan_jax import mazes as mazes_lib
-from cdan_jax.scene import PARK_Z, PhysicsConfig, Scene, build_scene
+from cdan_jax.config import EnvConfig  # the env's settings live with the trainer's (one source)
+from cdan_jax.scene import PARK_Z, Scene, build_scene
 
 PROPRIO_SIZE = 27  # qpos[2:] (13) + qvel (14): the standard Ant numbers MJX provides
 XY_SIZE = 2
-
-
-@dataclasses.dataclass(frozen=True)
-class EnvConfig:
-    """Static settings of the CAM env (hashable: a field change is a new program)."""
-
-    cell_size: float = 4.0
-    wall_height: float = 1.0
-    distance_metric: str = "grid"  # "grid" (Table 1) | "euclidean"
-    samples_per_cell: int = 9
-    wall_mode: str = "nearest"  # "nearest" | "union" | "none" (see scene.py)
-    slots_per_sphere: int = 2
-    foot_slots: int = 0  # "nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M
-    wall_condim: int = 3  # sphere-wall contacts: 3 with friction (the ant's), 1 frictionless (cheaper)
-    physics: PhysicsConfig = PhysicsConfig()
-    n_frames: int = 5  # physics steps per control step
-    episode_length: int = 1000  # 0 disables the time limit (for brax's EpisodeWrapper)
-    auto_reset: bool = True
-    # reward: the authors' 66 per 2 m unit is 33 per metre
-    progress_scale: float = 33.0
-    time_penalty: float = 0.0033
-    ctrl_cost: float = 0.5
-    contact_cost: float = 0.0  # >0 runs mjx.rne_postconstraint for cfrc_ext (slower)
-    goal_bonus: float = 1.0
-    # per-step bonus while the torso height stays in healthy_z_range (gym/brax's healthy_reward).
-    # The authors' reward has none (0); see TrainConfig.healthy_reward for why training uses one.
-    healthy_reward: float = 0.0
-    healthy_z_range: tuple[float, float] = (0.2, 1.0)
-    # reset pose
-    random_yaw: bool = True
-    reset_joint_noise: float = 0.1
-    reset_vel_noise: float = 0.1
-    # observation
-    xy_scale: float = 0.1
-    wall_rays: int = 0  # 0 = off; authors: 20 rays over a span of pi
-    ray_range: float = 10.0
-    context_random_size: int = 4
-    # "nearest" slots: a sphere within this distance of more boxes than it has slots is an overflow
-    overflow_margin: float = 0.6
-    # brax's training wrappers (`brax.envs.training.wrap`: Vmap, Episode, AutoReset) own the
-    # episode: the env neither auto-resets nor truncates (auto_reset and episode_length are set
-    # to False / 0), leaves info['steps'] to brax's EpisodeWrapper, and takes the previous
-    # distance to the goal from the physics state (brax's AutoResetWrapper swaps the physics
-    # state back to the first one but not the info).
-    brax_wrappers: bool = False
-
-    def __post_init__(self):
-        if self.brax_wrappers:
-            object.__setattr__(self, "auto_reset", False)
-            object.__setattr__(self, "episode_length", 0)
-        if self.distance_metric not in ("grid", "euclidean"):
-            raise ValueError(f"distance_metric must be 'grid' or 'euclidean', got {self.distance_metric!r}")
-        if self.n_frames < 1:
-            raise ValueError("n_frames must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -41,6 +41,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from cdan_jax.config import WALL_MODES, PhysicsConfig
+
 # The wall-touching spheres of brax's ant.xml, in slot order.
 WALL_SPHERES = (
     "torso_geom",
@@ -49,7 +51,6 @@ WALL_SPHERES = (
     "third_foot_geom",
     "fourth_foot_geom",
 )
-WALL_MODES = ("union", "nearest", "none")
 PARK_Z = -50.0  # parked (unused) slots sit this far below the floor: never touched
 
 
@@ -58,16 +59,6 @@ def brax_ant_xml_path() -> Path:
     from etils import epath
 
     return Path(str(epath.resource_path("brax") / "envs/assets/ant.xml"))
-
-
-@dataclasses.dataclass(frozen=True)
-class PhysicsConfig:
-    """MJX solver settings. brax's ant uses Newton, 1 iteration, 4 line-search steps."""
-
-    timestep: float = 0.01
-    solver_iterations: int = 1
-    ls_iterations: int = 4
-    disable_eulerdamp: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

@@ -45,7 +45,7 @@ from cdan_jax import rollout as rollout_lib
 from cdan_jax import self_correction as sc_lib
 from cdan_jax.config import TrainConfig
 from cdan_jax.discriminator import TrajectoryDiscriminator
-from cdan_jax.env import ContinualAntMaze, EnvConfig
+from cdan_jax.env import ContinualAntMaze
 from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
 from cdan_jax.networks import make_networks, sample_action
 from cdan_jax.rollout import Transition
@@ -180,12 +180,7 @@ class Trainer:
         if maze_list is None:
             maze_list = mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
         self.maze_list = tuple(maze_list)
-        self.env_config = EnvConfig(
-            wall_mode=cfg.wall_mode, episode_length=cfg.episode_length,
-            context_random_size=cfg.context_random_size, wall_rays=cfg.wall_rays,
-            progress_scale=cfg.progress_scale, time_penalty=cfg.time_penalty,
-            ctrl_cost=cfg.ctrl_cost, goal_bonus=cfg.goal_bonus, healthy_reward=cfg.healthy_reward,
-            auto_reset=True)
+        self.env_config = cfg.env  # validate() refuses one that does not auto-reset
         self.env = ContinualAntMaze(self.maze_list, self.env_config)
         # the algo's switches, resolved once: a next-state head (and with it the discriminator and
         # its update phase: every algo but baseline), and R replay envs of self-correction (0: none)
@@ -205,7 +200,7 @@ class Trainer:
         # aux_optimizer="separate": the policy-side DE / self-correction steps on the state head's
         # network get an Adam state of their own; "shared" (authors) steps PPO's (`_subtree_update`)
         self.aux_optimizer = _adam(cfg.max_grad_norm)
-        self._eval_steps = cfg.eval_steps or cfg.episode_length
+        self._eval_steps = cfg.eval_steps or cfg.env.episode_length
         self._eval_programs = {}  # (episodes, steps, layout maze) -> jitted evaluation, built on first use
         self._setup_devices()
         self.run_chunk = jax.jit(self._chunk_all_seeds, donate_argnums=0)

@@ -51,7 +51,7 @@ MAZES = ["line", "corner1"]
 
 @pytest.mark.parametrize("weights", [[1.0, 0.0], [0.5, 0.5]], ids=["one-maze", "two-mazes"])
 def test_brax_ppo_trains_on_cam(weights):
-    env = make_brax_env(MAZES, EnvConfig(healthy_reward=1.0), maze_weights=weights)
+    env = make_brax_env(MAZES, EnvConfig(), maze_weights=weights)  # the trainer's env settings
     assert isinstance(env, ContinualAntMaze) and env.num_mazes == 2
     rows = []
     make_policy, params, info = train_brax_ppo(env, progress=rows.append, **_tiny_kwargs())

@@ -1,10 +1,15 @@
-"""Config overrides (`--set FIELD=VALUE`) and the Table 1 presets: no compiles."""
+"""Config overrides (`--set FIELD=VALUE`), the one preset table, the env settings nested in
+TrainConfig (flat flags, old flat config.json files): no compiles."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
-from cdan_jax.config import ConfigError, TrainConfig, parse_override
+import train as train_cli
+from cdan_jax.config import (CHOICES, ENV_FLAGS, RANGES, ConfigError, EnvConfig, TrainConfig, apply_preset,
+                             flag_fields, parse_override)
 from cdan_jax.experiments import table1
 
 
@@ -19,7 +24,7 @@ from cdan_jax.experiments import table1
 def test_parse_override_types_values_like_the_field(text, expected):
     name, value = parse_override(text)
     assert (name, value) == expected
-    assert type(value) is type(getattr(TrainConfig(), name))
+    assert type(value) is type(TrainConfig().get(name))
 
 
 @pytest.mark.parametrize("text, message", [
@@ -38,7 +43,7 @@ def test_table1_presets_resolve_and_set_overrides_them():
     assert (cpu.num_envs, cpu.num_minibatches, cpu.update_epochs, cpu.stage_steps) == (64, 16, 10, 1_000_000)
     assert cpu.iterations_per_stage * cpu.num_minibatches * cpu.update_epochs == 156 * 16 * 10
     gpu = table1.resolve("paper-gpu", algo="baseline", **dict([parse_override("healthy_reward=0")]))
-    assert gpu.num_envs == 1024 and gpu.healthy_reward == 0.0
+    assert gpu.num_envs == 1024 and gpu.env.healthy_reward == 0.0
 
 
 def test_table1_bad_set_is_one_line_error(capsys, tmp_path):
@@ -55,3 +60,85 @@ def test_table1_refuses_a_used_model_dir_like_train_py(capsys, tmp_path):
     err = capsys.readouterr().err
     assert err == (f"error: run directory {used} exists; pass --overwrite to replace it, or continue it "
                    f"with: python train.py --resume {used}\n")
+
+
+# ---------------------------------------------------------------------- one config source
+# config.json as train.py wrote it before the env's settings were nested in TrainConfig.env
+# (the smoke preset with three env settings changed): flat top-level keys, JSON lists
+OLD_FLAT_CONFIG = {
+    "algo": "baseline", "curriculum": "", "task_distribution": "seen", "mix_weight": 0.5, "stage_steps": 640,
+    "seeds": [0], "wall_mode": "nearest", "episode_length": 120, "context_random_size": 4, "wall_rays": 3,
+    "progress_scale": 33.0, "time_penalty": 0.0033, "ctrl_cost": 0.5, "goal_bonus": 1.0, "healthy_reward": 0.5,
+    "num_envs": 16, "unroll_length": 20, "num_minibatches": 2, "update_epochs": 2, "learning_rate": 0.0003,
+    "lr_decay": True, "max_grad_norm": 0.5, "gamma": 0.99, "gae_lambda": 0.95, "clip_eps": 0.2,
+    "entropy_coef": 0.0, "value_coef": 0.5, "normalize_observations": True, "hidden_sizes": [32, 32],
+    "activation": "tanh", "init_log_std": -1.0, "state_head": "critic", "state_loss_reduction": "mean",
+    "state_loss_weight": 10.0, "de_weight": 1.0, "aux_optimizer": "shared", "grad_clip_scope": "global",
+    "disc_input": "real", "disc_loss": "per_step", "disc_hidden": 16, "disc_learning_rate": 0.001,
+    "disc_grad_clip": 1.5, "disc_loss_clip": 0.0, "de_windows": 4, "de_updates": 1, "sc_weight": 0.0033,
+    "sc_disc_weight": 0.0033, "buffer_capacity": 64, "replay_batch": 4, "buffer_insert": 8,
+    "sc_loss": "hidden_l2", "sc_replace": "ended", "diversity_reward": 0.0, "eval_episodes": 2,
+    "eval_sampled": False, "eval_steps": 60, "diversity_episodes": 2, "iterations_per_call": 2,
+    "checkpoint_every": 2, "devices": 0, "run_dir": "", "preset": "smoke",
+}
+
+
+def test_old_flat_config_json_loads_into_the_nested_env():
+    cfg = TrainConfig.from_dict(OLD_FLAT_CONFIG)
+    # the env the old trainer built: EnvConfig with those nine fields copied, defaults elsewhere
+    old_env = {k: OLD_FLAT_CONFIG[k] for k in ENV_FLAGS}
+    assert cfg.env == EnvConfig(**old_env, auto_reset=True)
+    assert cfg == apply_preset("smoke").replace(episode_length=120, wall_rays=3, healthy_reward=0.5)
+    assert cfg.hidden_sizes == (32, 32) and cfg.seeds == (0,)
+    # written back nested, it reads the same
+    assert TrainConfig.from_dict(json.loads(cfg.to_json())) == cfg
+    assert "healthy_reward" not in cfg.to_dict() and cfg.to_dict()["env"]["healthy_reward"] == 0.5
+
+
+def test_from_dict_refuses_unknown_and_doubled_env_keys():
+    with pytest.raises(ConfigError, match="unknown EnvConfig fields: bogus"):
+        TrainConfig.from_dict({"env": {"bogus": 1}})
+    with pytest.raises(ConfigError, match="unknown TrainConfig fields: bogus"):
+        TrainConfig.from_dict({"bogus": 1})
+    with pytest.raises(ConfigError, match="both flat and under env: wall_rays"):
+        TrainConfig.from_dict({"wall_rays": 3, "env": {"wall_rays": 4}})
+
+
+def test_resume_of_an_old_flat_run_dir(tmp_path, capsys):
+    run = tmp_path / "old"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(dict(OLD_FLAT_CONFIG, run_dir=str(run))))
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--episode-length", "120"])
+    cfg, _ = train_cli.resume_config(args)  # a flag equal to the saved value is accepted
+    assert cfg.env.episode_length == 120 and cfg.env.healthy_reward == 0.5 and cfg.run_dir == str(run)
+    assert train_cli.main(["--resume", str(run), "--healthy-reward", "1"]) == 2
+    assert capsys.readouterr().err == (f"error: --resume continues {run} with its saved settings; these flags "
+                                       "would change it: --healthy-reward 1.0 (saved: 0.5)\n")
+
+
+def test_flat_flags_and_set_reach_the_env(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert train_cli.main(["--preset", "paper-cpu", "--healthy-reward", "0", "--wall-mode", "union",
+                           "--print-config"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["preset"] == "paper-cpu" and printed["num_envs"] == 64  # table1's preset, through train.py
+    assert printed["env"]["healthy_reward"] == 0.0 and printed["env"]["wall_mode"] == "union"
+    assert "healthy_reward" not in printed
+    assert parse_override("wall-mode=none") == ("wall_mode", "none")
+    assert apply_preset("smoke").replace(**dict([parse_override("episode_length=7")])).env.episode_length == 7
+
+
+def test_one_healthy_reward_default_for_trainer_and_env():
+    assert TrainConfig().env == EnvConfig() and EnvConfig().healthy_reward == 1.0
+
+
+def test_env_settings_are_validated_under_their_flag_names():
+    with pytest.raises(ConfigError, match=r"^--wall-mode must be one of nearest, union, none; got 'walls'$"):
+        TrainConfig().replace(wall_mode="walls").validate()
+    with pytest.raises(ConfigError, match=r"^--goal-bonus must be a finite number; got inf$"):
+        TrainConfig().replace(goal_bonus=float("inf")).validate()
+    with pytest.raises(ConfigError, match="env.auto_reset must be true"):
+        TrainConfig(env=EnvConfig(brax_wrappers=True)).validate()
+    assert set(ENV_FLAGS) <= set(flag_fields()) and "env" not in flag_fields()
+    assert {"episode_length", "context_random_size", "wall_rays", "time_penalty", "ctrl_cost"} <= set(RANGES)
+    assert "wall_mode" in CHOICES

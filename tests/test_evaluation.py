@@ -118,8 +118,10 @@ def test_evaluate_teleport_to_goal(evaluation):
     np.testing.assert_array_equal(traj[:, :, 1:], np.broadcast_to(np.asarray(res.final_xy)[:, :, None], traj[:, :, 1:].shape))
     assert (np.asarray(res.nsd) > 0.98).all(), res.nsd
     np.testing.assert_allclose(np.asarray(res.sd_units), 8.0, atol=0.2)
-    # one step of return: progress over the whole start distance, time penalty, goal bonus
-    expected = cfg.progress_scale * np.asarray(env.start_distance) - cfg.time_penalty + cfg.goal_bonus
+    # one step of return: progress over the whole start distance, time penalty, goal bonus, the
+    # healthy bonus of an upright torso
+    expected = (cfg.progress_scale * np.asarray(env.start_distance) - cfg.time_penalty + cfg.goal_bonus
+                + cfg.healthy_reward)
     np.testing.assert_allclose(np.asarray(res.mean_return), expected, rtol=0.01)
     d = eval_to_dict(res, [m.name for m in env.maze_list])
     assert d["nsd_percent"] > 98.0 and d["mean_success_rate"] == 1.0

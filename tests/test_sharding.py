@@ -21,7 +21,7 @@ SCRIPT = textwrap.dedent("""
     from cdan_jax.trainer import Trainer
     assert jax.device_count() == 2, jax.devices()
     cur = "{cur}"
-    base = dataclasses.replace(apply_preset("smoke"), curriculum=cur, num_envs=8, unroll_length=8,
+    base = apply_preset("smoke").replace(curriculum=cur, num_envs=8, unroll_length=8,
         num_minibatches=2, update_epochs=1, stage_steps=64, episode_length=30, hidden_sizes=(16,),
         iterations_per_call=2, algo="{algo}", disc_hidden=8, de_windows=4, buffer_capacity=16,
         replay_batch=4, buffer_insert=4, seeds=(0, 1))

@@ -6,7 +6,6 @@ few tiny trainers through module fixtures, on a two-maze curriculum.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import pytest
 import train as train_cli
 from cdan_jax import buffer as buffer_lib
 from cdan_jax import cdan_losses
-from cdan_jax.config import TrainConfig, apply_preset
+from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.discriminator import TrajectoryDiscriminator
 from cdan_jax.experiment import Checkpoints, continual_metrics, run_training
 from cdan_jax.mazes import MAZES_DIR
@@ -36,12 +35,12 @@ def curriculum(tmp_path_factory) -> Path:
 
 
 def tiny(curriculum, **kw) -> TrainConfig:
-    base = dataclasses.replace(
-        apply_preset("smoke"), curriculum=str(curriculum), num_envs=8, unroll_length=10,
+    base = apply_preset("smoke").replace(
+        curriculum=str(curriculum), num_envs=8, unroll_length=10,
         num_minibatches=2, update_epochs=1, stage_steps=160, episode_length=40, eval_episodes=2,
         eval_steps=15, iterations_per_call=1, checkpoint_every=1, hidden_sizes=(16,), disc_hidden=8,
         de_windows=4, buffer_capacity=16, replay_batch=4, buffer_insert=4)
-    return dataclasses.replace(base, **kw).validate()
+    return base.replace(**kw).validate()
 
 
 # ---------------------------------------------------------------------- pure pieces
@@ -157,9 +156,10 @@ def test_help_explains_every_field(capsys):
     with pytest.raises(SystemExit):
         train_cli.main(["--help"])
     out = capsys.readouterr().out
-    for f in dataclasses.fields(TrainConfig):
-        if f.name != "preset":
-            assert "--" + f.name.replace("_", "-") in out
+    for name, f in flag_fields().items():  # TrainConfig's own settings and the env's ENV_FLAGS
+        assert "--" + name.replace("_", "-") in out
+        if name != "preset":
+            assert " ".join(f.metadata["help"].split()[:3]) in " ".join(out.split()), name
 
 
 # ---------------------------------------------------------------------- the compiled step

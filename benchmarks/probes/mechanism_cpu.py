@@ -16,7 +16,6 @@ small ``de`` trainer for a few iterations on line + corner1, then on one fresh r
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import tempfile
 from pathlib import Path
@@ -39,8 +38,8 @@ def norm(t):
 
 
 def measure(head: str, reduction: str, num_envs: int, iterations: int, curriculum: Path) -> dict:
-    cfg = dataclasses.replace(
-        apply_preset("smoke"), algo="de", curriculum=str(curriculum), num_envs=num_envs, unroll_length=100,
+    cfg = apply_preset("smoke").replace(
+        algo="de", curriculum=str(curriculum), num_envs=num_envs, unroll_length=100,
         num_minibatches=4, update_epochs=4, stage_steps=num_envs * 100 * iterations, episode_length=1000,
         hidden_sizes=(64, 64), disc_hidden=128, de_windows=min(32, num_envs), de_updates=4,
         state_head=head, state_loss_reduction=reduction, iterations_per_call=iterations).validate()

@@ -14,7 +14,6 @@ does (exact equality is expected on one CPU for a refactor that keeps the op ord
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -42,12 +41,12 @@ VARIANTS = {
 
 
 def tiny(curriculum: Path, **kw):
-    base = dataclasses.replace(
-        apply_preset("smoke"), curriculum=str(curriculum), num_envs=8, unroll_length=10,
+    base = apply_preset("smoke").replace(
+        curriculum=str(curriculum), num_envs=8, unroll_length=10,
         num_minibatches=2, update_epochs=1, stage_steps=160, episode_length=40, eval_episodes=2,
         eval_steps=15, iterations_per_call=2, checkpoint_every=1, hidden_sizes=(16,), disc_hidden=8,
         de_windows=4, buffer_capacity=16, replay_batch=4, buffer_insert=4, seeds=(0, 1))
-    return dataclasses.replace(base, **kw).validate()
+    return base.replace(**kw).validate()
 
 
 def leaf_stats(tree) -> dict[str, list[float]]:

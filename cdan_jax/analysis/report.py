@@ -28,8 +28,8 @@ A run directory lacking a piece the report needs (config.json, eval/stage_*.npz)
 error naming it (exit code 2, no traceback); a run with only some stages done still gets
 figures for those stages.
 
-Conventions (cdan_jax.mazes): world x = column, y up, row 0 at the top; 4 m cells (the
-EnvConfig default; config.json has no cell size).
+Conventions (cdan_jax.mazes): world x = column, y up, row 0 at the top; cells of the run's
+env.cell_size (config.json), 4 m (the EnvConfig default) where an older config.json has none.
 
 The report reads only the run's files (cdan_jax.analysis.rundir); the video alone restores the
 checkpoint and runs the evaluation (cdan_jax.analysis.video).

@@ -23,7 +23,7 @@ from cdan_jax import paper
 __all__ = ["ReportError", "RunData", "load_run", "Table1Data", "load_table1", "looks_like_table1",
            "stage_files", "CELL_SIZE", "ALGO_ORDER"]
 
-CELL_SIZE = 4.0  # metres per maze cell: EnvConfig's default (not stored in config.json)
+CELL_SIZE = 4.0  # metres per maze cell: EnvConfig's default, for a config.json without env.cell_size
 ALGO_ORDER = ("baseline", "de", "sc", "de+sc")
 EVAL_KEYS = ("nsd", "success_rate", "trajectories", "final_xy")
 
@@ -197,7 +197,7 @@ def load_run(run_dir) -> RunData:
     if done != list(range(n_mazes)):
         notes.append(f"partial run: evaluations after stage(s) {', '.join(str(i + 1) for i in done)} of "
                      f"{n_mazes}; figures show what exists")
-    cell = float(config.get("cell_size", CELL_SIZE))
+    cell = float(config.get("env", config).get("cell_size", CELL_SIZE))  # env settings: nested, or flat (older runs)
     return RunData(run_dir=run_dir, config=config, maze_names=names, mazes=mazes, stages=stages,
                    metrics=metrics, results=results, results_md=results_md, diversity=diversity,
                    notes=notes, cell_size=cell)

@@ -123,7 +123,8 @@ def make_videos(run: RunData, out: Path, steps: int = 200, every: int = 2,
     try:
         from PIL import Image
 
-        limit = int(run.config.get("episode_length") or 0)  # the env's time limit ends the episode
+        # the env's time limit ends the episode (env settings: nested, or flat in older runs)
+        limit = int(run.config.get("env", run.config).get("episode_length") or 0)
         steps = max(1, min(steps, limit) if limit > 0 else steps)
         trainer, state = _restore_state(run)
         qpos, lengths = final_policy_qpos(trainer, state, steps)

@@ -13,14 +13,12 @@ Presets: train.py's (`cdan_jax.config.PRESETS`), among them ``paper-gpu``: the p
 (1e6 env steps per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed;
 only 9 iterations per stage, far fewer gradient steps than the authors'), and ``paper-cpu``: the
 same budget with 64 envs, 16 minibatches and 10 epochs, about the authors' gradient steps per
-stage.
-``--set FIELD=VALUE`` overrides any config field for every model.
+stage. ``--set FIELD=VALUE`` overrides any setting (a train.py flag's name) for every model.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -31,9 +29,8 @@ from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
 
 
 def resolve(preset: str, **overrides):
-    """The preset (config.PRESETS, train.py's table) with the given fields on top."""
-    cfg = apply_preset(preset)
-    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None}).validate()
+    """The preset (config.PRESETS, train.py's table) with the given settings (flat names) on top."""
+    return apply_preset(preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
@@ -92,7 +89,8 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override any TrainConfig field for every model (repeatable), e.g. --set healthy_reward=1")
+                   help="override any setting (a train.py flag's name) for every model (repeatable), "
+                        "e.g. --set healthy_reward=0")
     p.add_argument("--out", default="runs/table1", help="output directory (one subdirectory per model)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--collect", action="store_true",

@@ -4,6 +4,7 @@ TrainConfig (flat flags, old flat config.json files): no compiles."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -142,3 +143,14 @@ def test_env_settings_are_validated_under_their_flag_names():
     assert set(ENV_FLAGS) <= set(flag_fields()) and "env" not in flag_fields()
     assert {"episode_length", "context_random_size", "wall_rays", "time_penalty", "ctrl_cost"} <= set(RANGES)
     assert "wall_mode" in CHOICES
+
+
+def test_the_committed_run_dirs_load():
+    """benchmarks/results holds run directories written before the nesting (flat config.json, some
+    from before healthy_reward existed): each loads, with the env its trainer built."""
+    paths = sorted((Path(__file__).resolve().parents[1] / "benchmarks" / "results").glob("**/config.json"))
+    assert paths
+    for path in paths:
+        raw = json.loads(path.read_text())
+        cfg = TrainConfig.from_dict(raw)
+        assert cfg.env == EnvConfig(**{k: raw[k] for k in ENV_FLAGS if k in raw}), path

@@ -73,8 +73,9 @@ class EnvConfig:
 
     cell_size: float = _field(4.0, "metres per maze cell")
     wall_height: float = _field(1.0, "wall box height in metres")
-    distance_metric: str = _field("grid", "geodesic distance of reward and NSD: grid (Table 1) | euclidean")
-    samples_per_cell: int = _field(9, "distance-field samples per cell side (odd: one sits at the centre)")
+    distance_metric: str = _field("grid", "geodesic distance to the goal (reward, NSD): grid (cell steps, "
+                                          "Table 1) | euclidean (fine-grid paths with diagonals)")
+    samples_per_cell: int = _field(9, "distance-field samples per cell side (odd, >= 3: a cell centre is a sample)")
     wall_mode: str = _field("nearest", "wall collision layout: nearest (fast), union, none (no walls)")
     slots_per_sphere: int = _field(2, '"nearest": wall slots of each colliding sphere (M)')
     foot_slots: int = _field(0, '"nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M')
@@ -103,7 +104,7 @@ class EnvConfig:
     # --- observation
     xy_scale: float = _field(0.1, "factor on the torso's x-y position in the observation")
     wall_rays: int = _field(0, "number of wall-range rays in the observation (0 = off; authors: 20)")
-    ray_range: float = _field(10.0, "metres at which a wall ray reads 1")
+    ray_range: float = _field(10.0, "metres at which a wall ray reads 1, its maximum")
     # the authors' context has no random part (0)
     context_random_size: int = _field(4, "size of the random part of the context c (the one-hot maze "
                                          "part is always there)")

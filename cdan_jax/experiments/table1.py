@@ -9,17 +9,16 @@ Each model is one `train.py`-equivalent run (seeds vmapped in one program) in
 (Table 1's 2 m units), % NSD and reward with the spread over seeds, the paper's
 rows beside them, and each model's NSD[stage, maze] matrix.
 
-Presets: those of train.py, plus ``paper-gpu``: the paper's budget (1e6 env steps
-per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed; only 9
-iterations per stage, far fewer gradient steps than the authors'), and ``paper-cpu``: the same
-budget with 64 envs, 16 minibatches and 10 epochs, about the authors' gradient steps per stage.
-``--set FIELD=VALUE`` overrides any config field for every model.
+Presets: train.py's (`cdan_jax.config.PRESETS`), among them ``paper-gpu``: the paper's budget
+(1e6 env steps per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed;
+only 9 iterations per stage, far fewer gradient steps than the authors'), and ``paper-cpu``: the
+same budget with 64 envs, 16 minibatches and 10 epochs, about the authors' gradient steps per
+stage. ``--set FIELD=VALUE`` overrides any setting (a train.py flag's name) for every model.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -28,24 +27,10 @@ from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
 
-EXTRA_PRESETS = {
-    "paper-gpu": ("gpu", dict(num_envs=1024, stage_steps=1_000_000, iterations_per_call=9, checkpoint_every=1000)),
-    # the paper's budget with about the authors' number of gradient steps per stage (156 iterations x
-    # 16 minibatches x 10 epochs = 25k; authors: 61 x 32 x 10 = 20k): 64 envs, so it runs on a CPU
-    # (the four models at once on 2 cores: 71 min for baseline, 95 min for de+sc) as well as on a GPU
-    "paper-cpu": ("paper", dict(num_envs=64, num_minibatches=16, learning_rate=3e-4, buffer_insert=8,
-                                de_windows=8, replay_batch=16, iterations_per_call=4, checkpoint_every=1000,
-                                eval_episodes=10)),
-}
-
 
 def resolve(preset: str, **overrides):
-    if preset in EXTRA_PRESETS:
-        base, extra = EXTRA_PRESETS[preset]
-        cfg = dataclasses.replace(apply_preset(base), preset=preset, **extra)
-    else:
-        cfg = apply_preset(preset)
-    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None}).validate()
+    """The preset (config.PRESETS, train.py's table) with the given settings (flat names) on top."""
+    return apply_preset(preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
@@ -97,14 +82,15 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS) + sorted(EXTRA_PRESETS))
+    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
     p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated subset of " + ", ".join(ALGOS))
     p.add_argument("--seeds", default="0,1", help="comma-separated seeds (vmapped within each model)")
     p.add_argument("--stage-steps", type=int, default=None, help="env steps per stage (a larger budget)")
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override any TrainConfig field for every model (repeatable), e.g. --set healthy_reward=1")
+                   help="override any setting (a train.py flag's name) for every model (repeatable), "
+                        "e.g. --set healthy_reward=0")
     p.add_argument("--out", default="runs/table1", help="output directory (one subdirectory per model)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--collect", action="store_true",
@@ -120,7 +106,7 @@ def main(argv=None) -> int:
         write_table(out, found)
         print((out / "table1.md").read_text())
         return 0
-    from cdan_jax.experiment import TrainingInterrupted, run_training
+    from cdan_jax.experiment import TrainingInterrupted, check_run_dir, run_training
 
     out = Path(args.out)
     algos = [a for a in args.algos.split(",") if a]
@@ -132,9 +118,7 @@ def main(argv=None) -> int:
         cfgs = {a: resolve(args.preset, **{**extra, **flags, "algo": a, "seeds": seeds,
                                            "run_dir": str(out / a.replace("+", "_"))}) for a in algos}
         for a in algos:
-            d = Path(cfgs[a].run_dir)
-            if d.exists() and any(d.iterdir()) and not args.overwrite:
-                raise ConfigError(f"{d} exists; pass --overwrite")
+            check_run_dir(Path(cfgs[a].run_dir), overwrite=args.overwrite)
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

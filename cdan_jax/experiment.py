@@ -120,6 +120,34 @@ def _drop_closed_loop_errors() -> None:
 
     hook._cdan_drops_closed_loop = True
     sys.unraisablehook = hook
+    import logging
+
+    logging.getLogger("asyncio").addFilter(_drop_failed_restore_futures)
+
+
+def _from_checkpoint_io(exc: BaseException | None) -> bool:
+    """Whether an exception was raised in orbax / tensorstore code, or is the closed-loop error."""
+    if exc is None:
+        return False
+    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return True
+    tb = exc.__traceback__
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if "orbax" in name or "tensorstore" in name:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _drop_failed_restore_futures(record) -> bool:
+    """asyncio logs "Future exception was never retrieved" when a future of the failed restore's
+    in-flight reads is garbage-collected, possibly long after the restore (seen once in the fault
+    tests). Drop exactly those records whose exception came from orbax / tensorstore."""
+    if not str(record.msg).startswith("Future exception was never retrieved"):
+        return True
+    exc = record.exc_info[1] if record.exc_info else None
+    return not _from_checkpoint_io(exc)
 
 
 def _weak_like(template_leaf, x):

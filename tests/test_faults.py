@@ -171,3 +171,28 @@ def test_checkpoint_fallback_on_truncated_progress_json(tmp_path):
     assert ck.restore_newest_good(state, log=lines.append) is None
     assert lines[-1].endswith("no older checkpoint")
     ck.close()
+
+
+def test_failed_restore_futures_are_dropped_from_asyncio_logs_and_others_kept(caplog):
+    """A future of a failed restore's read, collected later, logs nothing; any other one does."""
+    import asyncio
+    import gc
+
+    from cdan_jax import experiment
+
+    experiment._drop_closed_loop_errors()
+
+    def collect_future_with(exc):
+        loop = asyncio.new_event_loop()
+        f = loop.create_future()
+        f.set_exception(exc)
+        del f
+        gc.collect()
+        loop.close()
+
+    with caplog.at_level("ERROR", logger="asyncio"):
+        collect_future_with(RuntimeError("Event loop is closed"))
+        collect_future_with(ValueError("unrelated failure"))
+    messages = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
+    assert len(messages) == 1 and messages[0].startswith("Future exception was never retrieved")
+    assert "unrelated failure" in caplog.text and "Event loop is closed" not in caplog.text

@@ -77,11 +77,14 @@ def per_step_diversity_loss(
 
 
 def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
-    """Intrinsic reward of the DIAYN / VALOR kind: ``log q(c | s_1..s_t) + log K`` per step.
+    """Intrinsic reward of the DIAYN / VALOR kind: ``log q(c | s_1..s_t) - log p(c)`` per step.
 
     Not in the paper: an option that makes the ACTOR itself diverse by rewarding
-    trajectories the discriminator can attribute to their context. ``+ log K`` makes a
-    uniform (chance) discriminator give 0. Masked steps get 0.
+    trajectories the discriminator can attribute to their context. ``p(c)`` is the batch's
+    own share of windows with context c (the stage's task distribution as sampled), as in
+    DIAYN's ``- log p(z)``: a discriminator no better than that prior gives 0 on average. A
+    fixed ``+ log K`` over all K outputs would instead pay every step ``log(K / seen)`` more
+    while few mazes are seen, a survival bonus in disguise. Masked steps get 0.
 
     Args:
         step_logits: ``[N, L, K]`` discriminator per-step logits on REAL states.
@@ -92,9 +95,11 @@ def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array)
         ``[N, L]`` reward (no gradient).
     """
     K = step_logits.shape[-1]
+    labels = labels.astype(jnp.int32)
     logp = jax.nn.log_softmax(jax.lax.stop_gradient(step_logits), axis=-1)
-    lp = jnp.take_along_axis(logp, labels[:, None, None].astype(jnp.int32), axis=-1)[..., 0]
-    return (lp + jnp.log(K)) * mask.astype(lp.dtype)
+    lp = jnp.take_along_axis(logp, labels[:, None, None], axis=-1)[..., 0]
+    prior = jnp.bincount(labels, length=K) / labels.shape[0]  # [K]
+    return (lp - jnp.log(prior[labels])[:, None]) * mask.astype(lp.dtype)
 
 
 def hidden_state_correction_loss(

@@ -92,13 +92,22 @@ def test_per_step_diversity_loss_hand_values():
     np.testing.assert_allclose(float(mc["disc_clip_frac"]), 1 / 3, rtol=1e-6)
 
 
-def test_diversity_reward_is_log_q_plus_log_k_and_zero_at_chance():
-    logits = jnp.array([[[0.0, 0.0, 0.0], [math.log(4.0), 0.0, 0.0]]])  # K = 3
-    r = cdan_losses.diversity_reward(logits, jnp.array([0]), jnp.array([[1.0, 1.0]]))
-    np.testing.assert_allclose(r[0, 0], 0.0, atol=1e-6)
-    np.testing.assert_allclose(r[0, 1], math.log(4 / 6) + math.log(3), rtol=1e-6)
-    r_m = cdan_losses.diversity_reward(logits, jnp.array([0]), jnp.array([[1.0, 0.0]]))
-    assert float(r_m[0, 1]) == 0.0
+def test_diversity_reward_is_log_q_minus_log_batch_prior():
+    # K = 3 outputs; contexts 0, 0, 1 in the batch: p(0) = 2/3, p(1) = 1/3, context 2 unseen
+    logits = jnp.array([[[0.0, 0.0, 0.0], [math.log(4.0), 0.0, 0.0]],
+                        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+                        [[0.0, math.log(2.0), -1e9], [0.0, 0.0, 0.0]]])
+    labels = jnp.array([0, 0, 1])
+    ones = jnp.ones((3, 2))
+    r = cdan_losses.diversity_reward(logits, labels, ones)
+    np.testing.assert_allclose(r[0, 0], math.log(1 / 3) - math.log(2 / 3), rtol=1e-6)
+    np.testing.assert_allclose(r[0, 1], math.log(4 / 6) - math.log(2 / 3), atol=1e-6)  # q = prior: 0
+    np.testing.assert_allclose(r[2, 0], math.log(2 / 3) - math.log(1 / 3), rtol=1e-6)
+    # a discriminator that says the seen prior exactly pays 0 everywhere
+    prior_logits = jnp.broadcast_to(jnp.log(jnp.array([2 / 3, 1 / 3, 1e-30])), (3, 2, 3))
+    np.testing.assert_allclose(cdan_losses.diversity_reward(prior_logits, labels, ones), 0.0, atol=1e-5)
+    r_m = cdan_losses.diversity_reward(logits, labels, jnp.array([[1.0, 0.0]] * 3))
+    assert float(r_m[0, 1]) == 0.0 and float(r_m[2, 1]) == 0.0
 
 
 def test_hidden_state_correction_loss_hand_values_and_gradient_side():

@@ -213,7 +213,8 @@ class TrainConfig:
                                       "(beaten)")
     # --- beyond the paper (DIAYN / VALOR style): it makes the actor itself diverse
     diversity_reward: float = _field(0.0, "weight of the intrinsic reward log q(context | real states so far) "
-                                          "- log p(context) per step, p the batch's share (0 = off; needs a discriminator)")
+                                          "- log p(context) per step, p the batch's share of each context "
+                                          "(0 = off; needs a discriminator)")
     # --- evaluation, logging, checkpoints
     eval_episodes: int = _field(50, "evaluation episodes per maze at each stage end (paper 50)")
     eval_sampled: bool = _field(True, "also evaluate with sampled actions (the authors' evaluation) beside "

@@ -89,7 +89,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
 
 def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The saved config of --resume DIR; refuses flags that would change the run."""
-    from cdan_jax.experiment import check_run_dir
+    from cdan_jax.run.directory import check_run_dir
 
     run_dir = Path(args.resume)
     if args.overwrite:
@@ -126,9 +126,10 @@ def main(argv=None) -> int:
 
     if not args.print_config:  # --print-config prints the JSON alone
         print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
-    from cdan_jax import mazes as mazes_lib
     from cdan_jax.config import check_devices
-    from cdan_jax.experiment import TrainingInterrupted, check_run_dir, default_run_dir, run_training
+    from cdan_jax.env import mazes as mazes_lib
+    from cdan_jax.run.directory import check_run_dir, default_run_dir
+    from cdan_jax.run.loop import TrainingInterrupted, run_training
 
     try:
         if args.resume:

@@ -1,7 +1,7 @@
 """brax's own PPO trainer (`brax.training.agents.ppo.train`) on the CAM env, through brax's wrappers.
 
 Shared by `benchmarks/peer_ppo.py` and `tests/test_brax_interop.py`. The env comes
-from brax's registry (`cdan_jax.env.register()`, then
+from brax's registry (`cdan_jax.env.cam.register()`, then
 ``envs.get_environment("continual_ant_maze", brax_wrappers=True, ...)``); `ppo.train`
 wraps it itself with `brax.envs.training.wrap` (VmapWrapper, EpisodeWrapper with the
 time limit, AutoResetWrapper). `jax.device_put_replicated`, which brax 0.14 calls and
@@ -37,7 +37,7 @@ def make_brax_env(maze_list: Sequence, env_config=None, maze_weights=None):
     """The CAM env from brax's registry, in the mode brax's wrappers need (``brax_wrappers=True``)."""
     from brax import envs
 
-    from cdan_jax import env as env_lib
+    from cdan_jax.env import cam as env_lib
 
     env_lib.register()
     cfg = dataclasses.replace(env_config or env_lib.EnvConfig(), brax_wrappers=True)
@@ -71,7 +71,7 @@ def train_brax_ppo(env, restore_params=None, progress=None, **overrides):
 
 
 def brax_policy_fn(make_policy):
-    """``policy_fn(params, obs, key) -> action`` for `cdan_jax.evaluation.make_evaluate`:
+    """``policy_fn(params, obs, key) -> action`` for `cdan_jax.algo.evaluation.make_evaluate`:
     brax's deterministic policy (the Gaussian's mode through tanh)."""
 
     def policy_fn(params, obs, key):

@@ -47,8 +47,8 @@ from mujoco import mjx
 
 from benchmarks._common import environment_stamp, timed, write_result
 from benchmarks.env_throughput import make_random_step
-from cdan_jax.env import ContinualAntMaze, EnvConfig
-from cdan_jax.scene import count_collision_pairs
+from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
+from cdan_jax.env.scene import count_collision_pairs
 
 CONFIGS = {
     "plain": dict(wall_mode="none"),

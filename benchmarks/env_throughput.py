@@ -2,7 +2,7 @@
 
 Every design runs in this one process on this one device: `none` (the plain ant,
 no walls: the baseline), and the seven-maze batch with the wall layouts of
-`cdan_jax.scene` (`nearest`: five spheres x M private slots; `union`: five spheres
+`cdan_jax.env.scene` (`nearest`: five spheres x M private slots; `union`: five spheres
 x every box of the largest maze). Envs are spread over the seven mazes
 (env i in maze i % 7), random actions, auto-reset on. Each timing is a jitted
 `lax.scan` of `--steps` control steps (5 physics steps each), after a compile
@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks._common import environment_stamp, timed, write_result
-from cdan_jax.env import ContinualAntMaze, EnvConfig
+from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
 
 
 def make_random_step(env: ContinualAntMaze, num_envs: int):
@@ -87,7 +87,7 @@ def main(argv=None):
     designs = args.designs.split(",")
     rays = [int(r) for r in args.wall_rays.split(",")]
     from cdan_jax.config import PhysicsConfig
-    from cdan_jax.scene import count_collision_pairs
+    from cdan_jax.env.scene import count_collision_pairs
 
     results = []
     for design in designs:

@@ -2,7 +2,7 @@
 
 Both train the same two-stage schedule on the maze list (line, corner1), the same
 env-step budget per stage, and are then scored by the same evaluation
-(`cdan_jax.evaluation.make_evaluate`: NSD per maze, 50 episodes from each start
+(`cdan_jax.algo.evaluation.make_evaluate`: NSD per maze, 50 episodes from each start
 cell, deterministic policy, 1000 steps) after each stage:
 
 - stage 1: every new episode in `line`; stage 2: the `seen` schedule (uniform over
@@ -52,10 +52,10 @@ import numpy as np
 
 from benchmarks._brax import BRAX_ANT_PPO, brax_policy_fn, make_brax_env, train_brax_ppo
 from benchmarks._common import environment_stamp, write_result
-from cdan_jax import mazes as mazes_lib
+from cdan_jax.algo.evaluation import eval_to_dict, make_evaluate
+from cdan_jax.algo.trainer import Trainer
 from cdan_jax.config import apply_preset
-from cdan_jax.evaluation import eval_to_dict, make_evaluate
-from cdan_jax.trainer import Trainer
+from cdan_jax.env import mazes as mazes_lib
 
 MAZES = ("line", "corner1")
 # seen schedule over the two mazes (our trainer's stage_weights("seen"))

@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks._common import environment_stamp, write_result
+from cdan_jax.algo.trainer import Trainer
 from cdan_jax.config import apply_preset
-from cdan_jax.trainer import Trainer
 
 
 def time_trainer(cfg, calls: int, maze_list=None) -> dict:
@@ -174,7 +174,7 @@ def main(argv=None):
                         x for x in b if x["num_envs"] == r["num_envs"])["env_steps_per_s"]
     brax_rows = {}
     if args.brax:
-        from cdan_jax import mazes as mazes_lib
+        from cdan_jax.env import mazes as mazes_lib
 
         open_room = mazes_lib.parse_maze("#####\n#S..#\n#...#\n#..G#\n#####", name="open")
         cfg = base.replace(algo="baseline", num_envs=args.brax_envs, wall_mode="none",

@@ -26,7 +26,7 @@ from typing import Any
 
 ALGOS = ("baseline", "de", "sc", "de+sc")
 TASK_DISTRIBUTIONS = ("current", "seen", "mix")
-WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/scene.py
+WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/env/scene.py
 # string fields with a fixed set of values (validated in TrainConfig.validate)
 CHOICES: dict[str, tuple[str, ...]] = {
     "algo": ALGOS,
@@ -67,7 +67,7 @@ class PhysicsConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Static settings of the CAM env (`cdan_jax.env.ContinualAntMaze`; hashable: a field change
+    """Static settings of the CAM env (`cdan_jax.env.cam.ContinualAntMaze`; hashable: a field change
     is a new program). The defaults are the trainer's env; the reward's are the authors' code
     except ``healthy_reward`` (README "Reward and exploration")."""
 

@@ -1,7 +1,7 @@
-"""What a run directory's files hold, shared by the writer (cdan_jax/experiment.py, the Table 1
-driver) and the readers (cdan_jax/analysis/): the metrics.jsonl column names that both sides
-name, and the one formatter of each text table (results.md, table1.md, report.md and the
-console's stage-end line).
+"""What a run directory's files hold, shared by the writers (cdan_jax/run/: the loop, the result
+files, the Table 1 driver) and the readers (cdan_jax/analysis/): the metrics.jsonl column names
+that both sides name, and the one formatter of each text table (results.md, table1.md, report.md
+and the console's stage-end line).
 
 Table numbers come in as fractions (NSD 1.0 = reached the goal) and are shown in percent; SD is in
 Table 1's 2 m units. A value that is missing or undefined (NaN, None) is shown as ``-``.

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdan_jax import mazes as mazes_lib
-from cdan_jax.env import ContinualAntMaze, EnvConfig
+from cdan_jax.env import mazes as mazes_lib
+from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
 
 # Tests build several trainers with the same tiny config (a run, a killed run, its resume):
 # XLA's persistent compilation cache lets the later ones reuse the first one's programs.

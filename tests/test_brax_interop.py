@@ -18,7 +18,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._brax import brax_policy_fn, make_brax_env, train_brax_ppo  # noqa: E402
-from cdan_jax.env import ContinualAntMaze, EnvConfig  # noqa: E402
+from cdan_jax.env.cam import ContinualAntMaze, EnvConfig  # noqa: E402
 
 TINY = dict(num_timesteps=2400, num_evals=1, run_evals=False, episode_length=40, num_envs=8,
             batch_size=8, num_minibatches=4, unroll_length=5, num_updates_per_batch=2, seed=0,

@@ -1,11 +1,11 @@
-"""Tests for cdan_jax.buffer: ring order, valid skipping, overflow, sampling, replacement."""
+"""Tests for cdan_jax.algo.buffer: ring order, valid skipping, overflow, sampling, replacement."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdan_jax.buffer import (
+from cdan_jax.algo.buffer import (
     Window,
     buffer_init,
     buffer_insert,

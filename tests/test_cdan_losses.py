@@ -1,4 +1,4 @@
-"""Tests for cdan_jax.cdan_losses against hand-derived values."""
+"""Tests for cdan_jax.algo.cdan_losses against hand-derived values."""
 
 import math
 
@@ -6,13 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cdan_jax.cdan_losses import (
+from cdan_jax.algo.cdan_losses import (
     diversity_loss,
     self_correction_loss,
     self_correction_mask,
     state_prediction_loss,
 )
-from cdan_jax.discriminator import TrajectoryDiscriminator
+from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 
 
 def test_state_prediction_loss_hand_values():

@@ -11,10 +11,10 @@ import numpy as np
 import optax
 import pytest
 
-from cdan_jax import cdan_losses
-from cdan_jax.discriminator import TrajectoryDiscriminator
-from cdan_jax.networks import make_networks
-from cdan_jax.trainer import _adam, _subtree_update, clip_by_subtree_norm, memory_replacement
+from cdan_jax.agent.discriminator import TrajectoryDiscriminator
+from cdan_jax.agent.networks import make_networks
+from cdan_jax.algo import cdan_losses
+from cdan_jax.algo.trainer import _adam, _subtree_update, clip_by_subtree_norm, memory_replacement
 
 OBS, ACT, S = 7, 2, 5
 

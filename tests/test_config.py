@@ -11,7 +11,7 @@ import pytest
 import train as train_cli
 from cdan_jax.config import (CHOICES, ENV_FLAGS, RANGES, ConfigError, EnvConfig, TrainConfig, apply_preset,
                              flag_fields, parse_override)
-from cdan_jax.experiments import table1
+from cdan_jax.run import table1
 
 
 @pytest.mark.parametrize("text, expected", [

@@ -1,12 +1,12 @@
-"""Tests for cdan_jax.discriminator.TrajectoryDiscriminator."""
+"""Tests for cdan_jax.agent.discriminator.TrajectoryDiscriminator."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cdan_jax.cdan_losses import diversity_loss
-from cdan_jax.discriminator import TrajectoryDiscriminator
+from cdan_jax.agent.discriminator import TrajectoryDiscriminator
+from cdan_jax.algo.cdan_losses import diversity_loss
 
 N, L, S, K = 6, 10, 4, 3
 

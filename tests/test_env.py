@@ -1,4 +1,4 @@
-"""Behaviour of the CAM env (cdan_jax.env): rewards, episode ends, walls, replay, stability, API.
+"""Behaviour of the CAM env (cdan_jax.env.cam): rewards, episode ends, walls, replay, stability, API.
 
 Every test uses the session harness of conftest.py: one jitted vmapped `step` and one
 `reset_from_physics` over a batch of B = 8 envs (env i in maze i of MAZE_NAMES unless a
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import B, MAZE_NAMES, TEST_CONFIG
 
-from cdan_jax.env import PROPRIO_SIZE, XY_SIZE, ContinualAntMaze, register
+from cdan_jax.env.cam import PROPRIO_SIZE, XY_SIZE, ContinualAntMaze, register
 
 REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")
 LINE, CORNER1, SQUARE1 = (MAZE_NAMES.index(n) for n in ("line", "corner1", "square1"))
@@ -256,11 +256,11 @@ def test_auto_reset_samples_from_maze_weights(cam):
 
 # ----------------------------------------------------------------------------- API
 def test_importing_the_env_registers_nothing():
-    """brax's registry is global: `import cdan_jax.env` leaves it alone (fresh interpreter)."""
+    """brax's registry is global: `import cdan_jax.env.cam` leaves it alone (fresh interpreter)."""
     import subprocess
     import sys
 
-    code = ("import cdan_jax.env\nfrom brax import envs\n"
+    code = ("import cdan_jax.env.cam\nfrom brax import envs\n"
             "try:\n    envs.get_environment('continual_ant_maze')\nexcept KeyError:\n    print('absent')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "absent", r.stderr[-2000:]

@@ -1,4 +1,4 @@
-"""cdan_jax.evaluation: SD / NSD arithmetic and the batched evaluation rollout."""
+"""cdan_jax.algo.evaluation: SD / NSD arithmetic and the batched evaluation rollout."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdan_jax import mazes as mazes_lib
-from cdan_jax.env import ContinualAntMaze
-from cdan_jax.evaluation import (
+from cdan_jax.env import mazes as mazes_lib
+from cdan_jax.env.cam import ContinualAntMaze
+from cdan_jax.algo.evaluation import (
     EvalResult,
     eval_to_dict,
     make_evaluate,

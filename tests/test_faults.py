@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdan_jax.experiment import Checkpoints
-from cdan_jax.mazes import MAZES_DIR
+from cdan_jax.env.mazes import MAZES_DIR
+from cdan_jax.run.checkpoints import Checkpoints
 from cdan_jax.runfiles import TIMING_KEYS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -178,9 +178,9 @@ def test_failed_restore_futures_are_dropped_from_asyncio_logs_and_others_kept(ca
     import asyncio
     import gc
 
-    from cdan_jax import experiment
+    from cdan_jax.run import checkpoints
 
-    experiment._drop_closed_loop_errors()
+    checkpoints._drop_closed_loop_errors()
 
     def collect_future_with(exc):
         loop = asyncio.new_event_loop()

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import train as train_cli
-from cdan_jax import mazes as mazes_lib
-from cdan_jax import report
+from cdan_jax.analysis import report
 from cdan_jax.config import PRESETS, TrainConfig, apply_preset
+from cdan_jax.env import mazes as mazes_lib
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -134,7 +134,7 @@ def test_maze_binary_bom_and_missing_output_dir(tmp_path):
     bom = tmp_path / "bom.maze"
     bom.write_bytes(b"\xef\xbb\xbf" + (mazes_lib.MAZES_DIR / "line.maze").read_bytes())
     assert mazes_lib.load_maze(bom).walls.tolist() == mazes_lib.resolve_maze("line").walls.tolist()
-    r = subprocess.run([sys.executable, "-m", "cdan_jax.mazes", "check", str(binary)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "cdan_jax.env.mazes", "check", str(binary)], capture_output=True,
                        text=True, cwd=REPO, timeout=120)
     assert r.returncode == 1 and r.stderr == f"error: {binary}: not a UTF-8 text maze file (byte 0x80 at offset 128)\n"
     assert mazes_lib.main(["show", "line", "--out", str(tmp_path / "missing" / "x.png")]) == 1

@@ -1,4 +1,4 @@
-"""Tests for cdan_jax.losses (GAE and PPO loss), checked against hand-derived numbers."""
+"""Tests for cdan_jax.algo.ppo_losses (GAE and PPO loss), checked against hand-derived numbers."""
 
 import math
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
-from cdan_jax.networks import make_networks
+from cdan_jax.agent.networks import make_networks
+from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
 
 G, L = 0.99, 0.95
 

@@ -1,4 +1,4 @@
-"""Tests of cdan_jax.mazes: parsing and errors, Table 1 distances, fields, lookups, walls, CLI."""
+"""Tests of cdan_jax.env.mazes: parsing and errors, Table 1 distances, fields, lookups, walls, CLI."""
 
 import json
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdan_jax import mazes as mz
-from cdan_jax.mazes import (
+from cdan_jax.env import mazes as mz
+from cdan_jax.env.mazes import (
     DEFAULT_CURRICULUM,
     MAZES_DIR,
     Maze,
@@ -170,7 +170,7 @@ def test_lookup_at_centres_continuity_jit_vmap(curriculum, fields):
 def test_lookup_in_the_env_field_table_with_traced_maze_id(curriculum):
     """The env's field table (`build_maze_tables`: [n_mazes, H_max, W_max], each maze padded with its
     own largest distance), indexed by a traced maze id, gives Table 1's start distances."""
-    from cdan_jax.env import EnvConfig, build_maze_tables
+    from cdan_jax.env.cam import EnvConfig, build_maze_tables
 
     tables = build_maze_tables(curriculum, EnvConfig())
     assert tables.field.shape == (7, 63, 63)  # line (27x63) padded up to 7x7-cell mazes

@@ -1,4 +1,4 @@
-"""Tests for cdan_jax.networks."""
+"""Tests for cdan_jax.agent.networks."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cdan_jax.networks import (
+from cdan_jax.agent.networks import (
     PolicyOutput,
     gaussian_entropy,
     gaussian_log_prob,

@@ -3,7 +3,7 @@
 The run directories are written by hand: config.json from TrainConfig (two mazes from a
 temporary curriculum that lists line and corner1 by path), ~10 metrics.jsonl rows (steps/s in
 every second one, as a run with two iterations per compiled call writes it), eval/stage_<i>.npz
-with random arrays of the trainer's shapes, results.json/.md from cdan_jax.experiment.write_results.
+with random arrays of the trainer's shapes, results.json/.md from cdan_jax.run.results.write_results.
 Two opt-in tests (CDAN_SLOW_TESTS=1) render videos and train the smoke preset for real.
 """
 
@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cdan_jax import mazes as mazes_lib
 from cdan_jax.analysis import figures, report, rundir, video
 from cdan_jax.config import apply_preset
-from cdan_jax.experiment import write_results
+from cdan_jax.env import mazes as mazes_lib
+from cdan_jax.run.results import write_results
 from cdan_jax.runfiles import STEPS_PER_SECOND, nsd_matrix_markdown
 
 REPO = Path(__file__).resolve().parents[1]
@@ -227,9 +227,9 @@ def test_main_exit_codes(run_dir, tmp_path, capsys):
 
 
 def test_old_command_runs_the_report(run_dir, tmp_path):
-    """``python -m cdan_jax.report`` (README before the split, older notes) is the same command."""
+    """``python -m cdan_jax.analysis.report`` (README before the split, older notes) is the same command."""
     out = tmp_path / "old"
-    r = subprocess.run([sys.executable, "-m", "cdan_jax.report", str(run_dir), "--out", str(out)], cwd=REPO,
+    r = subprocess.run([sys.executable, "-m", "cdan_jax.analysis.report", str(run_dir), "--out", str(out)], cwd=REPO,
                        env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.strip() == f"wrote {out / 'report.md'}" and (out / "curves.png").is_file()
@@ -250,7 +250,7 @@ def test_video_without_gl_is_skipped(run_dir, monkeypatch, capsys):
 
 
 def test_table1(tmp_path):
-    from cdan_jax.experiments.table1 import write_table
+    from cdan_jax.run.table1 import write_table
 
     t1 = tmp_path / "table1"
     t1.mkdir()
@@ -326,9 +326,9 @@ def test_real_smoke_run_and_video(tmp_path):
 VIDEO_SCRIPT = """
 import sys
 from pathlib import Path
+from cdan_jax.algo.trainer import Trainer
 from cdan_jax.analysis import report, video
 from cdan_jax.config import TrainConfig
-from cdan_jax.trainer import Trainer
 
 def fresh(run):  # a freshly initialised policy instead of a checkpoint
     t = Trainer(TrainConfig.from_dict(run.config))

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from cdan_jax import paper
-from cdan_jax.experiment import write_results
+from cdan_jax.run.results import write_results
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
 NAMES = ("line", "corner1", "corner2")
@@ -58,7 +58,7 @@ def _results(names, nsd_rows, sd_final) -> dict:
 
 
 def test_table1_md_exact(tmp_path):
-    from cdan_jax.experiments.table1 import write_table
+    from cdan_jax.run.table1 import write_table
 
     names = paper.TABLE1_MAZES
     nsd = [[0.5] * 7, [0.25] * 7]

@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdan_jax import buffer as buffer_lib
-from cdan_jax.rollout import Transition
-from cdan_jax.self_correction import Replay, make_windows, memory_replacement, update_memory
-from cdan_jax.trainer import memory_replacement as trainer_memory_replacement
+from cdan_jax.algo import buffer as buffer_lib
+from cdan_jax.algo.rollout import Transition
+from cdan_jax.algo.self_correction import Replay, make_windows, memory_replacement, update_memory
+from cdan_jax.algo.trainer import memory_replacement as trainer_memory_replacement
 
 L, S = 3, 2
 

@@ -16,9 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent("""
     import dataclasses, jax, numpy as np
+    from cdan_jax.algo.trainer import Trainer
     from cdan_jax.config import apply_preset
-    from cdan_jax.mazes import MAZES_DIR
-    from cdan_jax.trainer import Trainer
+    from cdan_jax.env.mazes import MAZES_DIR
     assert jax.device_count() == 2, jax.devices()
     cur = "{cur}"
     base = apply_preset("smoke").replace(curriculum=cur, num_envs=8, unroll_length=8,

@@ -15,15 +15,17 @@ import numpy as np
 import pytest
 
 import train as train_cli
-from cdan_jax import buffer as buffer_lib
-from cdan_jax import cdan_losses
+from cdan_jax.agent.discriminator import TrajectoryDiscriminator
+from cdan_jax.agent.networks import make_networks
+from cdan_jax.algo import buffer as buffer_lib
+from cdan_jax.algo import cdan_losses
+from cdan_jax.algo.self_correction import Replay, update_memory
+from cdan_jax.algo.trainer import Trainer, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
-from cdan_jax.discriminator import TrajectoryDiscriminator
-from cdan_jax.experiment import Checkpoints, continual_metrics, run_training
-from cdan_jax.mazes import MAZES_DIR
-from cdan_jax.networks import make_networks
-from cdan_jax.self_correction import Replay, update_memory
-from cdan_jax.trainer import Trainer, stage_weights
+from cdan_jax.env.mazes import MAZES_DIR
+from cdan_jax.run.checkpoints import Checkpoints
+from cdan_jax.run.loop import run_training
+from cdan_jax.run.results import continual_metrics
 
 
 @pytest.fixture(scope="module")

@@ -25,12 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cdan_jax import cdan_losses
+from cdan_jax.agent.discriminator import TrajectoryDiscriminator
+from cdan_jax.algo import cdan_losses
+from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
+from cdan_jax.algo.trainer import Trainer, _subtree_update, _set_lr
 from cdan_jax.config import apply_preset
-from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
-from cdan_jax.mazes import MAZES_DIR
-from cdan_jax.trainer import Trainer, _subtree_update, _set_lr
-from cdan_jax.discriminator import TrajectoryDiscriminator
+from cdan_jax.env.mazes import MAZES_DIR
 
 
 def norm(t):

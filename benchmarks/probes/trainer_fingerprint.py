@@ -23,9 +23,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from cdan_jax.algo.trainer import Trainer
 from cdan_jax.config import apply_preset
-from cdan_jax.mazes import MAZES_DIR
-from cdan_jax.trainer import Trainer
+from cdan_jax.env.mazes import MAZES_DIR
 
 # every algo with the defaults, then the non-default options spread over two more runs
 VARIANTS = {

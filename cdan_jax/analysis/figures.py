@@ -6,7 +6,7 @@
   nsd_matrix.png    `plot_nsd_matrix`
   table1.png        `plot_table1`
 
-Conventions (cdan_jax.mazes): world x = column, y up, row 0 at the top.
+Conventions (cdan_jax.env.mazes): world x = column, y up, row 0 at the top.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from cdan_jax import mazes as mazes_lib
 from cdan_jax.analysis.rundir import CELL_SIZE, RunData, Table1Data
+from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.paper import UNIT_M
 from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
 

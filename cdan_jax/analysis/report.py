@@ -28,7 +28,7 @@ A run directory lacking a piece the report needs (config.json, eval/stage_*.npz)
 error naming it (exit code 2, no traceback); a run with only some stages done still gets
 figures for those stages.
 
-Conventions (cdan_jax.mazes): world x = column, y up, row 0 at the top; cells of the run's
+Conventions (cdan_jax.env.mazes): world x = column, y up, row 0 at the top; cells of the run's
 env.cell_size (config.json), 4 m (the EnvConfig default) where an older config.json has none.
 
 The report reads only the run's files (cdan_jax.analysis.rundir); the video alone restores the
@@ -202,7 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--video", action="store_true",
                    help="also render video_<maze>.gif of the final policy (needs a checkpoint and GL)")
     p.add_argument("--table1", metavar="DIR", default=None,
-                   help="a Table 1 directory (cdan_jax.experiments.table1 --out): draw table1.png")
+                   help="a Table 1 directory (cdan_jax.run.table1 --out): draw table1.png")
     args = p.parse_args(argv)
     try:
         path = make_report(args.run_dir, out_dir=args.out, video=args.video, table1_dir=args.table1)

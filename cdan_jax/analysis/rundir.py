@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from cdan_jax import mazes as mazes_lib
 from cdan_jax import paper
+from cdan_jax.env import mazes as mazes_lib
 
 __all__ = ["ReportError", "RunData", "load_run", "Table1Data", "load_table1", "looks_like_table1",
            "stage_files", "CELL_SIZE", "ALGO_ORDER"]
@@ -205,7 +205,7 @@ def load_run(run_dir) -> RunData:
 
 @dataclasses.dataclass
 class Table1Data:
-    """What the report reads from a Table 1 directory (cdan_jax.experiments.table1 --out)."""
+    """What the report reads from a Table 1 directory (cdan_jax.run.table1 --out)."""
 
     directory: Path
     maze_names: list[str]

@@ -1,6 +1,6 @@
 """video_<maze>.gif: the final policy in each maze, rendered with MuJoCo's offscreen renderer.
 
-The episodes are those of the evaluation itself: `Trainer.evaluate` (`cdan_jax.evaluation.make_evaluate`)
+The episodes are those of the evaluation itself: `Trainer.evaluate` (`cdan_jax.algo.evaluation.make_evaluate`)
 with one episode per maze and ``record_qpos=True``, so the video shows the loop that the NSD numbers
 come from, frozen after the episode's first done like the evaluation. Each recorded ``qpos`` is
 set on a render-only MuJoCo model (brax's ant plus the maze's wall boxes and a goal pad) and drawn
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cdan_jax import mazes as mazes_lib
 from cdan_jax.analysis.rundir import RunData
+from cdan_jax.env import mazes as mazes_lib
 
 __all__ = ["make_videos", "final_policy_qpos"]
 
@@ -42,7 +42,7 @@ def _render_model(maze: mazes_lib.Maze, cell: float):
 
     import mujoco
 
-    from cdan_jax.scene import brax_ant_xml_path
+    from cdan_jax.env.scene import brax_ant_xml_path
 
     root = ET.parse(str(brax_ant_xml_path())).getroot()
     for custom in root.findall("custom"):
@@ -66,9 +66,9 @@ def _restore_state(run: RunData):
     """(Trainer, TrainState [S seeds]) from the run's latest readable orbax checkpoint."""
     import jax
 
+    from cdan_jax.algo.trainer import Trainer
     from cdan_jax.config import TrainConfig
-    from cdan_jax.experiment import Checkpoints
-    from cdan_jax.trainer import Trainer
+    from cdan_jax.run.checkpoints import Checkpoints
 
     ck_dir = run.run_dir / "checkpoints"
     if not ck_dir.is_dir():

@@ -2,7 +2,7 @@
 
 Every env of a batch sits in its own maze: the maze index lives in the env
 state (``info['maze_index']``), and the walls reach the physics through
-per-env model fields (the wall *slots* of `cdan_jax.scene`, refilled from the
+per-env model fields (the wall *slots* of `cdan_jax.env.scene`, refilled from the
 env's maze at every control step). A stage of the curriculum is data
 (``info['maze_weights']``, the sampling weights of each new episode's maze), so
 all stages run the same compiled program.
@@ -38,9 +38,9 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from cdan_jax import mazes as mazes_lib
+from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.config import EnvConfig  # the env's settings live with the trainer's (one source)
-from cdan_jax.scene import PARK_Z, Scene, build_scene
+from cdan_jax.env.scene import PARK_Z, Scene, build_scene
 
 PROPRIO_SIZE = 27  # qpos[2:] (13) + qvel (14): the standard Ant numbers MJX provides
 XY_SIZE = 2

@@ -39,17 +39,18 @@ import numpy as np
 import optax
 from brax.training.acme import running_statistics
 
-from cdan_jax import buffer as buffer_lib
-from cdan_jax import cdan_losses, mazes as mazes_lib
-from cdan_jax import rollout as rollout_lib
-from cdan_jax import self_correction as sc_lib
+from cdan_jax.agent.discriminator import TrajectoryDiscriminator
+from cdan_jax.agent.networks import make_networks, sample_action
+from cdan_jax.algo import buffer as buffer_lib
+from cdan_jax.algo import cdan_losses
+from cdan_jax.algo import rollout as rollout_lib
+from cdan_jax.algo import self_correction as sc_lib
+from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
+from cdan_jax.algo.rollout import Transition
 from cdan_jax.config import TrainConfig
-from cdan_jax.discriminator import TrajectoryDiscriminator
-from cdan_jax.env import ContinualAntMaze
-from cdan_jax.losses import PPOBatch, compute_gae, ppo_loss
-from cdan_jax.networks import make_networks, sample_action
-from cdan_jax.rollout import Transition
-from cdan_jax.self_correction import memory_replacement  # noqa: F401  (re-exported: tests, probes)
+from cdan_jax.env import mazes as mazes_lib
+from cdan_jax.env.cam import ContinualAntMaze
+from cdan_jax.algo.self_correction import memory_replacement  # noqa: F401  (re-exported: tests, probes)
 
 
 @flax.struct.dataclass
@@ -331,7 +332,7 @@ class Trainer:
         """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program."""
         spec = (episodes, steps, layout_maze, sampled, record_qpos)
         if spec not in self._eval_programs:
-            from cdan_jax.evaluation import make_evaluate
+            from cdan_jax.algo.evaluation import make_evaluate
 
             policy = self._eval_policy_sampled if sampled else self._eval_policy
             self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(

@@ -8,7 +8,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from cdan_jax.networks import Networks, gaussian_log_prob, sample_action
+from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
 
 
 @flax.struct.dataclass

@@ -53,9 +53,9 @@ from both start and goal) get the largest finite value in the field.
 
 CLI::
 
-    python -m cdan_jax.mazes check line maze1 mazes/umaze.maze [--json] [--metric euclidean]
-    python -m cdan_jax.mazes check mazes/cam.curriculum
-    python -m cdan_jax.mazes show maze1 --out maze1.png
+    python -m cdan_jax.env.mazes check line maze1 mazes/umaze.maze [--json] [--metric euclidean]
+    python -m cdan_jax.env.mazes check mazes/cam.curriculum
+    python -m cdan_jax.env.mazes show maze1 --out maze1.png
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ __all__ = [
     "main",
 ]
 
-MAZES_DIR: Path = Path(__file__).resolve().parents[1] / "mazes"
+MAZES_DIR: Path = Path(__file__).resolve().parents[2] / "mazes"  # the repository's mazes/
 DEFAULT_CURRICULUM: Path = MAZES_DIR / "cam.curriculum"
 
 WALL, FREE, START, GOAL = "#", ".", "S", "G"
@@ -651,7 +651,7 @@ def lookup_distance(values, spacing, xy) -> "jax.Array":
     Returns:
         ``[...]`` interpolated distances (float32 for float32 inputs). Points outside the sample
         grid are clamped to its edge. The env stacks its mazes' fields into one padded table
-        (`cdan_jax.env.build_maze_tables`) and passes the traced maze's row.
+        (`cdan_jax.env.cam.build_maze_tables`) and passes the traced maze's row.
     """
     import jax.numpy as jnp
 
@@ -762,7 +762,7 @@ def _cmd_show(args) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cdan_jax.mazes",
+    parser = argparse.ArgumentParser(prog="python -m cdan_jax.env.mazes",
                                      description="Check and draw Continual Ant Maze layouts.")
     sub = parser.add_subparsers(dest="cmd", required=True)
 

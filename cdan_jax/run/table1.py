@@ -1,8 +1,8 @@
 """Table 1 of the paper: baseline, DE, SC and DE+SC over several seeds, in Table 1's layout.
 
-    python -m cdan_jax.experiments.table1 --preset smoke --seeds 0,1 --out runs/table1-smoke
-    python -m cdan_jax.experiments.table1 --preset paper-gpu --seeds 0,1,2,3 --out runs/table1
-    python -m cdan_jax.experiments.table1 --preset paper-gpu --stage-steps 10000000 ...   # a larger budget
+    python -m cdan_jax.run.table1 --preset smoke --seeds 0,1 --out runs/table1-smoke
+    python -m cdan_jax.run.table1 --preset paper-gpu --seeds 0,1,2,3 --out runs/table1
+    python -m cdan_jax.run.table1 --preset paper-gpu --stage-steps 10000000 ...   # a larger budget
 
 Each model is one `train.py`-equivalent run (seeds vmapped in one program) in
 ``OUT/<algo>/``; ``OUT/table1.md`` and ``OUT/table1.json`` gather SD per maze
@@ -44,7 +44,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
              *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "forgetting", "reward"])]
     dist = None
     try:
-        from cdan_jax import mazes as mazes_lib
+        from cdan_jax.env import mazes as mazes_lib
         cur = {m.name: mazes_lib.start_goal_distance(m) / UNIT_M for m in mazes_lib.load_curriculum()}
         dist = [cur.get(n) for n in names]
     except Exception:
@@ -106,7 +106,8 @@ def main(argv=None) -> int:
         write_table(out, found)
         print((out / "table1.md").read_text())
         return 0
-    from cdan_jax.experiment import TrainingInterrupted, check_run_dir, run_training
+    from cdan_jax.run.directory import check_run_dir
+    from cdan_jax.run.loop import TrainingInterrupted, run_training
 
     out = Path(args.out)
     algos = [a for a in args.algos.split(",") if a]

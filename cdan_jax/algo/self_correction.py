@@ -18,8 +18,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from cdan_jax import buffer as buffer_lib
-from cdan_jax.rollout import Transition
+from cdan_jax.algo import buffer as buffer_lib
+from cdan_jax.algo.rollout import Transition
 
 # the fields of a Window that describe its start (what a replay env is reset to)
 START_FIELDS = ("qpos", "qvel", "maze_index", "context", "step_count", "qacc_warmstart")

@@ -1,7 +1,7 @@
 """PPO pieces for cdan_jax: GAE and the clipped-surrogate loss.
 
 Pure functions in the brax / PureJaxRL style: arrays in, ``(loss, metrics)``
-out, no hidden state. CDAN-specific terms live in ``cdan_jax.cdan_losses``;
+out, no hidden state. CDAN-specific terms live in ``cdan_jax.algo.cdan_losses``;
 ``ppo_loss`` stays plain PPO and the trainer adds other terms by calling the
 networks itself.
 
@@ -16,7 +16,7 @@ import flax
 import jax
 import jax.numpy as jnp
 
-from cdan_jax.networks import Networks, gaussian_entropy, gaussian_log_prob
+from cdan_jax.agent.networks import Networks, gaussian_entropy, gaussian_log_prob
 
 Metrics = dict[str, jax.Array]
 

@@ -1,1 +1,0 @@
-"""Experiments that combine several training runs (Table 1)."""

@@ -1,0 +1,53 @@
+"""The run directory: its default name, the one check that refuses an unusable one, its creation.
+
+train.py, table1 and `run_training` all ask `check_run_dir` before anything is created or compiled.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+from pathlib import Path
+
+from cdan_jax.config import ConfigError, TrainConfig
+
+
+def default_run_dir(config: TrainConfig) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}-{config.algo.replace('+', '')}-{config.preset or 'custom'}"
+
+
+def check_run_dir(run_dir: Path, *, overwrite: bool = False, resume: bool = False) -> None:
+    """Refuses a run directory that cannot be used (ConfigError, one line), before anything is
+    created or compiled: train.py, table1 and `prepare_run_dir` all ask here.
+
+    A new run needs a missing or empty directory below a writable one; ``overwrite`` accepts a
+    used one (`prepare_run_dir` empties it); ``resume`` needs a run directory (its config.json).
+    """
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+    parent = run_dir
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"--run-dir {run_dir}: {parent} is a file, not a directory")
+    if parent.exists() and not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"--run-dir {run_dir}: {parent} is not writable")
+    if resume:
+        if not run_dir.is_dir():
+            raise ConfigError(f"--resume {run_dir}: no such run directory")
+        if not (run_dir / "config.json").is_file():
+            raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
+    elif run_dir.is_dir() and any(run_dir.iterdir()) and not overwrite:
+        raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it, or continue it "
+                          f"with: python train.py --resume {run_dir}")
+
+
+def prepare_run_dir(run_dir: Path, overwrite: bool, resume: bool) -> None:
+    """`check_run_dir`, then creates the directory (emptied first with ``overwrite``)."""
+    check_run_dir(run_dir, overwrite=overwrite, resume=resume)
+    if overwrite and not resume and run_dir.is_dir():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,292 @@
+"""The curriculum loop of a run (`run_training`): stages, logging, evaluation, Ctrl-C, resume.
+
+Checkpoints are `cdan_jax.run.checkpoints`, the result files `cdan_jax.run.results`, the run
+directory's check and creation `cdan_jax.run.directory`.
+
+The run directory holds:
+  config.json       the resolved TrainConfig
+  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns); the last
+                    iteration of each compiled call also has its env steps/s (runfiles.STEPS_PER_SECOND)
+  events.*          TensorBoard scalars (tensorboardX): the same numbers, for TensorBoard only
+  eval/stage_<i>.npz   evaluation after stage i (i = 1, 2, ...): per-seed per-maze SD/NSD/success/return and
+                       the x-y trajectories the report draws
+  results.json / results.csv / results.md   NSD[stage, maze], final per-maze numbers,
+                       average NSD, forgetting, zero-shot transfer (Table 1's layout)
+  checkpoints/      orbax checkpoints (every `checkpoint_every` iterations and each stage end)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from cdan_jax import runfiles
+from cdan_jax.config import TrainConfig
+from cdan_jax.paper import BASELINE_NSD_PERCENT
+from cdan_jax.run.checkpoints import Checkpoints, first_line
+from cdan_jax.run.directory import prepare_run_dir
+from cdan_jax.run.results import write_results
+from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
+
+
+class TrainingInterrupted(Exception):
+    """Ctrl-C (SIGINT) stopped the run at a host sync after saving a checkpoint; the message is
+    the one line to print."""
+
+
+class _StopOnSigint:
+    """The first SIGINT sets a flag that the loop checks at each host sync; a second one
+    raises KeyboardInterrupt as usual."""
+
+    def __init__(self, log):
+        self.log, self.requested, self._old = log, False, None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.log("Ctrl-C: stopping at the next host sync to save a checkpoint (Ctrl-C again aborts without saving)")
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _mask_episode_metrics(m: dict) -> dict:
+    """The trainer reports 0 for episode statistics of an iteration in which no episode ended;
+    make those NaN (per seed and iteration) so that logs and curves show a gap, not a 0."""
+    if "episode/count" not in m:
+        return m
+    none_ended = np.asarray(m["episode/count"]) == 0
+    m = dict(m)
+    for k in EPISODE_KEYS:
+        if k in m:
+            m[k] = np.where(none_ended, np.nan, np.asarray(m[k], float))
+    return m
+
+
+def _truncate_metrics(path: Path, iteration: int) -> int:
+    """Keeps the metrics.jsonl rows up to `iteration` (a resumed run redoes the rest); returns how many
+    rows were dropped. Unreadable lines (a half-written last line) are dropped too."""
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+            ok = isinstance(row, dict) and int(row.get("iteration", 0)) <= iteration
+        except (ValueError, TypeError):
+            ok = False
+        if ok:
+            kept.append(line)
+        elif line.strip():
+            dropped += 1
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(k + "\n" for k in kept))
+    os.replace(tmp, path)
+    return dropped
+
+
+def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, overwrite: bool = False,
+                 log: Callable[[str], None] = print, stop_after_iterations: int | None = None) -> dict | None:
+    """Trains the curriculum; returns the results dict (None if stopped early on purpose).
+
+    ``stop_after_iterations`` ends the process-level loop after that many iterations
+    in this call (tests use it to simulate a killed run; a checkpoint is written first).
+    Ctrl-C stops at the next host sync, saves a checkpoint and raises TrainingInterrupted.
+    Stages are numbered from 1 wherever a user sees them (console, files, metrics).
+    """
+    from cdan_jax.algo.trainer import Trainer
+
+    run_dir = Path(run_dir)
+    if resume:
+        saved = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+        config = dataclasses.replace(saved, run_dir=str(run_dir))
+    # several hosts (train.py --distributed): every process computes, process 0 writes files
+    main_process = jax.process_index() == 0
+    if not main_process:
+        log = lambda s: None  # noqa: E731
+    trainer = Trainer(config)  # builds the env; compiles nothing, so bad settings fail before the run dir
+    names = [m.name for m in trainer.maze_list]
+    if main_process:
+        prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
+        (run_dir / "config.json").write_text(config.to_json() + "\n")
+    ckpt = Checkpoints(run_dir / "checkpoints")
+
+    progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
+    state = None
+    if resume:
+        found = ckpt.restore_newest_good(jax.eval_shape(trainer.init), log=log)
+        if found is None:
+            log(f"no checkpoint in {run_dir / 'checkpoints'} to resume from: starting from scratch")
+        else:
+            state, progress, step = found
+            if trainer.num_devices > 1:
+                state = jax.device_put(state, trainer.state_shardings(state))
+            log(f"resumed {run_dir} from checkpoint {step}: stage {progress['stage'] + 1}/{trainer.num_stages} "
+                f"iteration {progress['stage_iteration']}/{config.iterations_per_stage}")
+        if main_process:
+            dropped = _truncate_metrics(run_dir / "metrics.jsonl", progress["iteration"])
+            if dropped:
+                log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
+    if state is None:
+        state = trainer.init()
+    tb = None
+    if main_process:
+        try:
+            from tensorboardX import SummaryWriter
+
+            # purge_step: TensorBoard drops the events of the redone iterations
+            purge = progress["iteration"] * config.steps_per_iteration + 1 if resume else None
+            tb = SummaryWriter(str(run_dir), purge_step=purge)
+        except Exception as e:  # tensorboardX is optional at run time
+            log(f"tensorboard disabled: {e}")
+
+    evals = [{k: np.asarray(v) for k, v in e.items()} for e in progress["evals"]]
+    S = len(config.seeds)
+    iters, K = config.iterations_per_stage, config.iterations_per_call
+    total_iters = iters * trainer.num_stages
+    eval_key = jax.random.PRNGKey(10_000 + config.seeds[0])
+    metrics_file = open(run_dir / "metrics.jsonl" if main_process else os.devnull, "a")
+    train_seconds, train_iters = 0.0, 0  # compiled calls only: the compile is left out of steps/s and ETA
+    done_here = 0
+    last_nsd = evals[-1]["nsd"].mean() * 100 if evals else None
+    step_fn = None
+    eval_compiled = False
+    stop = _StopOnSigint(log)
+
+    def interrupted(where: str):
+        ckpt.save(state, progress)
+        return TrainingInterrupted(f"interrupted {where}: checkpoint saved; resume with: "
+                                   f"python train.py --resume {run_dir}")
+
+    try:
+        with stop:
+            while progress["stage"] < trainer.num_stages:
+                stage, it = progress["stage"], progress["stage_iteration"]
+                while it < iters:
+                    active = min(K, iters - it)
+                    data = trainer.stage_data(stage, it, active)
+                    if step_fn is None:
+                        log(f"compiling the training step ({S} seed(s), {config.num_envs} envs; "
+                            f"10-60 s on a CPU)...")
+                        t0 = time.time()
+                        try:  # ahead of time, so that the compile is timed apart from the first call
+                            step_fn = trainer.run_chunk.lower(state, data).compile()
+                        except Exception:
+                            step_fn = trainer.run_chunk
+                        log(f"compiled in {time.time() - t0:.1f} s")
+                    t0 = time.time()
+                    try:
+                        state, m = step_fn(state, data)
+                    except TypeError as e:  # an input signature the ahead-of-time program does not take
+                        log(f"recompiling the training step (new input signature: {first_line(e)})")
+                        step_fn = trainer.run_chunk
+                        state, m = step_fn(state, data)
+                    m = _mask_episode_metrics(jax.device_get(m))
+                    dt = time.time() - t0
+                    sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
+                    for j in range(active):
+                        g = progress["iteration"] + j + 1
+                        row = {"stage": stage + 1, "maze": names[stage], "iteration": g,
+                               "env_steps": g * config.steps_per_iteration}
+                        for k, v in m.items():
+                            col = np.asarray(v[:, j], float)
+                            if k in EPISODE_KEYS:  # mean over the seeds in which an episode ended
+                                row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+                            else:
+                                row[k] = float(np.mean(col))
+                        row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
+                        if j == active - 1:  # one timing per compiled call: its iterations share it
+                            row[STEPS_PER_SECOND] = sps
+                        metrics_file.write(json.dumps(row) + "\n")
+                        if tb is not None:
+                            for k, v in row.items():
+                                # an iteration without a finished episode has no return: no event for it
+                                if isinstance(v, float) and not (k in EPISODE_KEYS and np.isnan(v)):
+                                    tb.add_scalar(k, v, row["env_steps"])
+                    it += active
+                    progress["iteration"] += active
+                    progress["stage_iteration"] = it
+                    done_here += active
+                    train_seconds += dt
+                    train_iters += active
+                    eta = (total_iters - progress["iteration"]) * train_seconds / max(train_iters, 1)
+                    ret = m["episode/return"][:, active - 1]
+                    ret_txt = f"{np.nanmean(ret):.2f}" if np.isfinite(ret).any() else "- (no episode ended yet)"
+                    nsd_txt = f" last NSD {last_nsd:.1f}%" if last_nsd is not None else ""
+                    eta_txt = f"{eta:.0f} s" if eta < 120 else f"{eta / 60:.1f} min"
+                    log(f"stage {stage + 1}/{trainer.num_stages} ({names[stage]}) it {it}/{iters} "
+                        f"steps {progress['iteration'] * config.steps_per_iteration:,} "
+                        f"{sps:,.0f} steps/s return {ret_txt}{nsd_txt} ETA {eta_txt} (training)")
+                    metrics_file.flush()
+                    periodic = it < iters and progress["iteration"] % config.checkpoint_every < active
+                    stopping = stop_after_iterations is not None and done_here >= stop_after_iterations
+                    if stop.requested and it < iters:
+                        raise interrupted(f"at stage {stage + 1} iteration {it}/{iters}")
+                    if periodic or stopping:
+                        ckpt.save(state, progress)
+                    if stopping:
+                        return None
+                # ---- stage end: evaluate every maze, checkpoint
+                if not eval_compiled:
+                    log(f"compiling the evaluation ({config.eval_episodes} episodes per maze) and evaluating...")
+                    eval_compiled = True
+                ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
+                ev_d = {k: np.asarray(getattr(ev, k)) for k in
+                        ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")}
+                if config.eval_sampled:  # the authors evaluate with sampled actions: report both
+                    evs = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, 100 + stage), sampled=True))
+                    ev_d.update(nsd_sampled=np.asarray(evs.nsd), success_rate_sampled=np.asarray(evs.success_rate))
+                if main_process:
+                    (run_dir / "eval").mkdir(exist_ok=True)
+                    np.savez_compressed(run_dir / "eval" / f"stage_{stage + 1}.npz",
+                                        trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
+                                        lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
+                evals.append(ev_d)
+                last_nsd = ev_d["nsd"].mean() * 100
+                log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze "
+                    + runfiles.named_percents(names, ev_d["nsd"].mean(0)) + f"; average {last_nsd:.1f}%"
+                    + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else ""))
+                progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
+                            "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
+                if main_process:
+                    write_results(run_dir, names, evals, config)
+                ckpt.save(state, progress)
+                if stop.requested and progress["stage"] < trainer.num_stages:
+                    raise TrainingInterrupted(f"interrupted after stage {stage + 1}: checkpoint saved; resume with: "
+                                              f"python train.py --resume {run_dir}")
+    finally:
+        metrics_file.close()
+        if tb is not None:
+            tb.close()
+        ckpt.close()
+    if config.diversity_episodes > 0 and not (run_dir / "eval" / "diversity.npz").exists():
+        # the paper's diversity plot: every context in one open room
+        dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
+        if main_process:
+            np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
+                                labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
+    if not main_process:
+        return None
+    res = json.loads((run_dir / "results.json").read_text())
+    log(f"finished: average NSD {res['average_nsd_percent']:.2f}% (paper baseline {BASELINE_NSD_PERCENT}%)")
+    return res

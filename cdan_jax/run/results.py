@@ -1,0 +1,105 @@
+"""A run's result files from its per-stage evaluations: results.json / results.csv / results.md.
+
+NSD[stage, maze], the final per-maze numbers, average NSD (with a 95% interval over seeds),
+forgetting and zero-shot transfer, in Table 1's layout.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cdan_jax import runfiles
+from cdan_jax.config import TrainConfig
+from cdan_jax.paper import BASELINE_NSD_PERCENT
+
+
+def continual_metrics(nsd_matrix: np.ndarray) -> dict:
+    """From NSD[stage, maze] (fractions, stage = after training stage i):
+    final per-maze NSD, average NSD, forgetting per maze (best NSD before the last stage minus
+    final) and zero-shot transfer (NSD on maze i just before stage i; NaN for maze 0)."""
+    n_stages, n_mazes = nsd_matrix.shape
+    final = nsd_matrix[-1]
+    forgetting = np.full(n_mazes, np.nan)
+    zero_shot = np.full(n_mazes, np.nan)
+    for m in range(n_mazes):
+        seen = [s for s in range(min(n_stages - 1, n_mazes)) if s >= m]  # stages after maze m was trained
+        if seen:
+            forgetting[m] = np.max(nsd_matrix[seen, m]) - final[m]
+        if 1 <= m <= n_stages:
+            zero_shot[m] = nsd_matrix[m - 1, m]
+    return {"final_nsd": final, "average_nsd": float(np.mean(final)), "forgetting": forgetting,
+            "zero_shot": zero_shot}
+
+
+def _f(x):
+    return None if x is None or (isinstance(x, float) and np.isnan(x)) else float(x)
+
+
+def ci95_half_width(values) -> float:
+    """Half-width of the 95% Student-t interval of the mean over seeds (NaN for one seed)."""
+    v = np.asarray(values, np.float64)
+    if v.size < 2:
+        return float("nan")
+    from scipy import stats
+
+    return float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
+
+
+def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainConfig) -> dict:
+    """results.json / .csv / .md from the per-stage evaluations (each a dict of [S, n_mazes] arrays)."""
+    nsd = np.stack([e["nsd"] for e in evals])  # [stages, S, mazes]
+    nsd_mean = nsd.mean(axis=1)
+    cm = continual_metrics(nsd_mean)
+    per_seed_avg = nsd[-1].mean(axis=-1)  # [S]
+    last = evals[-1]
+    res = {
+        "algo": config.algo, "seeds": list(config.seeds), "mazes": list(maze_names),
+        "stages_done": len(evals),
+        "nsd_matrix": nsd_mean.tolist(), "nsd_matrix_per_seed": nsd.transpose(1, 0, 2).tolist(),
+        "final": {name: {"sd_m": float(last["sd_m"][:, i].mean()), "sd_units": float(last["sd_units"][:, i].mean()),
+                         "nsd": float(last["nsd"][:, i].mean()), "nsd_std_over_seeds": float(last["nsd"][:, i].std()),
+                         "success_rate": float(last["success_rate"][:, i].mean()),
+                         "mean_return": float(last["mean_return"][:, i].mean())}
+                  for i, name in enumerate(maze_names)},
+        "average_nsd_percent": 100 * cm["average_nsd"],
+        "average_nsd_percent_per_seed": (100 * per_seed_avg).tolist(),
+        "average_nsd_percent_std": float(100 * per_seed_avg.std()),
+        "average_nsd_percent_ci95": _f(ci95_half_width(100 * per_seed_avg)),
+        "average_forgetting_percent": _f(100 * np.nanmean(cm["forgetting"])) if np.any(~np.isnan(cm["forgetting"])) else None,
+        "mean_return": float(last["mean_return"].mean()),
+        "forgetting": {n: _f(v) for n, v in zip(maze_names, cm["forgetting"])},
+        "zero_shot_transfer": {n: _f(v) for n, v in zip(maze_names, cm["zero_shot"])},
+        "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
+    }
+    if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
+        sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
+        res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
+        res["average_nsd_sampled_percent_per_seed"] = (100 * sampled_seed_avg).tolist()
+        res["average_nsd_sampled_percent_ci95"] = _f(ci95_half_width(100 * sampled_seed_avg))
+        res["nsd_sampled_matrix"] = np.stack([e["nsd_sampled"] for e in evals]).mean(axis=1).tolist()
+    (run_dir / "results.json").write_text(json.dumps(res, indent=2) + "\n")
+    with open(run_dir / "results.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["after_stage"] + list(maze_names) + ["average"])
+        for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
+            w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
+    sd_row = runfiles.sd_row_markdown(
+        f"{config.algo} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
+        f"{res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f}", f"{res['mean_return']:.2f}")
+    lines = [f"# Results: {config.algo}, seeds {list(config.seeds)}", "", "Final shortened distance per maze (Table 1 layout):", "",
+             *runfiles.md_header(["model", *maze_names, "% NSD", "reward"]), sd_row, "",
+             "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
+             *runfiles.nsd_matrix_markdown(nsd_mean, maze_names)]
+    ci = res["average_nsd_percent_ci95"]
+    lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
+              + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
+    lines += ["", "Forgetting (best NSD before the end minus final, %): "
+              + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True),
+              "Zero-shot transfer (NSD on maze i just before stage i, %): "
+              + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
+    (run_dir / "results.md").write_text("\n".join(lines))
+    return res

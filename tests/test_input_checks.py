@@ -17,6 +17,7 @@ import pytest
 import train as train_cli
 from cdan_jax.analysis import report
 from cdan_jax.config import PRESETS, TrainConfig, apply_preset
+from cdan_jax.env import maze_cli
 from cdan_jax.env import mazes as mazes_lib
 
 REPO = Path(__file__).resolve().parents[1]
@@ -134,10 +135,10 @@ def test_maze_binary_bom_and_missing_output_dir(tmp_path):
     bom = tmp_path / "bom.maze"
     bom.write_bytes(b"\xef\xbb\xbf" + (mazes_lib.MAZES_DIR / "line.maze").read_bytes())
     assert mazes_lib.load_maze(bom).walls.tolist() == mazes_lib.resolve_maze("line").walls.tolist()
-    r = subprocess.run([sys.executable, "-m", "cdan_jax.env.mazes", "check", str(binary)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "cdan_jax.env.maze_cli", "check", str(binary)], capture_output=True,
                        text=True, cwd=REPO, timeout=120)
     assert r.returncode == 1 and r.stderr == f"error: {binary}: not a UTF-8 text maze file (byte 0x80 at offset 128)\n"
-    assert mazes_lib.main(["show", "line", "--out", str(tmp_path / "missing" / "x.png")]) == 1
+    assert maze_cli.main(["show", "line", "--out", str(tmp_path / "missing" / "x.png")]) == 1
 
 
 def test_show_caps_the_image_of_a_big_maze(tmp_path, capsys):
@@ -149,10 +150,10 @@ def test_show_caps_the_image_of_a_big_maze(tmp_path, capsys):
     rows[-2] = rows[-2][:-2] + "G#"
     (tmp_path / "big.maze").write_text("\n".join(rows) + "\n")
     out = tmp_path / "big.png"
-    assert mazes_lib.main(["show", str(tmp_path / "big.maze"), "--out", str(out)]) == 0
-    assert f"image capped at {mazes_lib.SHOW_MAX_PX} px" in capsys.readouterr().out
+    assert maze_cli.main(["show", str(tmp_path / "big.maze"), "--out", str(out)]) == 0
+    assert f"image capped at {maze_cli.SHOW_MAX_PX} px" in capsys.readouterr().out
     with Image.open(out) as im:
-        assert max(im.size) <= mazes_lib.SHOW_MAX_PX
+        assert max(im.size) <= maze_cli.SHOW_MAX_PX
 
 
 def test_maze_loader_fuzz_loads_or_raises_maze_error(tmp_path):

@@ -1,4 +1,5 @@
-"""Tests of cdan_jax.env.mazes: parsing and errors, Table 1 distances, fields, lookups, walls, CLI."""
+"""Tests of cdan_jax.env.mazes, .distance and .maze_cli: parsing and errors, Table 1 distances, fields, lookups,
+walls, CLI."""
 
 import json
 
@@ -7,20 +8,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cdan_jax.env import distance as dist
+from cdan_jax.env import maze_cli
 from cdan_jax.env import mazes as mz
+from cdan_jax.env.distance import distance_field, lookup_distance, start_goal_distance
 from cdan_jax.env.mazes import (
     DEFAULT_CURRICULUM,
     MAZES_DIR,
     Maze,
     MazeError,
-    distance_field,
     grid_distance_cells,
     load_curriculum,
     load_maze,
-    lookup_distance,
     parse_maze,
     resolve_maze,
-    start_goal_distance,
     wall_boxes,
     wall_rectangles,
 )
@@ -89,13 +90,13 @@ def test_field_properties(curriculum, metric):
         assert f.spacing == pytest.approx(4.0 / spc) and f.metric == metric
         assert np.isfinite(f.values).all() and f.values.min() == 0.0
         # No local minimum but the goal: every free sample has a strictly lower free neighbour.
-        free = mz._fine_free(m, spc)
+        free = dist._fine_free(m, spc)
         big = np.pad(np.where(free, f.values.astype(np.float64), np.inf), 1,
                      constant_values=np.inf)
         lowest_nb = np.minimum.reduce([big[:-2, 1:-1], big[2:, 1:-1], big[1:-1, :-2],
                                        big[1:-1, 2:]])
         stuck = free & ~(lowest_nb < f.values - 1e-6)
-        stuck[mz._cell_sample(m, m.goal, spc)] = False
+        stuck[dist._cell_sample(m, m.goal, spc)] = False
         assert not stuck.any(), (m.name, np.argwhere(stuck)[:3])
 
 
@@ -323,7 +324,7 @@ def test_curriculum_errors(tmp_path):
 
 
 def test_cli_check_json(capsys):
-    assert mz.main(["check", *CAM_ORDER, "--json"]) == 0
+    assert maze_cli.main(["check", *CAM_ORDER, "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["name"] for r in rows] == CAM_ORDER
     assert all(set(r) == {"name", "rows", "cols", "distance_m", "distance_units"} for r in rows)
@@ -332,7 +333,7 @@ def test_cli_check_json(capsys):
 
 
 def test_cli_check_text_paths_and_curriculum(capsys):
-    assert mz.main(["check", str(MAZES_DIR / "umaze.maze"), str(DEFAULT_CURRICULUM),
+    assert maze_cli.main(["check", str(MAZES_DIR / "umaze.maze"), str(DEFAULT_CURRICULUM),
                     "--metric", "euclidean", "--cell-size", "2"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert len(out) == 8 and out[0].split()[:2] == ["umaze", "5x5"]
@@ -341,7 +342,7 @@ def test_cli_check_text_paths_and_curriculum(capsys):
 def test_cli_check_bad_file(tmp_path, capsys):
     bad = tmp_path / "bad.maze"
     bad.write_text("#####\n#S..#\n#####\n")
-    assert mz.main(["check", "line", str(bad), "maze1"]) == 1
+    assert maze_cli.main(["check", "line", str(bad), "maze1"]) == 1
     captured = capsys.readouterr()
     assert f"{bad}: no goal 'G'" in captured.err
     assert "Traceback" not in captured.err
@@ -352,7 +353,7 @@ def test_cli_show_png(tmp_path, capsys):
     import matplotlib.image
 
     out = tmp_path / "m.png"
-    assert mz.main(["show", "maze2", "--out", str(out)]) == 0
+    assert maze_cli.main(["show", "maze2", "--out", str(out)]) == 0
     img = matplotlib.image.imread(out)
     assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200
     assert img[..., :3].std() > 0.05  # not a blank canvas

@@ -19,6 +19,7 @@ import numpy as np
 
 from cdan_jax.analysis.rundir import CELL_SIZE, RunData, Table1Data
 from cdan_jax.env import mazes as mazes_lib
+from cdan_jax.env.distance import start_goal_distance
 from cdan_jax.paper import UNIT_M
 from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
 
@@ -391,7 +392,7 @@ def plot_table1(t1: Table1Data, out: Path) -> Path:
             ax1.plot(pos, t1.paper[a]["sd_units"], "D", color=colours[a], markeredgecolor="black",
                      markersize=4, label=f"{a} (paper)")
     try:
-        dist = [mazes_lib.start_goal_distance(mazes_lib.resolve_maze(nm)) / UNIT_M for nm in t1.maze_names]
+        dist = [start_goal_distance(mazes_lib.resolve_maze(nm)) / UNIT_M for nm in t1.maze_names]
         for j, dv in enumerate(dist):
             ax1.hlines(dv, j - 0.45, j + 0.45, color="black", linewidth=1.2,
                        label="start distance" if j == 0 else None)

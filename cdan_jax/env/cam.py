@@ -38,6 +38,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from cdan_jax.env import distance as distance_lib
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.config import EnvConfig  # the env's settings live with the trainer's (one source)
 from cdan_jax.env.scene import PARK_Z, Scene, build_scene
@@ -71,7 +72,7 @@ def build_maze_tables(maze_list: Sequence[mazes_lib.Maze], cfg: EnvConfig) -> Ma
     half = np.full((n, k_max, 3), 0.1, np.float32)
     valid = np.zeros((n, k_max), bool)
     fields = [
-        mazes_lib.distance_field(m, cfg.cell_size, cfg.samples_per_cell, cfg.distance_metric)
+        distance_lib.distance_field(m, cfg.cell_size, cfg.samples_per_cell, cfg.distance_metric)
         for m in maze_list
     ]
     h_max = max(f.values.shape[0] for f in fields)
@@ -89,7 +90,7 @@ def build_maze_tables(maze_list: Sequence[mazes_lib.Maze], cfg: EnvConfig) -> Ma
         g = m.cell_center(m.goal, cfg.cell_size)
         goal_lo.append(g - cfg.cell_size / 2)
         goal_hi.append(g + cfg.cell_size / 2)
-        start_d.append(mazes_lib.start_goal_distance(m, cfg.cell_size, cfg.distance_metric))
+        start_d.append(distance_lib.start_goal_distance(m, cfg.cell_size, cfg.distance_metric))
     return MazeTables(
         names=tuple(m.name for m in maze_list),
         box_centre=centre,
@@ -404,7 +405,7 @@ class ContinualAntMaze(Env):
     # ------------------------------------------------------------------ helpers
     def distance_to_goal(self, maze_index: jax.Array, xy: jax.Array) -> jax.Array:
         """Geodesic distance (metres) from torso xy [2] to the maze's goal, bilinear on the fine field."""
-        return mazes_lib.lookup_distance(self._field[maze_index], self.tables.field_spacing, xy)
+        return distance_lib.lookup_distance(self._field[maze_index], self.tables.field_spacing, xy)
 
     def disc_observation(self, obs: jax.Array) -> jax.Array:
         """[..., obs_size] -> [..., disc_size]: the observation without the context (no task id)."""

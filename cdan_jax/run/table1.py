@@ -45,7 +45,8 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     dist = None
     try:
         from cdan_jax.env import mazes as mazes_lib
-        cur = {m.name: mazes_lib.start_goal_distance(m) / UNIT_M for m in mazes_lib.load_curriculum()}
+        from cdan_jax.env.distance import start_goal_distance
+        cur = {m.name: start_goal_distance(m) / UNIT_M for m in mazes_lib.load_curriculum()}
         dist = [cur.get(n) for n in names]
     except Exception:
         pass

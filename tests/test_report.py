@@ -226,9 +226,10 @@ def test_main_exit_codes(run_dir, tmp_path, capsys):
     assert (tmp_path / "o" / "report.md").is_file()
 
 
-def test_old_command_runs_the_report(run_dir, tmp_path):
-    """``python -m cdan_jax.analysis.report`` (README before the split, older notes) is the same command."""
-    out = tmp_path / "old"
+def test_report_command_line(run_dir, tmp_path):
+    """``python -m cdan_jax.analysis.report RUN_DIR --out DIR`` (the README's command) writes the report
+    and says so in one line."""
+    out = tmp_path / "cli"
     r = subprocess.run([sys.executable, "-m", "cdan_jax.analysis.report", str(run_dir), "--out", str(out)], cwd=REPO,
                        env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -173,13 +173,15 @@ def test_checkpoint_fallback_on_truncated_progress_json(tmp_path):
     ck.close()
 
 
-def test_failed_restore_futures_are_dropped_from_asyncio_logs_and_others_kept(caplog):
-    """A future of a failed restore's read, collected later, logs nothing; any other one does."""
+def test_failed_restore_futures_are_dropped_from_asyncio_logs_and_others_kept(caplog, monkeypatch):
+    """A future of a failed restore's read, collected later, logs nothing; any other one does,
+    until a restore of this process has failed: then orphaned futures and tasks are dropped too."""
     import asyncio
     import gc
 
     from cdan_jax.run import checkpoints
 
+    monkeypatch.setattr(checkpoints, "_failed_restores", 0)
     checkpoints._drop_closed_loop_errors()
 
     def collect_future_with(exc):
@@ -190,9 +192,29 @@ def test_failed_restore_futures_are_dropped_from_asyncio_logs_and_others_kept(ca
         gc.collect()
         loop.close()
 
+    def collect_task_raising(exc):
+        async def fail():
+            raise exc
+
+        loop = asyncio.new_event_loop()
+        t = loop.create_task(fail())
+        loop.run_until_complete(asyncio.sleep(0))
+        del t
+        gc.collect()
+        loop.close()
+
+    def asyncio_messages():
+        return [r.getMessage() for r in caplog.records if r.name == "asyncio"]
+
     with caplog.at_level("ERROR", logger="asyncio"):
         collect_future_with(RuntimeError("Event loop is closed"))
         collect_future_with(ValueError("unrelated failure"))
-    messages = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
-    assert len(messages) == 1 and messages[0].startswith("Future exception was never retrieved")
-    assert "unrelated failure" in caplog.text and "Event loop is closed" not in caplog.text
+        collect_task_raising(ValueError("unrelated task failure"))
+        msgs = asyncio_messages()
+        assert len(msgs) == 2 and msgs[0].startswith("Future exception was never retrieved")
+        assert msgs[1].startswith("Task exception was never retrieved")
+        assert "unrelated failure" in caplog.text and "Event loop is closed" not in caplog.text
+        monkeypatch.setattr(checkpoints, "_failed_restores", 1)  # as after a failed restore
+        collect_task_raising(ValueError("orphaned read"))
+        collect_future_with(ValueError("orphaned read"))
+        assert len(asyncio_messages()) == 2 and "orphaned read" not in caplog.text

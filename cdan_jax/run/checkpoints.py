@@ -84,14 +84,20 @@ def _from_checkpoint_io(exc: BaseException | None) -> bool:
     return False
 
 
+_NEVER_RETRIEVED = ("Future exception was never retrieved", "Task exception was never retrieved")
+_failed_restores = 0  # restore attempts of this process that failed (their reads may still be in flight)
+
+
 def _drop_failed_restore_futures(record) -> bool:
-    """asyncio logs "Future exception was never retrieved" when a future of the failed restore's
-    in-flight reads is garbage-collected, possibly long after the restore (seen once in the fault
-    tests). Drop exactly those records whose exception came from orbax / tensorstore."""
-    if not str(record.msg).startswith("Future exception was never retrieved"):
+    """asyncio logs "Future / Task exception was never retrieved" when a future or task of a
+    failed restore's in-flight reads is garbage-collected, possibly long after the restore (seen
+    in the fault tests, once with a traceback through asyncio alone). Drop those records when the
+    exception came from orbax / tensorstore, or once a restore of this process has failed: the
+    trainer itself runs no asyncio code, so orbax's orphaned reads are then the only source."""
+    if not str(record.msg).startswith(_NEVER_RETRIEVED):
         return True
     exc = record.exc_info[1] if record.exc_info else None
-    return not _from_checkpoint_io(exc)
+    return not (_failed_restores > 0 or _from_checkpoint_io(exc))
 
 
 def _weak_like(template_leaf, x):
@@ -201,6 +207,8 @@ class Checkpoints:
                     state, progress = self.restore(step, template)
                 return state, progress, step
             except Exception as e:  # anything orbax / tensorstore / json raise for bad files
+                global _failed_restores
+                _failed_restores += 1
                 older = [s for s in self.steps() if s < step]
                 log(f"checkpoint {self.path(step)} is unreadable ({first_line(e)}); "
                     + (f"falling back to checkpoint {older[-1]}" if older else "no older checkpoint"))

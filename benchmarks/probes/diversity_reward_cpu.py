@@ -1,0 +1,99 @@
+"""CPU mechanism check of the diversity reward (issue 10, beyond the paper), on a forked state.
+
+    python benchmarks/probes/diversity_reward_cpu.py [--num-envs 64] [--iterations 3] [--out FILE.json]
+
+A ``de`` trainer (the smoke preset widened to 64x64 tanh, 100-step unrolls) trains
+``--iterations`` iterations on stage 2 (line + corner1). That state is then forked: from the
+same state and key, one more iteration runs for each weight ``w`` of ``--diversity-reward``
+(0, 0.03, 0.1, 0.3). The rollout is the same in every fork (the reward enters after it), so the
+forks differ only by the intrinsic reward in GAE. Per weight:
+  * ``reward/diversity``: the mean intrinsic reward per step (before the weight), beside the
+    mean extrinsic reward per step of the same rollout;
+  * ``kl_update``: KL(pi_before || pi_after) of the fork's own update (how far PPO moved the actor);
+  * ``kl_vs_w0``: KL(pi_after(w=0) || pi_after(w)): how much of that step the intrinsic reward
+    changed. 0 at w = 0 by construction.
+KLs are means over the rollout's observations (diagonal Gaussians, normalised observations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from cdan_jax.config import apply_preset
+from cdan_jax.env.mazes import MAZES_DIR
+from cdan_jax.algo.trainer import Trainer
+
+WEIGHTS = (0.0, 0.03, 0.1, 0.3)
+
+
+def config(num_envs: int, iterations: int, curriculum: Path, weight: float, per_call: int):
+    return apply_preset("smoke").replace(
+        algo="de", curriculum=str(curriculum), num_envs=num_envs, unroll_length=100,
+        num_minibatches=4, update_epochs=4, stage_steps=num_envs * 100 * (iterations + 1), episode_length=1000,
+        hidden_sizes=(64, 64), disc_hidden=128, de_windows=min(32, num_envs), de_updates=4,
+        diversity_reward=weight, iterations_per_call=per_call).validate()
+
+
+def gaussian_kl(p, q) -> jax.Array:
+    """Mean over a batch of KL(p || q), diagonal Gaussians with ``.mean`` / ``.log_std`` [N, A]."""
+    var_p, var_q = jnp.exp(2 * p.log_std), jnp.exp(2 * q.log_std)
+    return jnp.mean(0.5 * jnp.sum(var_p / var_q + (q.mean - p.mean) ** 2 / var_q - 1
+                                  + 2 * (q.log_std - p.log_std), -1))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    cur = Path(tempfile.mkdtemp()) / "two.curriculum"
+    cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+
+    warm = Trainer(config(a.num_envs, a.iterations, cur, 0.0, a.iterations))
+    ts = warm.init()
+    ts, _ = warm.run_chunk(ts, warm.stage_data(1))  # stage 2: line + corner1
+    ts = jax.block_until_ready(ts)
+    fork = jax.device_get(ts)  # host copy: run_chunk donates its input
+
+    ts1 = jax.tree.map(lambda x: x[0], fork)  # seed 0, for the observations the KLs are taken on
+    _, trj = jax.jit(warm.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
+    obs = warm._normalize(ts1.obs_stats, trj.obs).reshape(-1, trj.obs.shape[-1])
+    net = warm.networks
+    pi_before = net.policy_apply(ts1.params["policy"], obs)
+
+    rows, after = [], {}
+    for w in WEIGHTS:
+        tr = Trainer(config(a.num_envs, a.iterations, cur, w, 1))
+        ts_w, m = tr.run_chunk(jax.tree.map(jnp.array, fork), tr.stage_data(1, stage_iteration=a.iterations))
+        p_w = jax.tree.map(lambda x: x[0], ts_w.params["policy"])
+        after[w] = net.policy_apply(p_w, obs)
+        row = {"diversity_reward": w,
+               "reward_diversity_per_step": float(jnp.mean(m["reward/diversity"])) if "reward/diversity" in m else 0.0,
+               "reward_extrinsic_per_step": float(jnp.mean(trj.reward)),
+               "kl_update": float(gaussian_kl(pi_before, after[w])),
+               "kl_vs_w0": float(gaussian_kl(after[0.0], after[w])),
+               "disc_accuracy": float(jnp.mean(m["disc/disc_accuracy"])) if "disc/disc_accuracy" in m else None}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
+           "iterations": a.iterations, "rows": rows,
+           "command": f"python benchmarks/probes/diversity_reward_cpu.py --num-envs {a.num_envs} "
+                      f"--iterations {a.iterations}"}
+    if a.out:
+        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"{'w':>5s} {'r_div/step':>10s} {'r_ext/step':>10s} {'KL(update)':>11s} {'KL(vs w=0)':>11s}")
+    for r in rows:
+        print(f"{r['diversity_reward']:5.2f} {r['reward_diversity_per_step']:10.4f} {r['reward_extrinsic_per_step']:10.4f} "
+              f"{r['kl_update']:11.2e} {r['kl_vs_w0']:11.2e}")
+
+
+if __name__ == "__main__":
+    main()

@@ -7,6 +7,7 @@ import json
 import platform
 import shlex
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -14,6 +15,26 @@ import jax
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy")
+
+
+def cpu_probe_args(doc: str, argv=None):
+    """The CPU mechanism probes' command line: --num-envs, --iterations, --out."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=None)
+    return ap.parse_args(argv)
+
+
+def two_maze_curriculum() -> Path:
+    """A temporary curriculum file of the probes' two mazes: line, then corner1."""
+    from cdan_jax.env.mazes import MAZES_DIR
+
+    path = Path(tempfile.mkdtemp()) / "two.curriculum"
+    path.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    return path
 
 
 def environment_stamp() -> dict:

@@ -9,6 +9,7 @@ from scipy import stats
 from cdan_jax.agent.networks import (
     PolicyOutput,
     gaussian_entropy,
+    gaussian_kl,
     gaussian_log_prob,
     make_networks,
     sample_action,
@@ -155,3 +156,11 @@ def test_sample_action_statistics_and_unclipped():
     out = PolicyOutput(mean=jnp.zeros((3, 2)), log_std=jnp.zeros((3, 2)))
     v = jax.vmap(sample_action)(keys, out)
     assert v.shape == (3, 2)
+
+
+def test_gaussian_kl_hand_value_and_zero_for_equal():
+    p = PolicyOutput(mean=jnp.zeros((2, 1)), log_std=jnp.zeros((2, 1)))
+    q = PolicyOutput(mean=jnp.ones((2, 1)), log_std=jnp.full((2, 1), 0.5))
+    # 1-D: log(sq / sp) + (sp^2 + (mp - mq)^2) / (2 sq^2) - 1/2 = 0.5 + 2 / (2e) - 0.5 = 1/e
+    np.testing.assert_allclose(gaussian_kl(p, q), [np.exp(-1.0)] * 2, rtol=1e-6)
+    np.testing.assert_allclose(gaussian_kl(q, q), [0.0, 0.0], atol=1e-7)

@@ -17,16 +17,19 @@ KLs are means over the rollout's observations (diagonal Gaussians, normalised ob
 
 from __future__ import annotations
 
-import argparse
 import json
-import tempfile
+import os
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from benchmarks._common import cpu_probe_args, two_maze_curriculum  # noqa: E402
+from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
-from cdan_jax.env.mazes import MAZES_DIR
 from cdan_jax.algo.trainer import Trainer
 
 WEIGHTS = (0.0, 0.03, 0.1, 0.3)
@@ -40,21 +43,9 @@ def config(num_envs: int, iterations: int, curriculum: Path, weight: float, per_
         diversity_reward=weight, iterations_per_call=per_call).validate()
 
 
-def gaussian_kl(p, q) -> jax.Array:
-    """Mean over a batch of KL(p || q), diagonal Gaussians with ``.mean`` / ``.log_std`` [N, A]."""
-    var_p, var_q = jnp.exp(2 * p.log_std), jnp.exp(2 * q.log_std)
-    return jnp.mean(0.5 * jnp.sum(var_p / var_q + (q.mean - p.mean) ** 2 / var_q - 1
-                                  + 2 * (q.log_std - p.log_std), -1))
-
-
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num-envs", type=int, default=64)
-    ap.add_argument("--iterations", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=None)
-    a = ap.parse_args(argv)
-    cur = Path(tempfile.mkdtemp()) / "two.curriculum"
-    cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    a = cpu_probe_args(__doc__, argv)
+    cur = two_maze_curriculum()
 
     warm = Trainer(config(a.num_envs, a.iterations, cur, 0.0, a.iterations))
     ts = warm.init()
@@ -77,8 +68,8 @@ def main(argv=None):
         row = {"diversity_reward": w,
                "reward_diversity_per_step": float(jnp.mean(m["reward/diversity"])) if "reward/diversity" in m else 0.0,
                "reward_extrinsic_per_step": float(jnp.mean(trj.reward)),
-               "kl_update": float(gaussian_kl(pi_before, after[w])),
-               "kl_vs_w0": float(gaussian_kl(after[0.0], after[w])),
+               "kl_update": float(jnp.mean(gaussian_kl(pi_before, after[w]))),
+               "kl_vs_w0": float(jnp.mean(gaussian_kl(after[0.0], after[w]))),
                "disc_accuracy": float(jnp.mean(m["disc/disc_accuracy"])) if "disc/disc_accuracy" in m else None}
         rows.append(row)
         print(json.dumps(row), flush=True)

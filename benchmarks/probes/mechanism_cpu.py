@@ -15,9 +15,9 @@ small ``de`` trainer for a few iterations on line + corner1, then on one fresh r
 
 from __future__ import annotations
 
-import argparse
 import json
-import tempfile
+import os
+import sys
 from pathlib import Path
 
 import jax
@@ -25,12 +25,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from benchmarks._common import cpu_probe_args, two_maze_curriculum  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
+from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.algo import cdan_losses
 from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
 from cdan_jax.algo.trainer import Trainer, _subtree_update, _set_lr
 from cdan_jax.config import apply_preset
-from cdan_jax.env.mazes import MAZES_DIR
 
 
 def norm(t):
@@ -93,9 +96,7 @@ def measure(head: str, reduction: str, num_envs: int, iterations: int, curriculu
     p_after, _ = _subtree_update(tr.optimizer, g_de, _set_lr(ts1.opt_state, cfg.learning_rate), p, owner)
     before = net.policy_apply(p["policy"], batch.obs)
     after = net.policy_apply(p_after["policy"], batch.obs)
-    # KL of two diagonal Gaussians, mean over the batch
-    var_b, var_a = jnp.exp(2 * before.log_std), jnp.exp(2 * after.log_std)
-    kl = 0.5 * jnp.sum(var_b / var_a + (after.mean - before.mean) ** 2 / var_a - 1 + 2 * (after.log_std - before.log_std), -1)
+    kl = gaussian_kl(before, after)  # [N]
     return {
         "state_head": head, "l1_reduction": reduction, "owner": owner,
         "grad_norm": {"ppo_policy_on_actor": norm(g_pol["policy"]), "value_on_critic": norm(g_val["value"]),
@@ -109,13 +110,8 @@ def measure(head: str, reduction: str, num_envs: int, iterations: int, curriculu
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num-envs", type=int, default=64)
-    ap.add_argument("--iterations", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=None)
-    a = ap.parse_args(argv)
-    cur = Path(tempfile.mkdtemp()) / "two.curriculum"
-    cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    a = cpu_probe_args(__doc__, argv)
+    cur = two_maze_curriculum()
     rows = []
     for head in ("actor", "critic", "separate"):
         for red in ("sum", "mean"):

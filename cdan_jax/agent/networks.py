@@ -320,6 +320,13 @@ def gaussian_entropy(log_std: jax.Array) -> jax.Array:
     return jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI), axis=-1)
 
 
+def gaussian_kl(p: PolicyOutput, q: PolicyOutput) -> jax.Array:
+    """KL(p || q) of two diagonal Gaussians, summed over the action dim: [..., A] -> [...]."""
+    var_p, var_q = jnp.exp(2 * p.log_std), jnp.exp(2 * q.log_std)
+    return 0.5 * jnp.sum(var_p / var_q + jnp.square(q.mean - p.mean) / var_q - 1.0
+                         + 2.0 * (q.log_std - p.log_std), axis=-1)
+
+
 def sample_action(key: jax.Array, out: PolicyOutput) -> jax.Array:
     """Draws an unclipped Gaussian action [..., A] from ``out``.
 

@@ -146,12 +146,7 @@ class PolicyNetwork(nn.Module):
         if self.state_pred_size > 0:
             # Reads the same trunk features as the mean head, so the prediction
             # loss shapes the policy representation (CDAN's intent).
-            state_pred = nn.Dense(
-                self.state_pred_size,
-                kernel_init=orthogonal(1.0),
-                bias_init=constant(0.0),
-                name="state_pred",
-            )(h)
+            state_pred = _state_head(h, self.state_pred_size)
         return PolicyOutput(mean=mean, log_std=log_std, state_pred=state_pred)
 
 

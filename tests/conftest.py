@@ -19,10 +19,23 @@ from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
 
 # Tests build several trainers with the same tiny config (a run, a killed run, its resume):
 # XLA's persistent compilation cache lets the later ones reuse the first one's programs.
-# A per-session directory keeps runs independent of each other.
+# A per-session directory keeps test sessions independent of each other; under pytest-xdist
+# (`-n 2`) the workers of one session share it (PYTEST_XDIST_TESTRUNUID is the session's id),
+# so a program one worker compiled is a cache hit for the other.
+import os as _os
 import tempfile as _tempfile
 
-jax.config.update("jax_compilation_cache_dir", _tempfile.mkdtemp(prefix="cdan-xla-cache-"))
+
+def _xla_cache_dir() -> str:
+    run_id = _os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if not run_id:
+        return _tempfile.mkdtemp(prefix="cdan-xla-cache-")
+    path = _os.path.join(_tempfile.gettempdir(), f"cdan-xla-cache-{run_id}")
+    _os.makedirs(path, exist_ok=True)
+    return path
+
+
+jax.config.update("jax_compilation_cache_dir", _xla_cache_dir())
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

@@ -17,12 +17,12 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy")
 
 
-def cpu_probe_args(doc: str, argv=None):
-    """The CPU mechanism probes' command line: --num-envs, --iterations, --out."""
+def cpu_probe_args(doc: str, argv=None, num_envs: int = 64):
+    """The CPU mechanism probes' command line: --num-envs (default ``num_envs``), --iterations, --out."""
     import argparse
 
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
-    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--num-envs", type=int, default=num_envs)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None)
     return ap.parse_args(argv)

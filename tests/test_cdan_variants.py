@@ -78,6 +78,26 @@ def test_per_network_clip_keeps_a_large_critic_gradient_from_shrinking_the_actor
     np.testing.assert_allclose(per["value"]["w"], [0.3, 0.4], rtol=1e-5)
 
 
+@pytest.mark.parametrize("scope, expected_scale", [("global", 0.5 / math.hypot(0.5, 500.0)), ("per_network", 1.0)])
+def test_clip_metrics_report_norms_and_the_actors_clip_scale(scope, expected_scale):
+    from types import SimpleNamespace
+
+    from cdan_jax.algo.trainer import Trainer
+    from cdan_jax.config import TrainConfig
+
+    g = {"policy": {"w": jnp.array([0.3, 0.4])}, "value": {"w": jnp.array([300.0, 400.0])}}
+    cfg = TrainConfig(grad_clip_scope=scope, max_grad_norm=0.5)
+    m = Trainer._clip_metrics(SimpleNamespace(config=cfg), g)
+    np.testing.assert_allclose(m["grad_norm_policy"], 0.5, rtol=1e-6)
+    np.testing.assert_allclose(m["grad_norm_value"], 500.0, rtol=1e-6)
+    np.testing.assert_allclose(m["grad_norm_total"], math.hypot(0.5, 500.0), rtol=1e-6)
+    np.testing.assert_allclose(m["clip_scale_policy"], expected_scale, rtol=1e-5)
+    # the scale is what the optimizer's own clip does to the actor's gradient
+    clip = clip_by_subtree_norm(0.5) if scope == "per_network" else optax.clip_by_global_norm(0.5)
+    clipped, _ = clip.update(g, clip.init(g))
+    np.testing.assert_allclose(clipped["policy"]["w"], expected_scale * np.array([0.3, 0.4]), rtol=1e-5)
+
+
 def test_per_step_diversity_loss_hand_values():
     # one window of 3 steps, 2 classes, label 1; the last step is masked out
     logits = jnp.array([[[0.0, 0.0], [0.0, 2.0], [5.0, 0.0]]])

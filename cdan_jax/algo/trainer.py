@@ -506,6 +506,7 @@ class Trainer:
             params, opt_state = carry
             mb = jax.tree.map(lambda x: x[:, idx], data)
             grads, metrics = jax.grad(minibatch_loss, has_aux=True)(params, mb)
+            metrics = {**metrics, **self._clip_metrics(grads)}
             updates, opt_state = self.optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), metrics
 
@@ -516,6 +517,17 @@ class Trainer:
         (params, opt_state), metrics = jax.lax.scan(
             epoch, (params, opt_state), jax.random.split(key, cfg.update_epochs))
         return params, opt_state, {f"ppo/{k}": v.mean() for k, v in metrics.items()}
+
+    def _clip_metrics(self, grads: dict) -> dict:
+        """Gradient norms of one PPO minibatch step per network (``grad_norm_<net>``, before the
+        clip) and ``clip_scale_policy``: the factor the clip multiplies the actor's gradient by
+        (1 = unclipped). With the global clip a large critic / L1 gradient shrinks it too."""
+        cfg = self.config
+        norms = {k: optax.tree_utils.tree_norm(g) for k, g in grads.items()}
+        total = optax.tree_utils.tree_norm(grads)
+        scope = norms["policy"] if cfg.grad_clip_scope == "per_network" else total
+        return {**{f"grad_norm_{k}": v for k, v in norms.items()}, "grad_norm_total": total,
+                "clip_scale_policy": jnp.minimum(1.0, cfg.max_grad_norm / jnp.maximum(scope, 1e-12))}
 
     def discriminator_update(self, carry, d_batch: WindowBatch, r_batch: ReplayBatch | None,
                              stage: StageData, key):

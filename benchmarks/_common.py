@@ -10,6 +10,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 
@@ -26,6 +27,25 @@ def cpu_probe_args(doc: str, argv=None, num_envs: int = 64):
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None)
     return ap.parse_args(argv)
+
+
+class Fork(NamedTuple):
+    state: object  # the trainer state on the host; each fork runs on jax.tree.map(jnp.array, state)
+    obs: object  # [T * B, obs] a fresh rollout's normalised observations (seed 0): the KLs' points
+    pi_before: object  # the policy's (mean, log_std) on ``obs``
+    rollout: object  # that rollout's Transition [T, B, ...]
+    metrics: dict  # the warm-up call's metrics
+
+
+def fork_after_warmup(warm, stage: int, seed: int = 7) -> Fork:
+    """Trains ``warm`` (a Trainer) one call on ``stage`` and forks its state for the CPU probes
+    (on the host: ``run_chunk`` donates its input)."""
+    ts, metrics = warm.run_chunk(warm.init(), warm.stage_data(stage))
+    state = jax.device_get(jax.block_until_ready(ts))
+    ts1 = jax.tree.map(lambda x: x[0], state)
+    _, trj = jax.jit(warm.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(seed))
+    obs = warm._normalize(ts1.obs_stats, trj.obs).reshape(-1, trj.obs.shape[-1])
+    return Fork(state, obs, warm.networks.policy_apply(ts1.params["policy"], obs), trj, metrics)
 
 
 def two_maze_curriculum() -> Path:

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, two_maze_curriculum  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -48,16 +48,8 @@ def main(argv=None):
     cur = two_maze_curriculum()
 
     warm = Trainer(config(a.num_envs, a.iterations, cur, 0.0, a.iterations))
-    ts = warm.init()
-    ts, _ = warm.run_chunk(ts, warm.stage_data(1))  # stage 2: line + corner1
-    ts = jax.block_until_ready(ts)
-    fork = jax.device_get(ts)  # host copy: run_chunk donates its input
-
-    ts1 = jax.tree.map(lambda x: x[0], fork)  # seed 0, for the observations the KLs are taken on
-    _, trj = jax.jit(warm.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
-    obs = warm._normalize(ts1.obs_stats, trj.obs).reshape(-1, trj.obs.shape[-1])
+    fork, obs, pi_before, trj, _ = fork_after_warmup(warm, 1)  # stage 2: line + corner1
     net = warm.networks
-    pi_before = net.policy_apply(ts1.params["policy"], obs)
 
     rows, after = [], {}
     for w in WEIGHTS:

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, two_maze_curriculum  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -56,16 +56,8 @@ def main(argv=None):
     cur = two_maze_curriculum()
 
     warm = Trainer(config(a.num_envs, a.iterations, cur, "global", 0.5, a.iterations))
-    ts = warm.init()
-    ts, m_warm = warm.run_chunk(ts, warm.stage_data(0))  # stage 1: line
-    ts = jax.block_until_ready(ts)
-    fork = jax.device_get(ts)  # host copy: run_chunk donates its input
-
-    ts1 = jax.tree.map(lambda x: x[0], fork)  # seed 0, for the observations the KLs are taken on
-    _, trj = jax.jit(warm.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
-    obs = warm._normalize(ts1.obs_stats, trj.obs).reshape(-1, trj.obs.shape[-1])
+    fork, obs, pi_before, _, m_warm = fork_after_warmup(warm, 0)  # stage 1: line
     net = warm.networks
-    pi_before = net.policy_apply(ts1.params["policy"], obs)
 
     rows = []
     for name, scope, clip in SETTINGS:

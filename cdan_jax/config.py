@@ -166,8 +166,12 @@ class TrainConfig:
     clip_eps: float = _field(0.2, "PPO clip range")
     entropy_coef: float = _field(0.0, "entropy bonus weight")
     value_coef: float = _field(0.5, "value loss weight")
+    reward_scaling: float = _field(1.0, "factor on the env's reward before GAE (brax's ant setting: 10); "
+                                        "logged rewards stay unscaled")
     normalize_observations: bool = _field(True, "running mean/std observation normalisation (true/false)")
     hidden_sizes: tuple[int, ...] = _field((64, 64), "policy/value MLP widths, comma-separated")
+    value_hidden_sizes: tuple[int, ...] = _field((), "value MLP widths, comma-separated, if not those of "
+                                                     "--hidden-sizes (empty: the same; brax's ant: 5 x 256)")
     activation: str = _field("tanh", "tanh | relu | swish | elu")
     # below baselines' 0 (std 1 on [-1, 1]): early actions cost less and tip the torso over less
     init_log_std: float = _field(-1.0, "initial log std of the Gaussian policy (-1: std 0.37; 0 = std 1, "
@@ -289,6 +293,8 @@ class TrainConfig:
             bad("--hidden-sizes needs at least one layer width (e.g. 64,64)")
         if any(h < 1 for h in self.hidden_sizes):
             bad(f"--hidden-sizes must be positive widths; got {','.join(map(str, self.hidden_sizes))}")
+        if any(h < 1 for h in self.value_hidden_sizes):
+            bad(f"--value-hidden-sizes must be positive widths; got {','.join(map(str, self.value_hidden_sizes))}")
         if self.num_envs % self.num_minibatches:
             bad(f"--num-envs {self.num_envs} is not divisible by --num-minibatches {self.num_minibatches}")
         if self.iterations_per_stage < 1:
@@ -389,6 +395,7 @@ RANGES: dict[str, tuple[str, str]] = {
     "clip_eps": ("(0, inf)", ""),
     "entropy_coef": ("[0, inf)", ""),
     "value_coef": ("[0, inf)", ""),
+    "reward_scaling": ("(0, inf)", ""),
     "state_loss_weight": ("[0, inf)", ""),
     "de_weight": ("[0, inf)", ""),
     "disc_hidden": ("[1, inf)", ""),

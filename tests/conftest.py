@@ -8,8 +8,16 @@ the same dtypes (`CamHarness.reset` pads and casts), and nothing recompiles.
 from __future__ import annotations
 
 import dataclasses
+import os
 
-import jax
+# XLA's CPU backend at optimisation level 0: the suite's time is mostly compiling tiny programs, and
+# unoptimised code compiles in about 30% less time (the suite: 6.5 instead of 10 minutes on 2 cores).
+# Float semantics are the same; only the generated code is slower. Subprocesses inherit the flag.
+# Set before jax creates its backend (it reads XLA_FLAGS then).
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -22,16 +30,15 @@ from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
 # A per-session directory keeps test sessions independent of each other; under pytest-xdist
 # (`-n 2`) the workers of one session share it (PYTEST_XDIST_TESTRUNUID is the session's id),
 # so a program one worker compiled is a cache hit for the other.
-import os as _os
 import tempfile as _tempfile
 
 
 def _xla_cache_dir() -> str:
-    run_id = _os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID")
     if not run_id:
         return _tempfile.mkdtemp(prefix="cdan-xla-cache-")
-    path = _os.path.join(_tempfile.gettempdir(), f"cdan-xla-cache-{run_id}")
-    _os.makedirs(path, exist_ok=True)
+    path = os.path.join(_tempfile.gettempdir(), f"cdan-xla-cache-{run_id}")
+    os.makedirs(path, exist_ok=True)
     return path
 
 

@@ -185,3 +185,43 @@ def test_discriminator_stuck_on_a_new_class_when_its_cross_entropy_is_clipped():
     acc = lambda p: float(cdan_losses.diversity_loss(D.apply(p, xs), ys)[1]["disc_accuracy"])
     assert acc(train(p, 5.0)) == pytest.approx(0.5)  # clipped: class 1 never learnt
     assert acc(train(p, 0.0)) > 0.95  # unclipped: both classes
+
+
+def _fake_ppo_data(reward_scaling: float, reward: jax.Array):
+    """`Trainer._ppo_data` on a hand-made rollout [L=6, B=3] (no env, no jit)."""
+    from types import SimpleNamespace
+
+    from cdan_jax.algo.trainer import Trainer
+    from cdan_jax.config import TrainConfig
+
+    L, B = 6, 3
+    net = make_networks(OBS, ACT, hidden_sizes=(8,))
+    fake = SimpleNamespace(config=TrainConfig(reward_scaling=reward_scaling, normalize_observations=False),
+                           networks=net, state_size=S, _normalize=lambda stats, obs: obs)
+    ks = jax.random.split(jax.random.PRNGKey(3), 3)
+    done = jnp.zeros((L, B)).at[3, 1].set(1.0)
+    train = SimpleNamespace(obs=jax.random.normal(ks[0], (L, B, OBS)), final_obs=jax.random.normal(ks[1], (L, B, OBS)),
+                            reward=reward, value=jax.random.normal(ks[2], (L, B)), done=done,
+                            truncation=jnp.zeros((L, B)), action=jnp.zeros((L, B, ACT)), log_prob=jnp.zeros((L, B)))
+    ts = SimpleNamespace(params=net.init(jax.random.PRNGKey(0)), obs_stats=None)
+    data, _ = Trainer._ppo_data(fake, ts, train, None)
+    return data
+
+
+def test_reward_scaling_multiplies_the_reward_part_of_gae():
+    # GAE is linear in (reward, values): A(s r) - A(r) = (s - 1) (A(r) - A(0)), values held fixed
+    r = jax.random.normal(jax.random.PRNGKey(5), (6, 3))
+    a1, a10 = _fake_ppo_data(1.0, r)["adv"], _fake_ppo_data(10.0, r)["adv"]
+    a0 = _fake_ppo_data(10.0, jnp.zeros_like(r))["adv"]  # the values' part alone
+    np.testing.assert_allclose(a10 - a1, 9.0 * (a1 - a0), rtol=1e-4, atol=1e-5)
+    assert float(jnp.max(jnp.abs(a1 - a0))) > 0.1  # the reward part is not trivially zero
+
+
+def test_value_hidden_sizes_give_the_value_mlp_its_own_widths():
+    net = make_networks(OBS, ACT, hidden_sizes=(8,), value_hidden_sizes=(16, 4))
+    p = net.init(jax.random.PRNGKey(0))
+    shapes = lambda sub: [tuple(x.shape) for x in jax.tree.leaves(sub["params"]["trunk"])]  # noqa: E731
+    assert sorted(shapes(p["value"])) == sorted([(16,), (OBS, 16), (4,), (16, 4)])
+    assert sorted(shapes(p["policy"])) == sorted([(8,), (OBS, 8)])
+    same = make_networks(OBS, ACT, hidden_sizes=(8,))  # empty: the policy's widths
+    assert sorted(shapes(same.init(jax.random.PRNGKey(0))["value"])) == sorted([(8,), (OBS, 8)])

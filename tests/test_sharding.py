@@ -51,7 +51,8 @@ def test_two_device_step_matches_one_device(tmp_path):
     cur = tmp_path / "two.curriculum"
     mazes = ROOT / "mazes"
     cur.write_text(f"{mazes / 'line.maze'}\n{mazes / 'corner1.maze'}\n")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",  # the suite's XLA flags (conftest) and two host devices
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
     script = SCRIPT.format(cur=cur, algo="de+sc")
     r = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=900)

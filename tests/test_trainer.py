@@ -226,6 +226,10 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
             "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
             "--hidden-sizes", "16", "--seeds", "3", "--eval-sampled", "true"]
     full = tmp_path / "full"
+    # JAX's lowering depends on what this process traced before (shared private functions), and the
+    # persistent cache's key on the lowered text: a fresh trace for each run lets the killed run
+    # and its resume reuse the first run's programs (and the fault tests' subprocesses theirs)
+    jax.clear_caches()
     assert train_cli.main(args + ["--run-dir", str(full)]) == 0
     for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",
               "eval/stage_1.npz", "eval/stage_2.npz", "eval/diversity.npz"):
@@ -240,7 +244,9 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
     # a run killed after 4 iterations (mid stage 2), then resumed
     part = tmp_path / "part"
     cfg, _ = train_cli.config_from_args(train_cli.build_parser().parse_args(args + ["--run-dir", str(part)]))
+    jax.clear_caches()
     assert run_training(cfg, part, stop_after_iterations=4, log=lambda s: None) is None
+    jax.clear_caches()
     assert train_cli.main(["--resume", str(part)]) == 0
     res_part = json.loads((part / "results.json").read_text())
     np.testing.assert_allclose(res_part["nsd_matrix"], res_full["nsd_matrix"], atol=1e-6)

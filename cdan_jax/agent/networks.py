@@ -263,9 +263,11 @@ def make_networks(
     activation: str = "tanh",
     init_log_std: float = 0.0,
     state_head: str = "actor",
+    value_hidden_sizes: Sequence[int] = (),
 ) -> Networks:
     """Builds the policy and value MLPs, with a next-state head of size ``state_pred_size``
-    (0 = none) placed by ``state_head`` (`STATE_HEADS`; see the module docstring)."""
+    (0 = none) placed by ``state_head`` (`STATE_HEADS`; see the module docstring).
+    ``value_hidden_sizes`` gives the value MLP its own widths (empty: ``hidden_sizes``)."""
     get_activation(activation)  # fail fast on a typo, not at first init
     if state_head not in STATE_HEADS:
         raise ValueError(f"unknown state_head {state_head!r}; expected one of {STATE_HEADS}")
@@ -278,7 +280,8 @@ def make_networks(
         activation=activation,
         init_log_std=init_log_std,
     )
-    value = ValueNetwork(hidden_sizes=hidden_sizes, activation=activation,
+    value = ValueNetwork(hidden_sizes=tuple(int(h) for h in value_hidden_sizes) or hidden_sizes,
+                         activation=activation,
                          state_pred_size=state_pred_size if state_head == "critic" else 0)
     state = (StatePredictor(state_pred_size, hidden_sizes, activation)
              if state_pred_size > 0 and state_head == "separate" else None)

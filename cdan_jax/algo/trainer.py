@@ -194,7 +194,7 @@ class Trainer:
             self.env.observation_size, self.env.action_size,
             state_pred_size=self.state_size if self._has_head else 0,
             hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, init_log_std=cfg.init_log_std,
-            state_head=cfg.state_head)
+            state_head=cfg.state_head, value_hidden_sizes=cfg.value_hidden_sizes)
         self.discriminator = TrajectoryDiscriminator(num_classes=self.num_mazes, hidden_size=cfg.disc_hidden)
         self.optimizer = _adam(cfg.max_grad_norm, per_subtree=cfg.grad_clip_scope == "per_network")
         self.disc_optimizer = _adam(cfg.disc_grad_clip)
@@ -458,6 +458,8 @@ class Trainer:
         next_values = net.value_apply(ts.params["value"], next_obs_n)
         terminations = train.done * (1.0 - train.truncation)  # truncation bootstraps from the pre-reset obs
         reward, metrics = train.reward, {}
+        if cfg.reward_scaling != 1.0:  # brax's `reward_scaling`: the env's reward only, before GAE
+            reward = reward * cfg.reward_scaling
         if cfg.diversity_reward != 0:  # beyond the paper: the actor is paid for context-typical states
             _, step_logits = self.discriminator.apply(ts.disc_params, d_batch.real,
                                                       method=TrajectoryDiscriminator.per_step)

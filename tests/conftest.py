@@ -11,8 +11,8 @@ import dataclasses
 import os
 
 # XLA's CPU backend at optimisation level 0: the suite's time is mostly compiling tiny programs, and
-# unoptimised code compiles in about 30% less time (the suite: 6.5 instead of 10 minutes on 2 cores).
-# Float semantics are the same; only the generated code is slower. Subprocesses inherit the flag.
+# unoptimised code compiles faster (the two-device check alone: 64 s instead of 90 s). Float
+# semantics are the same; only the generated code runs slower. Subprocesses inherit the flag.
 # Set before jax creates its backend (it reads XLA_FLAGS then).
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()

@@ -29,6 +29,17 @@ def cpu_probe_args(doc: str, argv=None, num_envs: int = 64):
     return ap.parse_args(argv)
 
 
+def write_probe(a, script: str, rows: list, **extra) -> dict:
+    """A CPU probe's JSON (device, jax, size, ``extra``, rows, the command), written to ``a.out``
+    when given (``a``: `cpu_probe_args`'s namespace); returns it."""
+    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
+           "iterations": a.iterations, **extra, "rows": rows,
+           "command": f"python benchmarks/probes/{script} --num-envs {a.num_envs} --iterations {a.iterations}"}
+    if a.out:
+        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
 class Fork(NamedTuple):
     state: object  # the trainer state on the host; each fork runs on jax.tree.map(jnp.array, state)
     obs: object  # [T * B, obs] a fresh rollout's normalised observations (seed 0): the KLs' points

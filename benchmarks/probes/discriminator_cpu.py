@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, write_probe  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo.trainer import Trainer
@@ -90,12 +90,7 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps(row), flush=True)
 
-    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
-           "warm_iterations": a.iterations, "stage2_iterations": after, "rows": rows,
-           "command": f"python benchmarks/probes/discriminator_cpu.py --num-envs {a.num_envs} "
-                      f"--iterations {a.iterations}"}
-    if a.out:
-        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_probe(a, "discriminator_cpu.py", rows, stage2_iterations=after)  # "iterations": the warm-up's
     print(f"{'input':>5s} {'loss':>9s} {'clip':>4s} {'train acc (last)':>16s} {'clip frac (max)':>15s} "
           f"{'real step acc':>13s} {'real window acc':>15s} {'corner1 share':>13s}")
     for r in rows:

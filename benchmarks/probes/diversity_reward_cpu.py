@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, write_probe  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -66,12 +66,7 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps(row), flush=True)
 
-    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
-           "iterations": a.iterations, "rows": rows,
-           "command": f"python benchmarks/probes/diversity_reward_cpu.py --num-envs {a.num_envs} "
-                      f"--iterations {a.iterations}"}
-    if a.out:
-        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_probe(a, "diversity_reward_cpu.py", rows)
     print(f"{'w':>5s} {'r_div/step':>10s} {'r_ext/step':>10s} {'KL(update)':>11s} {'KL(vs w=0)':>11s}")
     for r in rows:
         print(f"{r['diversity_reward']:5.2f} {r['reward_diversity_per_step']:10.4f} {r['reward_extrinsic_per_step']:10.4f} "

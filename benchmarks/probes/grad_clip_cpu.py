@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, write_probe  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -72,14 +72,8 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps(row), flush=True)
 
-    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
-           "minibatch_transitions": a.num_envs // 2 * warm.config.unroll_length,
-           "iterations": a.iterations, "rows": rows,
-           "warm_clip_scale_policy": [float(x) for x in jnp.ravel(m_warm["ppo/clip_scale_policy"])],
-           "command": f"python benchmarks/probes/grad_clip_cpu.py --num-envs {a.num_envs} "
-                      f"--iterations {a.iterations}"}
-    if a.out:
-        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_probe(a, "grad_clip_cpu.py", rows, minibatch_transitions=a.num_envs // 2 * warm.config.unroll_length,
+                warm_clip_scale_policy=[float(x) for x in jnp.ravel(m_warm["ppo/clip_scale_policy"])])
     print(f"{'setting':>22s} {'|g_pi|':>8s} {'|g_v|':>8s} {'scale_pi':>9s} {'KL(update)':>11s}")
     for r in rows:
         print(f"{r['setting']:>22s} {r['grad_norm_policy']:8.3f} {r['grad_norm_value']:8.3f} "

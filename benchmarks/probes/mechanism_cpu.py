@@ -27,7 +27,7 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, two_maze_curriculum  # noqa: E402
+from benchmarks._common import cpu_probe_args, two_maze_curriculum, write_probe  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.algo import cdan_losses
@@ -118,11 +118,7 @@ def main(argv=None):
             r = measure(head, red, a.num_envs, a.iterations, cur)
             rows.append(r)
             print(json.dumps(r), flush=True)
-    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
-           "iterations": a.iterations, "rows": rows,
-           "command": f"python benchmarks/probes/mechanism_cpu.py --num-envs {a.num_envs} --iterations {a.iterations}"}
-    if a.out:
-        a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_probe(a, "mechanism_cpu.py", rows)
     print(f"{'head':9s} {'L1':5s} {'|g_pg|':>8s} {'|g_v|':>8s} {'|g_L1|':>8s} {'clip x':>7s} {'(no L1)':>7s} {'KL(DE step)':>11s}")
     for r in rows:
         g = r["grad_norm"]

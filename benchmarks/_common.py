@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import platform
+import re
 import shlex
 import sys
 import tempfile
@@ -38,6 +39,16 @@ def write_probe(a, script: str, rows: list, **extra) -> dict:
     if a.out:
         a.out.write_text(json.dumps(out, indent=2) + "\n")
     return out
+
+
+def print_table(rows: list, columns) -> None:
+    """Prints a CPU probe's ``rows`` as a fixed-width table. ``columns``: (header, format spec that
+    starts with the width, e.g. "8.3f" or ">9s", a row's key or a function of the row)."""
+    def width(spec):
+        return int(re.match(r"[<>^]?(\d+)", spec).group(1))
+    print(" ".join(f"{h:>{width(s)}s}" for h, s, _ in columns))
+    for r in rows:
+        print(" ".join(format(get(r) if callable(get) else r[get], s) for _, s, get in columns))
 
 
 class Fork(NamedTuple):

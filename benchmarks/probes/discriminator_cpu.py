@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, write_probe  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo.trainer import Trainer
@@ -91,13 +91,11 @@ def main(argv=None):
         print(json.dumps(row), flush=True)
 
     write_probe(a, "discriminator_cpu.py", rows, stage2_iterations=after)  # "iterations": the warm-up's
-    print(f"{'input':>5s} {'loss':>9s} {'clip':>4s} {'train acc (last)':>16s} {'clip frac (max)':>15s} "
-          f"{'real step acc':>13s} {'real window acc':>15s} {'corner1 share':>13s}")
-    for r in rows:
-        c = r["per_iteration"]
-        print(f"{r['disc_input']:>5s} {r['disc_loss']:>9s} {r['disc_loss_clip']:4.0f} "
-              f"{c['disc/disc_accuracy'][-1]:16.3f} {max(c['disc/disc_clip_frac']):15.3f} "
-              f"{r['real_step_accuracy']:13.3f} {r['real_window_accuracy']:15.3f} {r['corner1_share']:13.3f}")
+    print_table(rows, [("input", ">5s", "disc_input"), ("loss", ">9s", "disc_loss"), ("clip", "4.0f", "disc_loss_clip"),
+                       ("train acc (last)", "16.3f", lambda r: r["per_iteration"]["disc/disc_accuracy"][-1]),
+                       ("clip frac (max)", "15.3f", lambda r: max(r["per_iteration"]["disc/disc_clip_frac"])),
+                       ("real step acc", "13.3f", "real_step_accuracy"),
+                       ("real window acc", "15.3f", "real_window_accuracy"), ("corner1 share", "13.3f", "corner1_share")])
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, write_probe  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -67,10 +67,9 @@ def main(argv=None):
         print(json.dumps(row), flush=True)
 
     write_probe(a, "diversity_reward_cpu.py", rows)
-    print(f"{'w':>5s} {'r_div/step':>10s} {'r_ext/step':>10s} {'KL(update)':>11s} {'KL(vs w=0)':>11s}")
-    for r in rows:
-        print(f"{r['diversity_reward']:5.2f} {r['reward_diversity_per_step']:10.4f} {r['reward_extrinsic_per_step']:10.4f} "
-              f"{r['kl_update']:11.2e} {r['kl_vs_w0']:11.2e}")
+    print_table(rows, [("w", "5.2f", "diversity_reward"), ("r_div/step", "10.4f", "reward_diversity_per_step"),
+                       ("r_ext/step", "10.4f", "reward_extrinsic_per_step"), ("KL(update)", "11.2e", "kl_update"),
+                       ("KL(vs w=0)", "11.2e", "kl_vs_w0")])
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, write_probe  # noqa: E402
+from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -74,10 +74,9 @@ def main(argv=None):
 
     write_probe(a, "grad_clip_cpu.py", rows, minibatch_transitions=a.num_envs // 2 * warm.config.unroll_length,
                 warm_clip_scale_policy=[float(x) for x in jnp.ravel(m_warm["ppo/clip_scale_policy"])])
-    print(f"{'setting':>22s} {'|g_pi|':>8s} {'|g_v|':>8s} {'scale_pi':>9s} {'KL(update)':>11s}")
-    for r in rows:
-        print(f"{r['setting']:>22s} {r['grad_norm_policy']:8.3f} {r['grad_norm_value']:8.3f} "
-              f"{r['clip_scale_policy']:9.4f} {r['kl_update']:11.2e}")
+    print_table(rows, [("setting", ">22s", "setting"), ("|g_pi|", "8.3f", "grad_norm_policy"),
+                       ("|g_v|", "8.3f", "grad_norm_value"), ("scale_pi", "9.4f", "clip_scale_policy"),
+                       ("KL(update)", "11.2e", "kl_update")])
 
 
 if __name__ == "__main__":

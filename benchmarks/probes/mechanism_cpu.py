@@ -27,7 +27,7 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, two_maze_curriculum, write_probe  # noqa: E402
+from benchmarks._common import cpu_probe_args, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.algo import cdan_losses
@@ -119,12 +119,12 @@ def main(argv=None):
             rows.append(r)
             print(json.dumps(r), flush=True)
     write_probe(a, "mechanism_cpu.py", rows)
-    print(f"{'head':9s} {'L1':5s} {'|g_pg|':>8s} {'|g_v|':>8s} {'|g_L1|':>8s} {'clip x':>7s} {'(no L1)':>7s} {'KL(DE step)':>11s}")
-    for r in rows:
-        g = r["grad_norm"]
-        print(f"{r['state_head']:9s} {r['l1_reduction']:5s} {g['ppo_policy_on_actor']:8.3f} {g['value_on_critic']:8.3f} "
-              f"{g['l1_on_owner']:8.2f} {r['ppo_step_scale_from_clip']:7.4f} {r['ppo_step_scale_without_l1']:7.4f} "
-              f"{r['actor_kl_over_one_de_step']:11.2e}")
+    print_table(rows, [("head", ">9s", "state_head"), ("L1", ">5s", "l1_reduction"),
+                       ("|g_pg|", "8.3f", lambda r: r["grad_norm"]["ppo_policy_on_actor"]),
+                       ("|g_v|", "8.3f", lambda r: r["grad_norm"]["value_on_critic"]),
+                       ("|g_L1|", "8.2f", lambda r: r["grad_norm"]["l1_on_owner"]),
+                       ("clip x", "7.4f", "ppo_step_scale_from_clip"), ("(no L1)", "7.4f", "ppo_step_scale_without_l1"),
+                       ("KL(DE step)", "11.2e", "actor_kl_over_one_de_step")])
 
 
 if __name__ == "__main__":

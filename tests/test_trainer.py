@@ -228,7 +228,7 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
     full = tmp_path / "full"
     # JAX's lowering depends on what this process traced before (shared private functions), and the
     # persistent cache's key on the lowered text: a fresh trace for each run lets the killed run
-    # and its resume reuse the first run's programs (and the fault tests' subprocesses theirs)
+    # and its resume reuse the first run's programs (measured: the killed run 55 s -> 23 s)
     jax.clear_caches()
     assert train_cli.main(args + ["--run-dir", str(full)]) == 0
     for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",

@@ -77,6 +77,36 @@ def test_table1_md_exact(tmp_path):
     assert json.loads((tmp_path / "table1.json").read_text())["paper"]["sc"]["nsd_percent"] == 66.41
 
 
+def test_table1_paired_against_baseline_exact(tmp_path):
+    """Hand-derived: differences [3, 4, 1] have mean 8/3 and std sqrt(7/3); t(0.975, 2) = 4.302653,
+    so the half-width is 4.302653 * 1.527525 / sqrt(3) = 3.7946 and 0 is inside. [5, 6, 7]: 6 ± 2.4841."""
+    from cdan_jax.run.table1 import paired_against_baseline, write_table
+
+    def res(per_seed, seeds=(0, 1, 2)):
+        r = _results(NAMES, [[0.5] * 3], [1.0, 2.0, 3.0])
+        return {**r, "seeds": list(seeds), "average_nsd_percent_per_seed": per_seed}
+
+    results = {"baseline": res([60.0, 62.0, 64.0]), "de": res([63.0, 66.0, 65.0]),
+               "de+sc": res([65.0, 68.0, 71.0]), "sc": res([61.0, 70.0, 50.0], seeds=(3, 4, 5))}
+    paired = paired_against_baseline(results)
+    assert set(paired) == {"de", "de+sc"}  # sc ran on other seeds: no pairing
+    assert paired["de"]["difference_per_seed"] == [3.0, 4.0, 1.0]
+    assert math.isclose(paired["de"]["difference_mean"], 8 / 3)
+    assert math.isclose(paired["de"]["difference_ci95"], 3.7946, abs_tol=1e-4)
+    assert paired["de"]["excludes_zero"] is False
+    assert math.isclose(paired["de+sc"]["difference_ci95"], 2.4841, abs_tol=1e-4) and paired["de+sc"]["excludes_zero"]
+    one = {"baseline": res([60.0], seeds=(0,)), "de": res([61.0], seeds=(0,))}
+    assert paired_against_baseline(one)["de"]["difference_ci95"] is None
+    assert paired_against_baseline({"de": res([61.0])}) == {}
+
+    payload = write_table(tmp_path, results)
+    md = (tmp_path / "table1.md").read_text().splitlines()
+    assert "| de | 0, 1, 2 | +3.00, +4.00, +1.00 | +2.67 ± 3.79 | no |" in md
+    assert "| de+sc | 0, 1, 2 | +5.00, +6.00, +7.00 | +6.00 ± 2.48 | yes |" in md
+    assert not any(r.startswith("| sc |") for r in md)
+    assert json.loads((tmp_path / "table1.json").read_text())["paired_vs_baseline"] == payload["paired_vs_baseline"]
+
+
 def test_results_md_exact(tmp_path):
     import dataclasses
 

@@ -23,14 +23,42 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
+from cdan_jax.run.results import ci95_half_width
 
 
 def resolve(preset: str, **overrides):
     """The preset (config.PRESETS, train.py's table) with the given settings (flat names) on top."""
     return apply_preset(preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
+
+
+def paired_against_baseline(results: dict[str, dict]) -> dict[str, dict]:
+    """Each model's per-seed average % NSD minus the baseline's on the same seed: the per-seed
+    differences, their mean and the half-width of its 95% Student-t interval (None for one seed).
+
+    Only models trained on the baseline's seeds (same list, same order) are compared. Pairing by
+    seed removes what a seed does to every model alike (its initial states and maze draws), so
+    the paired interval is the test of "beats the baseline", not the overlap of two intervals.
+    """
+    base = results.get("baseline")
+    if base is None or not base.get("seeds"):
+        return {}
+    b = np.asarray(base["average_nsd_percent_per_seed"], np.float64)
+    paired = {}
+    for algo, res in results.items():
+        if algo == "baseline" or list(res.get("seeds") or []) != list(base["seeds"]):
+            continue
+        d = np.asarray(res["average_nsd_percent_per_seed"], np.float64) - b
+        hw = ci95_half_width(d)
+        hw = None if np.isnan(hw) else hw
+        paired[algo] = {"seeds": list(res["seeds"]), "difference_per_seed": d.tolist(),
+                        "difference_mean": float(d.mean()), "difference_ci95": hw,
+                        "excludes_zero": None if hw is None else bool(abs(d.mean()) > hw)}
+    return paired
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
@@ -72,11 +100,23 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                 row = TABLE1[algo]
                 lines.append(runfiles.sd_row_markdown(f"{algo} (paper)", row.sd_units, f"{row.nsd_percent:.2f}",
                                                     "-", "-", f"{row.reward:.2f}"))
+    paired = paired_against_baseline(results)
+    if paired:
+        lines += ["", "Paired against the baseline: each model's per-seed average % NSD minus the baseline's on "
+                  "the same seed; mean ± the 95% Student-t interval of the differences:", "",
+                  *runfiles.md_header(["model", "seeds", "difference per seed", "mean difference",
+                                       "interval excludes 0"])]
+        for algo, p in paired.items():
+            ci = p["difference_ci95"]
+            lines.append(runfiles.md_row([
+                algo, ", ".join(map(str, p["seeds"])), ", ".join(f"{x:+.2f}" for x in p["difference_per_seed"]),
+                f"{p['difference_mean']:+.2f}" + ("" if ci is None else f" ± {ci:.2f}"),
+                "-" if p["excludes_zero"] is None else ("yes" if p["excludes_zero"] else "no")]))
     for algo, res in results.items():
         lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
-    payload = {"mazes": names, "models": table, "paper": table1_json()}
+    payload = {"mazes": names, "models": table, "paired_vs_baseline": paired, "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload
 

@@ -70,6 +70,19 @@ def fork_after_warmup(warm, stage: int, seed: int = 7) -> Fork:
     return Fork(state, obs, warm.networks.policy_apply(ts1.params["policy"], obs), trj, metrics)
 
 
+def gpu_preset_at(num_envs: int, **overrides):
+    """The `gpu` preset shrunk to ``num_envs`` envs for a CPU probe: its networks and weights, 2
+    minibatches, the window counts clamped to the envs, one evaluation episode and no diversity
+    episodes; ``overrides`` (TrainConfig fields) on top, validated."""
+    from cdan_jax.config import apply_preset
+
+    gpu = apply_preset("gpu")
+    return gpu.replace(**{
+        "num_envs": num_envs, "num_minibatches": 2, "buffer_insert": min(gpu.buffer_insert, num_envs),
+        "replay_batch": min(gpu.replay_batch, num_envs), "de_windows": min(gpu.de_windows, num_envs),
+        "eval_episodes": 1, "diversity_episodes": 0, **overrides}).validate()
+
+
 def two_maze_curriculum() -> Path:
     """A temporary curriculum file of the probes' two mazes: line, then corner1."""
     from cdan_jax.env.mazes import MAZES_DIR

@@ -12,8 +12,9 @@ trainer trains ``--iterations`` iterations on stage 1 (line), then the same numb
 (line + corner1), and is forked there. From the fork, ``--iterations`` more iterations of
 stage 2 run three times, in the same compiled program (the weights are traced):
   * ``cdan``: the default weights;
-  * ``ppo only``: ``de_weight = sc_weight = state_loss_weight = 0`` and the same key. Only the
-    PPO part moves the networks. The discriminator still trains, and it does not reach them;
+  * ``ppo only``: ``de_weight = sc_weight = state_loss_weight = 0`` and the same key. The shared
+    Adam still takes the DE and SC steps, with zero gradient (its momentum still moves the head's
+    network), so both forks take the same steps. The discriminator trains and does not reach them;
   * ``cdan, other key``: the default weights with another rollout and minibatch key: the noise
     that any change of the run would bring.
 Measured on the fork's rollout (seed 0), each fork with its own observation statistics:
@@ -39,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, two_maze_curriculum, print_table, write_probe  # noqa: E402
+from benchmarks._common import cpu_probe_args, gpu_preset_at, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.algo.ppo_losses import compute_gae
 from cdan_jax.algo.trainer import Trainer
@@ -47,13 +48,9 @@ from cdan_jax.config import apply_preset
 
 
 def config(num_envs: int, iterations: int, curriculum: Path, head: str):
-    gpu = apply_preset("gpu")
-    return gpu.replace(
-        algo="de+sc", curriculum=str(curriculum), num_envs=num_envs, num_minibatches=2,
-        stage_steps=num_envs * gpu.unroll_length * 2 * iterations, state_head=head,
-        iterations_per_call=iterations, buffer_insert=min(gpu.buffer_insert, num_envs),
-        replay_batch=min(gpu.replay_batch, num_envs), de_windows=min(gpu.de_windows, num_envs),
-        eval_episodes=1, diversity_episodes=0).validate()
+    return gpu_preset_at(num_envs, algo="de+sc", curriculum=str(curriculum), state_head=head,
+                         stage_steps=num_envs * apply_preset("gpu").unroll_length * 2 * iterations,
+                         iterations_per_call=iterations)
 
 
 def fork_measures(tr: Trainer, forks: dict, trj) -> dict:

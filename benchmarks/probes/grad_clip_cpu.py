@@ -30,7 +30,8 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, print_table, write_probe  # noqa: E402
+from benchmarks._common import (cpu_probe_args, fork_after_warmup, gpu_preset_at, two_maze_curriculum,  # noqa: E402
+                                print_table, write_probe)
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.config import apply_preset
 from cdan_jax.algo.trainer import Trainer
@@ -42,13 +43,9 @@ SETTINGS = (("global 0.5 (default)", "global", 0.5), ("per_network 0.5", "per_ne
 
 
 def config(num_envs: int, iterations: int, curriculum: Path, scope: str, clip: float, per_call: int):
-    gpu = apply_preset("gpu")
-    return gpu.replace(
-        curriculum=str(curriculum), num_envs=num_envs, num_minibatches=2,
-        stage_steps=num_envs * gpu.unroll_length * (iterations + 1),
-        grad_clip_scope=scope, max_grad_norm=clip, iterations_per_call=per_call,
-        buffer_insert=min(gpu.buffer_insert, num_envs), replay_batch=min(gpu.replay_batch, num_envs),
-        de_windows=min(gpu.de_windows, num_envs), eval_episodes=1, diversity_episodes=0).validate()
+    return gpu_preset_at(num_envs, curriculum=str(curriculum),
+                         stage_steps=num_envs * apply_preset("gpu").unroll_length * (iterations + 1),
+                         grad_clip_scope=scope, max_grad_norm=clip, iterations_per_call=per_call)
 
 
 def main(argv=None):

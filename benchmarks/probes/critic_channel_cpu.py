@@ -16,7 +16,9 @@ stage 2 run three times, in the same compiled program (the weights are traced):
     Adam still takes the DE and SC steps, with zero gradient (its momentum still moves the head's
     network), so both forks take the same steps. The discriminator trains and does not reach them;
   * ``cdan, other key``: the default weights with another rollout and minibatch key: the noise
-    that any change of the run would bring.
+    that any change of the run would bring;
+  * ``de, sc weights x10`` and ``x100``: ``de_weight`` and ``sc_weight`` scaled, the same key:
+    how much larger they must be to move the actor past the noise.
 Measured on the fork's rollout (seed 0), each fork with its own observation statistics:
   * ``kl_vs_cdan``: KL(pi_cdan || pi_fork) of the actor, a mean over the rollout's observations;
   * ``value_rel_diff_vs_cdan``: rms(V_fork - V_cdan) / rms(V_cdan);
@@ -88,7 +90,9 @@ def measure(head: str, num_envs: int, iterations: int, curriculum: Path) -> list
     zero = jnp.float32(0.0)
     runs = {"cdan": (stage, None),
             "ppo only": (stage.replace(de_weight=zero, sc_weight=zero, state_loss_weight=zero), None),
-            "cdan, other key": (stage, 12345)}
+            "cdan, other key": (stage, 12345),
+            **{f"de, sc weights x{k}": (stage.replace(de_weight=stage.de_weight * k, sc_weight=stage.sc_weight * k), None)
+               for k in (10, 100)}}
     forks, metrics = {}, {}
     for name, (sd, key) in runs.items():
         start = jax.tree.map(jnp.array, fork)
@@ -113,7 +117,7 @@ def main(argv=None):
             rows.append(r)
             print(json.dumps(r), flush=True)
     write_probe(a, "critic_channel_cpu.py", rows)
-    print_table(rows, [("head", ">7s", "state_head"), ("fork", ">16s", "fork"),
+    print_table(rows, [("head", ">7s", "state_head"), ("fork", ">21s", "fork"),
                        ("KL vs cdan", "11.2e", "kl_vs_cdan"), ("dV rel", "8.4f", "value_rel_diff_vs_cdan"),
                        ("dA rel", "8.4f", "adv_rel_diff_vs_cdan")])
 

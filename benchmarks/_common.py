@@ -59,10 +59,11 @@ class Fork(NamedTuple):
     metrics: dict  # the warm-up call's metrics
 
 
-def fork_after_warmup(warm, stage: int, seed: int = 7) -> Fork:
-    """Trains ``warm`` (a Trainer) one call on ``stage`` and forks its state for the CPU probes
-    (on the host: ``run_chunk`` donates its input)."""
-    ts, metrics = warm.run_chunk(warm.init(), warm.stage_data(stage))
+def fork_after_warmup(warm, stage: int, seed: int = 7, start=None) -> Fork:
+    """Trains ``warm`` (a Trainer) one call on ``stage``, from ``start`` (a TrainState; default a
+    fresh ``warm.init()``), and forks its state for the CPU probes (on the host: ``run_chunk``
+    donates its input)."""
+    ts, metrics = warm.run_chunk(warm.init() if start is None else start, warm.stage_data(stage))
     state = jax.device_get(jax.block_until_ready(ts))
     ts1 = jax.tree.map(lambda x: x[0], state)
     _, trj = jax.jit(warm.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(seed))

@@ -42,7 +42,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, gpu_preset_at, two_maze_curriculum, print_table, write_probe  # noqa: E402
+from benchmarks._common import (cpu_probe_args, fork_after_warmup, gpu_preset_at, two_maze_curriculum,  # noqa: E402
+                                print_table, write_probe)
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.algo.ppo_losses import compute_gae
 from cdan_jax.algo.trainer import Trainer
@@ -81,10 +82,7 @@ def fork_measures(tr: Trainer, forks: dict, trj) -> dict:
 def measure(head: str, num_envs: int, iterations: int, curriculum: Path) -> list[dict]:
     tr = Trainer(config(num_envs, iterations, curriculum, head))
     ts, _ = tr.run_chunk(tr.init(), tr.stage_data(0))
-    ts, _ = tr.run_chunk(ts, tr.stage_data(1))
-    fork = jax.device_get(jax.block_until_ready(ts))  # on the host: run_chunk donates its input
-    ts1 = jax.tree.map(lambda x: x[0], fork)
-    _, trj = jax.jit(tr.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
+    fork, _, _, trj, _ = fork_after_warmup(tr, 1, start=ts)
 
     stage = tr.stage_data(1, stage_iteration=iterations)
     zero = jnp.float32(0.0)

@@ -4,7 +4,9 @@
 #   bash benchmarks/probes/gpu_probe.sh OUT_DIR SEEDS PER_RUN_TIMEOUT NAME='ARGS' [NAME='ARGS' ...]
 # Each finished (or timed-out) run appends one line to OUT_DIR/probes.jsonl as soon as it ends
 # (benchmarks/probes/summarize_run.py); the console log goes to OUT_DIR/probes.log.
-# PROBE_PRESET=smoke runs the same script at toy size on a CPU.
+# PROBE_PRESET=smoke runs the same script at toy size on a CPU. PROBE_RUN_ROOT (default: a fresh temp
+# dir) holds the run directories: point it under the device's $OUT so a call cut off by its time limit
+# still returns each run's metrics.jsonl and results.json as written so far.
 set -u
 out=$1; seeds=$2; tmo=$3; shift 3
 mkdir -p "$out"
@@ -12,7 +14,7 @@ cur=$(mktemp -d)/two.curriculum
 printf '%s\n' "$PWD/mazes/line.maze" "$PWD/mazes/corner1.maze" > "$cur"
 for spec in "$@"; do
   name=${spec%%=*}; args=${spec#*=}
-  rd=$(mktemp -d)/$name; t0=$(date +%s)
+  rd=${PROBE_RUN_ROOT:-$(mktemp -d)}/$name; t0=$(date +%s)
   echo "== $name: $args" | tee -a "$out/probes.log"
   # shellcheck disable=SC2086
   timeout "$tmo" python train.py --preset "${PROBE_PRESET:-gpu}" --curriculum "$cur" --seeds "$seeds" --diversity-episodes 0 \

@@ -219,6 +219,11 @@ class TrainConfig:
     diversity_reward: float = _field(0.0, "weight of the intrinsic reward log q(context | real states so far) "
                                           "- log p(context) per step, p the batch's share of each context "
                                           "(0 = off; needs a discriminator)")
+    # --- beyond the paper (self-imitation, Oh et al. 2018): self-correction acts on the actor itself
+    sc_imitation: float = _field(0.0, "weight of the actor's negative log-likelihood of a replayed memory window's "
+                                      "stored actions where its stored return beats the new rollout's (eq. 5's "
+                                      "condition) (0 = off; needs the memory: --algo sc or de+sc)")
+    sc_imitation_steps: int = _field(4, "actor steps on the self-imitation loss per iteration (PPO's Adam)")
     # --- evaluation, logging, checkpoints
     eval_episodes: int = _field(50, "evaluation episodes per maze at each stage end (paper 50)")
     eval_sampled: bool = _field(True, "also evaluate with sampled actions (the authors' evaluation) beside "
@@ -316,6 +321,8 @@ class TrainConfig:
             bad(f"--curriculum: no such file: {self.curriculum}")
         if self.diversity_reward != 0 and not self.uses_discriminator:
             bad("--diversity-reward needs a discriminator: use --algo de, sc or de+sc")
+        if self.sc_imitation != 0 and not self.uses_sc:
+            bad("--sc-imitation needs self-correction's memory: use --algo sc or de+sc")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -413,6 +420,8 @@ RANGES: dict[str, tuple[str, str]] = {
     "eval_steps": ("[0, inf)", "0 = --episode-length"),
     "diversity_episodes": ("[0, inf)", "0 = skip"),
     "diversity_reward": ("[0, inf)", "0 = off"),
+    "sc_imitation": ("[0, inf)", "0 = off"),
+    "sc_imitation_steps": ("[1, inf)", ""),
     "iterations_per_call": ("[1, inf)", ""),
     "checkpoint_every": ("[1, inf)", ""),
     "devices": ("[0, inf)", "0 = all local devices"),

@@ -10,6 +10,7 @@ from cdan_jax.algo.cdan_losses import (
     diversity_loss,
     self_correction_loss,
     self_correction_mask,
+    self_imitation_loss,
     state_prediction_loss,
 )
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
@@ -148,3 +149,18 @@ def test_self_correction_sign_convention():
     # no gradient into the soft labels
     g_stored = jax.grad(lambda z: self_correction_loss(z, new, better)[0])(stored)
     np.testing.assert_array_equal(np.asarray(g_stored), 0.0)
+
+
+def test_self_imitation_loss_hand_values():
+    log_probs = jnp.array([[-1.0, -2.0], [-3.0, -4.0], [-5.0, -6.0]])  # [N=3, L=2]
+    mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
+    # windows 0 and 1 imitated: steps -1, -2, -3 (window 1's masked -4 ignored) -> nll 2
+    nll, m = self_imitation_loss(log_probs, mask, jnp.array([True, True, False]))
+    assert float(nll) == 2.0 and float(m["imitation_nll"]) == 2.0 and float(m["imitation_windows"]) == 2.0
+    nll, _ = self_imitation_loss(log_probs, mask, jnp.array([False, False, True]))
+    assert float(nll) == 5.5
+    nll, m = self_imitation_loss(log_probs, mask, jnp.array([False, False, False]))
+    assert float(nll) == 0.0 and float(m["imitation_windows"]) == 0.0
+    # its gradient is -w / sum(w) on each imitated step's log-prob
+    g = jax.grad(lambda lp: self_imitation_loss(lp, mask, jnp.array([True, True, False]))[0])(log_probs)
+    np.testing.assert_allclose(g, [[-1 / 3, -1 / 3], [-1 / 3, 0.0], [0.0, 0.0]], rtol=1e-6)

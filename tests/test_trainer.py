@@ -16,11 +16,12 @@ import pytest
 
 import train as train_cli
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
-from cdan_jax.agent.networks import make_networks
+from cdan_jax.agent.networks import gaussian_log_prob, make_networks
 from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo import cdan_losses
+from cdan_jax.algo import self_correction as sc_lib
 from cdan_jax.algo.self_correction import Replay, update_memory
-from cdan_jax.algo.trainer import Trainer, stage_weights
+from cdan_jax.algo.trainer import ReplayBatch, Trainer, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.env.mazes import MAZES_DIR
 from cdan_jax.run.checkpoints import Checkpoints
@@ -134,6 +135,7 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     (["--algo", "ppo"], "--algo must be one of"),
     (["--curriculum", "/nonexistent/x.curriculum"], "no such file"),
     (["--seeds", "1,1"], "duplicates"),
+    (["--algo", "de", "--sc-imitation", "1"], "needs self-correction's memory"),
 ])
 def test_config_errors_are_one_line_before_compiling(args, message, capsys, tmp_path):
     rc = train_cli.main(["--preset", "smoke", "--run-dir", str(tmp_path / "r")] + args)
@@ -202,21 +204,69 @@ def test_replay_from_stored_window_reproduces_its_real_states(sc_run):
                                    w.step_count, w.qacc_warmstart)
     step = jax.jit(env.step)
     n = int(np.asarray(w.mask).sum())
-    replayed = []
+    # self-imitation's inputs, rebuilt from the window alone (obs 0 is the reset env's)
+    stored_obs = sc_lib.stored_observations(state.obs[None], jax.tree.map(lambda x: x[None], w))[0]
+    replayed, seen = [], []
     for t in range(n):
+        seen.append(state.obs)
         state = step(state, w.actions[t])
         replayed.append(env.disc_observation(state.info["final_obs"]))
     # stored windows come from a batched rollout: allow float noise of a different batch shape
     np.testing.assert_allclose(np.stack(replayed), np.asarray(w.real_states[:n]), atol=2e-4, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(stored_obs[:n]), np.stack(seen), atol=2e-4, rtol=1e-4)
+    assert n > 1  # more than the reset obs was checked
 
 
-@pytest.mark.parametrize("algo", ["de", "sc"])
-def test_ablation_modes_run(curriculum, algo):
-    tr = Trainer(tiny(curriculum, algo=algo))
+def test_self_imitation_update_moves_the_actor_alone(sc_run):
+    """Hand-made replay batch [R=4, L]: the actor's NLL of the imitated windows' actions falls, the
+    critic and its Adam moments stay as they were, and a batch with nothing to imitate moves nothing."""
+    tr, ts, _ = sc_run
+    seed0 = jax.tree.map(lambda x: x[0], ts)
+    R, L, O, A = 4, tr.config.unroll_length, tr.env.observation_size, tr.env.action_size
+    k1, k2 = jax.random.split(jax.random.PRNGKey(3))
+    r_batch = ReplayBatch(obs=None, mask=None, stored_real=None, stored_mask=jnp.ones((R, L)),
+                          better=jnp.array([True, False, True, False]), valid=jnp.ones(R, bool),
+                          stored_obs=jax.random.normal(k1, (R, L, O)), stored_actions=jax.random.normal(k2, (R, L, A)))
+    stage = tr.stage_data(1).replace(sc_imitation=jnp.float32(1.0))
+    update = jax.jit(tr.self_imitation_update)
+
+    def nll(params):
+        out = tr.networks.policy_apply(params["policy"], r_batch.stored_obs[::2])
+        return -float(jnp.mean(gaussian_log_prob(out.mean, out.log_std, r_batch.stored_actions[::2])))
+
+    params, opt_state, m = update(seed0.params, seed0.opt_state, r_batch, stage)
+    assert float(m["sc/imitation_windows"]) == 2
+    # the logged NLL is the mean over the steps: between the first step's and the result's
+    assert nll(params) < float(m["sc/imitation_nll"]) < nll(seed0.params)
+    for a, b in zip(jax.tree.leaves(params["value"]), jax.tree.leaves(seed0.params["value"])):
+        np.testing.assert_array_equal(a, b)
+    moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(params["policy"]),
+                                                   jax.tree.leaves(seed0.params["policy"]))]
+    assert all(moved)
+    # the critic's Adam moments are untouched (only the step count is shared)
+    value_leaves = 0
+    for (path, new), old in zip(jax.tree_util.tree_leaves_with_path(opt_state), jax.tree.leaves(seed0.opt_state)):
+        if "'value'" in jax.tree_util.keystr(path):
+            np.testing.assert_array_equal(new, old)
+            value_leaves += 1
+    assert value_leaves >= 4  # Adam's mu and nu of the critic's kernels and biases
+    none = r_batch.replace(better=jnp.zeros(R, bool))
+    params0, opt0, _ = update(seed0.params, seed0.opt_state, none, stage)
+    for a, b in zip(jax.tree.leaves((params0, opt0)), jax.tree.leaves((seed0.params, seed0.opt_state))):
+        np.testing.assert_array_equal(a, b)
+
+
+
+@pytest.mark.parametrize("algo, extra", [("de", {}), ("sc", {"sc_imitation": 0.5})])
+def test_ablation_modes_run(curriculum, algo, extra):
+    tr = Trainer(tiny(curriculum, algo=algo, **extra))
     ts, m = tr.run_chunk(tr.init(), tr.stage_data(1))
     m = jax.device_get(m)
     assert np.isfinite(m["ppo/total_loss"]).all() and np.isfinite(m["disc/disc_loss"]).all()
     assert ("sc/rate" in m) == (algo == "sc")
+    assert ("sc/imitation_nll" in m) == ("sc_imitation" in extra)
+    if extra:
+        assert np.isfinite(m["sc/imitation_nll"]).all() and np.isfinite(m["sc/imitation_grad_norm"]).all()
 
 
 # ---------------------------------------------------------------------- end to end + resume

@@ -23,7 +23,11 @@ structure and shapes (checked), so every fork starts from that one state. From i
   * ``hidden_l2 / ended, sc weight 0``: ``sc_weight = sc_disc_weight = 0``, the same key. The
     shared Adam still takes the SC steps on the critic with zero gradient (its momentum moves the
     critic), and the memory is still replayed and updated: only the term's gradient is off;
-  * ``hidden_l2 / beaten``, ``soft_label / ended``, ``soft_label / beaten``: the same key.
+  * ``hidden_l2 / beaten``, ``soft_label / ended``, ``soft_label / beaten``: the same key;
+  * ``hidden_l2 / ended + imitation 1`` and ``0.1``: the default plus self-imitation (beyond the
+    paper, ``sc_imitation``): the actor's NLL of the stored actions of the replayed windows that
+    beat the new rollout, ``sc_imitation_steps`` steps of PPO's Adam per iteration. One compiled
+    program for both weights (the weight is traced); the same key.
 Per fork:
   * the trainer's logged SC metrics, each averaged over the fork's iterations (and kept per
     iteration in the JSON): ``sc/rate`` the fraction of replayed windows whose stored return beats
@@ -69,16 +73,21 @@ from cdan_jax.algo.trainer import Trainer
 from cdan_jax.config import apply_preset
 
 REF = ("hidden_l2", "ended")
-VARIANTS = (REF, ("hidden_l2", "beaten"), ("soft_label", "ended"), ("soft_label", "beaten"))
+IMITATION = ("hidden_l2", "ended", "imitation")  # the default plus self-imitation (beyond the paper)
+VARIANTS = (REF, ("hidden_l2", "beaten"), ("soft_label", "ended"), ("soft_label", "beaten"), IMITATION)
+IMITATION_WEIGHTS = (1.0, 0.1)  # traced: one program for both
 OTHER_KEY = 12345
 KEEP = ("sc/rate", "sc/replaced", "sc/buffer_size", "sc/new_return", "sc/stored_return", "disc/sc_hidden_l2",
         "disc/sc_loss", "disc/sc_rate", "disc/sc_agreement", "disc/aux_grad_norm", "disc/disc_accuracy",
-        "ppo/grad_norm_value", "ppo/grad_norm_policy", "ppo/approx_kl", "env/reward_per_step")
+        "ppo/grad_norm_value", "ppo/grad_norm_policy", "ppo/approx_kl", "env/reward_per_step", "sc/imitation_nll",
+        "sc/imitation_windows", "sc/imitation_grad_norm")
 
 
 def config(num_envs: int, iterations: int, curriculum: Path, variant):
-    sc_loss, sc_replace = variant
+    sc_loss, sc_replace = variant[:2]
+    extra = {"sc_imitation": IMITATION_WEIGHTS[0]} if variant == IMITATION else {}
     return gpu_preset_at(num_envs, algo="sc", curriculum=str(curriculum), sc_loss=sc_loss, sc_replace=sc_replace,
+                         **extra,
                          stage_steps=num_envs * apply_preset("gpu").unroll_length * 2 * iterations,
                          iterations_per_call=iterations)
 
@@ -147,7 +156,9 @@ def main(argv=None):
     runs = {"hidden_l2 / ended": (REF, stage_of[REF], None),
             "hidden_l2 / ended, other key": (REF, stage_of[REF], OTHER_KEY),
             "hidden_l2 / ended, sc weight 0": (REF, stage_of[REF].replace(sc_weight=zero, sc_disc_weight=zero), None),
-            **{" / ".join(v): (v, stage_of[v], None) for v in VARIANTS if v != REF}}
+            **{" / ".join(v): (v, stage_of[v], None) for v in VARIANTS if v not in (REF, IMITATION)},
+            **{f"hidden_l2 / ended + imitation {w:g}": (IMITATION, stage_of[IMITATION].replace(
+                sc_imitation=jnp.float32(w)), None) for w in IMITATION_WEIGHTS}}
     finals, metrics, curves = {}, {}, {}
     for name, (v, sd, key) in runs.items():
         start = jax.tree.map(jnp.array, warm["/".join(v)])
@@ -173,6 +184,7 @@ def main(argv=None):
         w = float(sd.sc_weight)
         g = mm.get("disc/aux_grad_norm", float("nan"))
         rows.append({"fork": name, "sc_loss": v[0], "sc_replace": v[1], "other_key": key is not None,
+                     "sc_imitation": float(sd.sc_imitation),
                      "sc_weight": w, "shared_fork": shared["/".join(v)],
                      "sc_term": mm.get("disc/sc_hidden_l2", mm.get("disc/sc_loss", float("nan"))),
                      "sc_grad_norm_weighted": g, "sc_grad_norm_unweighted": g / w if w else None,
@@ -189,6 +201,7 @@ def main(argv=None):
                        ("SC term", "8.4f", "sc_term"), ("|w g_sc|", "9.2e", "sc_grad_norm_weighted"),
                        ("|g_V| PPO", "9.3f", lambda r: r["metrics"]["ppo/grad_norm_value"]),
                        ("ratio", "8.1e", "sc_over_ppo_value_grad"),
+                       ("imit NLL", "8.3f", lambda r: r["metrics"].get("sc/imitation_nll", float("nan"))),
                        ("KL vs ref", "10.2e", lambda r: r.get("kl_vs_ref", 0.0)),
                        ("dV rel", "7.4f", lambda r: r.get("value_rel_diff_vs_ref", 0.0)),
                        ("dA rel", "7.4f", lambda r: r.get("adv_rel_diff_vs_ref", 0.0))])

@@ -251,3 +251,25 @@ def self_correction_loss(
         "sc_agreement": _masked_mean(agree, valid),
     }
     return soft_ce, metrics
+
+
+def self_imitation_loss(
+    log_probs: jax.Array, stored_mask: jax.Array, better: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Beyond the paper (self-imitation, Oh et al. 2018): the actor's negative log-likelihood of
+    a memory window's stored actions, on the windows where the stored return beats the new
+    rollout's from the same start (eq. 5's condition, :func:`self_correction_mask`).
+
+    Args:
+        log_probs: ``[N, L]`` log pi(a'_t | s'_t) of the stored actions at the stored observations.
+        stored_mask: ``[N, L]`` the stored window's mask (steps inside its first episode).
+        better: ``[N]`` bool, the stored window beats the new rollout (and its slot was filled).
+
+    Returns:
+        ``(nll, metrics)``: ``nll`` the mean of ``-log_probs`` over the steps where
+        ``stored_mask * better`` is 1 (0 when there are none); metrics ``imitation_nll`` (the same)
+        and ``imitation_windows`` (how many windows are imitated).
+    """
+    w = stored_mask * better[:, None].astype(stored_mask.dtype)
+    nll = _masked_mean(-log_probs, w)
+    return nll, {"imitation_nll": nll, "imitation_windows": jnp.sum(better.astype(jnp.float32))}

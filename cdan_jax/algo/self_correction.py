@@ -57,6 +57,20 @@ def make_windows(starts: dict[str, jax.Array], windows: Transition, state_size: 
         discounted_return=buffer_lib.discounted_return(windows.reward, mask, gamma), window_id=window_id)
 
 
+def stored_observations(first_obs: jax.Array, stored: buffer_lib.Window) -> jax.Array:
+    """The raw observations [R, L, O] a memory window's policy saw, from the window alone.
+
+    An observation is the discriminator state followed by the context (`ContinualAntMaze`), and
+    the window holds the state after each action (``real_states``): so step t > 0 saw
+    ``real_states[t - 1]`` with the window's context. Step 0's observation is the replay env's at
+    its reset to the stored start (``first_obs`` [R, O]). Exact on the window's mask (up to and
+    including its episode's end); after that the envs reset, and the steps are masked out.
+    """
+    ctx = jnp.broadcast_to(stored.context[:, None], stored.real_states.shape[:2] + stored.context.shape[-1:])
+    later = jnp.concatenate([stored.real_states[:, :-1], ctx[:, 1:]], axis=-1)
+    return jnp.concatenate([first_obs[:, None], later], axis=1)
+
+
 def prepare_replay(env, buffer: buffer_lib.WindowBuffer, start_state, maze_weights: jax.Array,
                    key_sample: jax.Array, key_reset: jax.Array, num_replay: int) -> Replay:
     """Samples ``num_replay`` stored windows and resets replay envs to their start states.

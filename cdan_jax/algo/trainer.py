@@ -20,6 +20,8 @@ is a short list of phases, each returning its own metrics:
  4. `ppo_update`: ``update_epochs`` x ``num_minibatches``; a minibatch is B / num_minibatches
     whole envs ([L, M] transitions). With a state head the L1 loss of equation 4
     joins each minibatch loss.
+ 4b. (sc, ``sc_imitation`` > 0; beyond the paper) `self_imitation_update`: the actor alone
+    imitates the stored actions of the replayed windows that beat the new rollout.
  5. (de / sc) `discriminator_update`: ``de_updates`` discriminator updates on ``de_windows``
     rollout windows [W, L, S]: the discriminator minimises the cross entropy of the maze
     label; with DE the policy minimises it too through its predicted states (equation 3).
@@ -40,7 +42,7 @@ import optax
 from brax.training.acme import running_statistics
 
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
-from cdan_jax.agent.networks import make_networks, sample_action
+from cdan_jax.agent.networks import gaussian_log_prob, make_networks, sample_action
 from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo import cdan_losses
 from cdan_jax.algo import rollout as rollout_lib
@@ -67,6 +69,7 @@ class StageData:
     de_weight: jax.Array
     sc_weight: jax.Array
     sc_disc_weight: jax.Array
+    sc_imitation: jax.Array
 
 
 @flax.struct.dataclass
@@ -107,6 +110,9 @@ class ReplayBatch:
     stored_mask: jax.Array  # [R, L]
     better: jax.Array  # [R] bool, the stored return beats the new one (eq. 5's condition)
     valid: jax.Array  # [R] bool, the sampled slot was filled
+    # self-imitation only (sc_imitation > 0), else None: the stored window's observations and actions
+    stored_obs: Any = None  # [R, L, O] normalised
+    stored_actions: Any = None  # [R, L, A]
 
 
 def stage_weights(num_mazes: int, stage: int, distribution: str, mix_weight: float = 0.5) -> np.ndarray:
@@ -261,6 +267,7 @@ class Trainer:
             de_weight=jnp.float32(cfg.de_weight),
             sc_weight=jnp.float32(cfg.sc_weight),
             sc_disc_weight=jnp.float32(cfg.sc_disc_weight),
+            sc_imitation=jnp.float32(cfg.sc_imitation),
         )
 
     def init(self, seeds: Sequence[int] | None = None) -> TrainState:
@@ -413,6 +420,9 @@ class Trainer:
         if R:
             rep_windows = jax.tree.map(lambda x: x[B:], windows)
             replayed, r_batch = self._replay_batch(ts, replay, rep_windows)
+            if cfg.sc_imitation != 0:
+                params, opt_state, m = self.self_imitation_update(params, opt_state, r_batch, stage)
+                metrics.update(m)
         if self._has_head:
             (params, opt_state, aux_opt_state, disc_params, disc_opt_state), m = self.discriminator_update(
                 (params, opt_state, aux_opt_state, disc_params, _set_lr(disc_opt_state, cfg.disc_learning_rate)),
@@ -478,10 +488,14 @@ class Trainer:
         replayed = sc_lib.replayed_windows(replay, rep_windows, self.state_size, self.config.gamma)
         better = cdan_losses.self_correction_mask(
             replay.stored.discounted_return, replayed.discounted_return, replay.valid)
+        imitation = {}
+        if self.config.sc_imitation != 0:
+            stored_obs = sc_lib.stored_observations(rep_windows.obs[:, 0], replay.stored)
+            imitation = dict(stored_obs=self._normalize(ts.obs_stats, stored_obs), stored_actions=replay.stored.actions)
         return replayed, ReplayBatch(
             obs=self._normalize(ts.obs_stats, rep_windows.obs), mask=replayed.mask,
             stored_real=self._normalize_states(ts.obs_stats, replay.stored.real_states),
-            stored_mask=replay.stored.mask, better=better, valid=replay.valid)
+            stored_mask=replay.stored.mask, better=better, valid=replay.valid, **imitation)
 
     def ppo_update(self, params, opt_state, data: dict, stage: StageData, key):
         """``update_epochs`` x ``num_minibatches`` PPO steps; a minibatch is M whole envs [L, M]
@@ -519,6 +533,32 @@ class Trainer:
         (params, opt_state), metrics = jax.lax.scan(
             epoch, (params, opt_state), jax.random.split(key, cfg.update_epochs))
         return params, opt_state, {f"ppo/{k}": v.mean() for k, v in metrics.items()}
+
+    def self_imitation_update(self, params, opt_state, r_batch: ReplayBatch, stage: StageData):
+        """Beyond the paper (self-imitation): ``sc_imitation_steps`` steps of the actor alone, with
+        PPO's Adam, on `cdan_losses.self_imitation_loss` over the replayed windows [R, L] where the
+        stored return beats the new one. Unlike eq. 5 through the state head, this acts on the
+        policy directly. An iteration with no such window takes no step. -> (params, opt_state, metrics)."""
+        net = self.networks
+
+        def loss(p):
+            out = net.policy_apply(p["policy"], r_batch.stored_obs)
+            log_probs = gaussian_log_prob(out.mean, out.log_std, r_batch.stored_actions)  # [R, L]
+            nll, metrics = cdan_losses.self_imitation_loss(log_probs, r_batch.stored_mask, r_batch.better)
+            return stage.sc_imitation * nll, metrics
+
+        any_better = jnp.any(r_batch.better)
+
+        def step(carry, _):
+            grads, metrics = jax.grad(loss, has_aux=True)(carry[0])
+            new = _subtree_update(self.optimizer, grads, carry[1], carry[0], "policy")
+            # nothing to imitate: no step, or Adam's momentum alone would move the actor
+            carry = jax.tree.map(lambda n, o: jnp.where(any_better, n, o), new, carry)
+            return carry, {**metrics, "imitation_grad_norm": optax.tree_utils.tree_norm(grads["policy"])}
+
+        (params, opt_state), metrics = jax.lax.scan(step, (params, opt_state), None,
+                                                    length=self.config.sc_imitation_steps)
+        return params, opt_state, {f"sc/{k}": v.mean() for k, v in metrics.items()}
 
     def _clip_metrics(self, grads: dict) -> dict:
         """Gradient norms of one PPO minibatch step per network (``grad_norm_<net>``, before the

@@ -71,6 +71,44 @@ def fork_after_warmup(warm, stage: int, seed: int = 7, start=None) -> Fork:
     return Fork(state, obs, warm.networks.policy_apply(ts1.params["policy"], obs), trj, metrics)
 
 
+def ppo_term_grads(tr, ts1, trj) -> tuple[dict, object]:
+    """Gradients of PPO's loss terms at ``ts1`` (one seed's TrainState) on the rollout ``trj``
+    [T, B] (GAE with ``ts1``'s critic, everything normalised with its statistics), each a tree
+    like ``ts1.params``: ``"policy"`` the clipped surrogate alone, ``"value"`` value_coef x the
+    value loss, ``"l1"`` state_loss_weight x the L1 of eq. 4 (needs a state head).
+    -> (grads, the flat PPOBatch [T * B] they were taken on)."""
+    import jax.numpy as jnp
+
+    from cdan_jax.algo import cdan_losses
+    from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
+
+    cfg, net = tr.config, tr.networks
+    obs_n, next_n = tr._normalize(ts1.obs_stats, trj.obs), tr._normalize(ts1.obs_stats, trj.final_obs)
+    nv = net.value_apply(ts1.params["value"], next_n)
+    adv, ret = compute_gae(trj.reward, trj.value, nv, trj.done * (1 - trj.truncation), trj.done,
+                           cfg.gamma, cfg.gae_lambda)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])
+    batch = PPOBatch(obs=flat(obs_n), actions=flat(trj.action), log_probs=flat(trj.log_prob),
+                     values=flat(trj.value), advantages=flat(adv), returns=flat(ret))
+    target = flat(next_n[..., : tr.state_size])
+
+    def surrogate(p):
+        return ppo_loss(p["policy"], p["value"], net, batch, clip_eps=cfg.clip_eps, value_coef=0.0,
+                        entropy_coef=0.0)[0]
+
+    def value(p):
+        return cfg.value_coef * ppo_loss(p["policy"], p["value"], net, batch, clip_eps=cfg.clip_eps, value_coef=1.0,
+                                         entropy_coef=0.0)[1]["value_loss"]
+
+    def l1(p):
+        pred = net.state_apply(p, batch.obs)
+        return cfg.state_loss_weight * cdan_losses.state_prediction_loss(
+            pred, target, jnp.ones(pred.shape[:-1]), cfg.state_loss_reduction)
+
+    terms = {"policy": surrogate, "value": value, "l1": l1}
+    return {k: jax.grad(f)(ts1.params) for k, f in terms.items()}, batch
+
+
 def gpu_preset_at(num_envs: int, **overrides):
     """The `gpu` preset shrunk to ``num_envs`` envs for a CPU probe: its networks and weights, 2
     minibatches, the window counts clamped to the envs, one evaluation episode and no diversity

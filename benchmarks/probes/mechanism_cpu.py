@@ -27,11 +27,10 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import cpu_probe_args, two_maze_curriculum, print_table, write_probe  # noqa: E402
+from benchmarks._common import cpu_probe_args, ppo_term_grads, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.agent.networks import gaussian_kl
 from cdan_jax.algo import cdan_losses
-from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
 from cdan_jax.algo.trainer import Trainer, _subtree_update, _set_lr
 from cdan_jax.config import apply_preset
 
@@ -52,30 +51,10 @@ def measure(head: str, reduction: str, num_envs: int, iterations: int, curriculu
     ts1 = jax.tree.map(lambda x: x[0], ts)  # seed 0
     net = tr.networks
     _, trj = jax.jit(tr.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(7))
-    obs_n = tr._normalize(ts1.obs_stats, trj.obs)
-    next_n = tr._normalize(ts1.obs_stats, trj.final_obs)
-    nv = net.value_apply(ts1.params["value"], next_n)
-    term = trj.done * (1 - trj.truncation)
-    adv, ret = compute_gae(trj.reward, trj.value, nv, term, trj.done, cfg.gamma, cfg.gae_lambda)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    batch = PPOBatch(obs=flat(obs_n), actions=flat(trj.action), log_probs=flat(trj.log_prob),
-                     values=flat(trj.value), advantages=flat(adv), returns=flat(ret))
-    target = flat(next_n[..., : tr.state_size])
+    grads, batch = ppo_term_grads(tr, ts1, trj)
+    g_pol, g_val, g_l1 = grads["policy"], grads["value"], grads["l1"]
+    obs_n = batch.obs.reshape(trj.obs.shape)
     p = ts1.params
-
-    def pol(p):
-        return ppo_loss(p["policy"], p["value"], net, batch, clip_eps=0.2, value_coef=0.0, entropy_coef=0.0)[0]
-
-    def val(p):
-        return cfg.value_coef * ppo_loss(p["policy"], p["value"], net, batch, clip_eps=0.2, value_coef=1.0,
-                                         entropy_coef=0.0)[1]["value_loss"]
-
-    def l1(p):
-        pred = net.state_apply(p, batch.obs)
-        return cfg.state_loss_weight * cdan_losses.state_prediction_loss(
-            pred, target, jnp.ones(pred.shape[:-1]), reduction)
-
-    g_pol, g_val, g_l1 = (jax.grad(f)(p) for f in (pol, val, l1))
     total = jax.tree.map(lambda a, b, c: a + b + c, g_pol, g_val, g_l1)
     gnorm_total = norm(total)
     clip_scale = min(1.0, cfg.max_grad_norm / max(gnorm_total, 1e-12))

@@ -64,11 +64,9 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from benchmarks._common import (cpu_probe_args, fork_after_warmup, gpu_preset_at, two_maze_curriculum,  # noqa: E402
-                                print_table, write_probe)
+from benchmarks._common import (cpu_probe_args, fork_after_warmup, gpu_preset_at, ppo_term_grads,  # noqa: E402
+                                two_maze_curriculum, print_table, write_probe)
 from benchmarks.probes.critic_channel_cpu import fork_measures  # noqa: E402
-from cdan_jax.algo import cdan_losses
-from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
 from cdan_jax.algo.trainer import Trainer
 from cdan_jax.config import apply_preset
 
@@ -104,31 +102,12 @@ def same_structure(tr: Trainer, state) -> bool:
 def critic_grad_norms(tr: Trainer, ts1, trj) -> dict:
     """PPO's gradient on the critic at ``ts1`` (one seed) on the rollout ``trj`` [T, B], split into
     the weighted value loss and the weighted L1 of eq. 4 (mechanism_cpu's terms)."""
-    cfg, net = tr.config, tr.networks
-    obs_n, next_n = tr._normalize(ts1.obs_stats, trj.obs), tr._normalize(ts1.obs_stats, trj.final_obs)
-    nv = net.value_apply(ts1.params["value"], next_n)
-    adv, ret = compute_gae(trj.reward, trj.value, nv, trj.done * (1 - trj.truncation), trj.done,
-                           cfg.gamma, cfg.gae_lambda)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    batch = PPOBatch(obs=flat(obs_n), actions=flat(trj.action), log_probs=flat(trj.log_prob),
-                     values=flat(trj.value), advantages=flat(adv), returns=flat(ret))
-    target = flat(next_n[..., : tr.state_size])
-
-    def val(p):
-        return cfg.value_coef * ppo_loss(p["policy"], p["value"], net, batch, clip_eps=cfg.clip_eps, value_coef=1.0,
-                                         entropy_coef=0.0)[1]["value_loss"]
-
-    def l1(p):
-        pred = net.state_apply(p, batch.obs)
-        return cfg.state_loss_weight * cdan_losses.state_prediction_loss(
-            pred, target, jnp.ones(pred.shape[:-1]), cfg.state_loss_reduction)
-
-    owner = net.state_owner
-    g_val, g_l1 = jax.grad(val)(ts1.params), jax.grad(l1)(ts1.params)
-    return {"value_loss_on_critic": float(optax.tree_utils.tree_norm(g_val["value"])),
-            f"l1_on_{owner}": float(optax.tree_utils.tree_norm(g_l1[owner])),
+    g, _ = ppo_term_grads(tr, ts1, trj)
+    owner = tr.networks.state_owner
+    return {"value_loss_on_critic": float(optax.tree_utils.tree_norm(g["value"]["value"])),
+            f"l1_on_{owner}": float(optax.tree_utils.tree_norm(g["l1"][owner])),
             "value_plus_l1_on_critic": float(optax.tree_utils.tree_norm(
-                jax.tree.map(jnp.add, g_val["value"], g_l1["value"])))}
+                jax.tree.map(jnp.add, g["value"]["value"], g["l1"]["value"])))}
 
 
 def main(argv=None):

@@ -11,7 +11,8 @@
 # Budgets (H100, full mode): peer 255 s (2 stages x 9.83M env steps each for both trainers,
 # 4096 envs), profile 150 s (12 variants at 16384 envs, in priority order), seeds 125 s
 # (1, 2, 4, 8 seeds x 4096 envs). Override with PEER_STAGE_STEPS, PROFILE_SIZES,
-# PROFILE_VARIANTS, SEED_COUNTS, T_PEER, T_PROFILE, T_SEEDS.
+# PROFILE_VARIANTS, SEED_COUNTS, T_PEER, T_PROFILE, T_SEEDS; PEER_OURS_SET='lr_decay=false ...'
+# (space-separated FIELD=VALUE) passes --ours-set to the peer benchmark.
 set -u
 OUT=${1:?usage: bash benchmarks/gpu_issue13.sh OUT_DIR [--tiny]}
 MODE=${2:-}
@@ -32,6 +33,7 @@ if [ "$MODE" = "--tiny" ]; then
   T_PEER=${T_PEER:-900}; T_PROFILE=${T_PROFILE:-900}; T_SEEDS=${T_SEEDS:-600}
 else
   PEER_ARGS=(--num-envs 4096 --stage-steps "${PEER_STAGE_STEPS:-9830400}")
+  for kv in ${PEER_OURS_SET:-}; do PEER_ARGS+=(--ours-set "$kv"); done
   PROFILE_ARGS=(--sizes "${PROFILE_SIZES:-16384}" --steps 50 --repeats 2)
   SEED_ARGS=(--preset gpu --seed-counts "${SEED_COUNTS:-1,2,4,8}" --seed-envs 4096 --iterations-per-call 2 --calls 1)
   T_PEER=${T_PEER:-255}; T_PROFILE=${T_PROFILE:-150}; T_SEEDS=${T_SEEDS:-125}

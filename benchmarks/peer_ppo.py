@@ -33,6 +33,7 @@ written). Each row is written to the JSON as soon as it exists.
 
     python benchmarks/peer_ppo.py                     # 2 x 19.66M steps, 4096 envs (GPU)
     python benchmarks/peer_ppo.py --stage-steps 9830400
+    python benchmarks/peer_ppo.py --stage-steps 9830400 --ours-set lr_decay=false
     python benchmarks/peer_ppo.py --tiny --out-dir /tmp/peer   # CPU check, a few minutes
 """
 
@@ -54,7 +55,7 @@ from benchmarks._brax import BRAX_ANT_PPO, brax_policy_fn, make_brax_env, train_
 from benchmarks._common import environment_stamp, write_result
 from cdan_jax.algo.evaluation import eval_to_dict, make_evaluate
 from cdan_jax.algo.trainer import Trainer
-from cdan_jax.config import apply_preset
+from cdan_jax.config import apply_preset, parse_override
 from cdan_jax.env import mazes as mazes_lib
 
 MAZES = ("line", "corner1")
@@ -70,6 +71,9 @@ def main(argv=None):
     p.add_argument("--eval-episodes", type=int, default=50, help="per maze")
     p.add_argument("--eval-steps", type=int, default=1000)
     p.add_argument("--only", default="ours,brax", help="which trainers to run")
+    p.add_argument("--ours-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a TrainConfig setting of ours on top of the gpu preset (repeatable), e.g. "
+                        "lr_decay=false; written to the JSON's ours_settings")
     p.add_argument("--tiny", action="store_true", help="CPU check: 32 envs, tiny nets and budgets")
     p.add_argument("--compile-cache", default="/tmp/cdan-peer-xla-cache",
                    help="XLA persistent cache dir ('' = off): brax's second stage reuses the first's programs")
@@ -96,6 +100,11 @@ def main(argv=None):
         args.stage_steps, args.eval_episodes, args.eval_steps = 1280, 2, 30
     else:
         cfg = dataclasses.replace(cfg, num_envs=args.num_envs)
+    overrides = dict(parse_override(t) for t in args.ours_set)
+    fixed = sorted(set(overrides) & {"algo", "seeds", "stage_steps", "eval_episodes", "eval_steps", "num_envs"})
+    if fixed:  # the benchmark sets these for both trainers alike
+        p.error(f"--ours-set cannot change {', '.join(fixed)}: use the benchmark's own flags")
+    cfg = cfg.replace(**overrides)
     per_iter = cfg.num_envs * cfg.unroll_length
     iters = max(1, args.stage_steps // per_iter)
     stage_steps = iters * per_iter

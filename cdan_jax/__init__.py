@@ -49,4 +49,26 @@ def _quiet_mjx_warp_probe() -> None:
     sys.meta_path.insert(0, _Finder())
 
 
+CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def _avoid_xla_cpu_scheduler_hang() -> None:
+    """Turn off XLA:CPU's concurrency-optimised scheduler, unless XLA_FLAGS already sets it.
+
+    With it on (jax 0.10.2, 2-core CPU), the training step of `--value-hidden-sizes 256,256,256,256`
+    (4 or 5 layers of 256) with 2 or more vmapped seeds compiled and then never returned: 0% CPU,
+    the main thread waiting on the result (`benchmarks/probes/cpu_hang_check.py` reproduces it).
+    With the flag off it runs in 0.3 s. XLA reads XLA_FLAGS when the first backend starts, so this
+    works only if cdan_jax is imported before the first jax computation (train.py, the benchmarks
+    and the tests all do). The flag is CPU-only; jaxlib 0.10.2 and 0.11.2 both know it. Setting
+    ``--xla_cpu_enable_concurrency_optimized_scheduler=true`` in XLA_FLAGS keeps XLA's default.
+    """
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {CPU_SCHEDULER_FLAG}".strip()
+
+
 _quiet_mjx_warp_probe()
+_avoid_xla_cpu_scheduler_hang()

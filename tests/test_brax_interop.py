@@ -100,3 +100,13 @@ def test_brax_wrappers_count_steps_and_restore_distance():
     assert np.abs(np.asarray(state.metrics["distance"]) - start_d).max() < 0.5
     assert np.abs(np.asarray(state.metrics["reward/progress"])).max() < 0.2 * env.config.progress_scale
     np.testing.assert_array_equal(np.asarray(state.info["maze_index"]), maze0)  # each env keeps its maze
+
+
+def test_peer_benchmark_refuses_overrides_it_sets_for_both(capsys):
+    """`peer_ppo.py --ours-set` takes any TrainConfig field but those the benchmark fixes for both
+    trainers (the algo, seeds, budget, env count, evaluation): it stops before building anything."""
+    from benchmarks import peer_ppo
+
+    with pytest.raises(SystemExit):
+        peer_ppo.main(["--compile-cache", "", "--ours-set", "lr_decay=false", "--ours-set", "algo=de"])
+    assert "--ours-set cannot change algo" in capsys.readouterr().err

@@ -4,6 +4,7 @@ TrainConfig (flat flags, old flat config.json files): no compiles."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -154,3 +155,23 @@ def test_the_committed_run_dirs_load():
         raw = json.loads(path.read_text())
         cfg = TrainConfig.from_dict(raw)
         assert cfg.env == EnvConfig(**{k: raw[k] for k in ENV_FLAGS if k in raw}), path
+
+
+@pytest.mark.parametrize("given, expected", [
+    ("", "--xla_cpu_enable_concurrency_optimized_scheduler=false"),
+    ("--xla_backend_optimization_level=0",
+     "--xla_backend_optimization_level=0 --xla_cpu_enable_concurrency_optimized_scheduler=false"),
+    ("--xla_cpu_enable_concurrency_optimized_scheduler=true", "--xla_cpu_enable_concurrency_optimized_scheduler=true"),
+])
+def test_import_turns_off_the_xla_cpu_scheduler_that_hung_unless_xla_flags_names_it(given, expected):
+    """`import cdan_jax` appends the flag that avoids the XLA:CPU hang
+    (benchmarks/results/cpu_hang_check.json); a user's own setting of it is left alone."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if given:
+        env["XLA_FLAGS"] = given
+    out = subprocess.run([sys.executable, "-c", "import os, cdan_jax; print(os.environ['XLA_FLAGS'])"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == expected

@@ -49,7 +49,8 @@ def _quiet_mjx_warp_probe() -> None:
     sys.meta_path.insert(0, _Finder())
 
 
-CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+CPU_SCHEDULER_OPTION = "--xla_cpu_enable_concurrency_optimized_scheduler"
+CPU_SCHEDULER_FLAG = f"{CPU_SCHEDULER_OPTION}=false"
 
 
 def _avoid_xla_cpu_scheduler_hang() -> None:
@@ -66,7 +67,7 @@ def _avoid_xla_cpu_scheduler_hang() -> None:
     import os
 
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
+    if CPU_SCHEDULER_OPTION.lstrip("-") not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {CPU_SCHEDULER_FLAG}".strip()
 
 

@@ -21,6 +21,7 @@ import subprocess
 import time
 
 from benchmarks._common import environment_stamp, write_result
+from cdan_jax import CPU_SCHEDULER_OPTION
 
 CHILD = r"""
 import sys, time
@@ -40,9 +41,8 @@ t = time.time(); ts, m = step(ts, data); jax.block_until_ready(m); print("ran", 
 
 
 def run_one(scheduler_on: bool, value: str, seeds: str, limit: float) -> dict:
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
-             if "xla_cpu_enable_concurrency_optimized_scheduler" not in f]
-    flags.append(f"--xla_cpu_enable_concurrency_optimized_scheduler={'true' if scheduler_on else 'false'}")
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(CPU_SCHEDULER_OPTION)]
+    flags.append(f"{CPU_SCHEDULER_OPTION}={'true' if scheduler_on else 'false'}")
     env = {**os.environ, "XLA_FLAGS": " ".join(flags), "JAX_PLATFORMS": "cpu"}
     t0 = time.time()
     try:

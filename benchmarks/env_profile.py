@@ -12,6 +12,9 @@ CONFIG (an `EnvConfig`):
   condim1        wall contacts frictionless (wall_condim=1): 1 constraint row per contact, not 4
   foot1_condim1  both
   slots1         every sphere 1 slot (slots_per_sphere=1)
+  analytic       nearest with the analytic sphere-box collider (wall_collider=analytic): the same
+                 contacts as MJX's general sphere-convex path, by a clamp to the box
+  analytic_condim1  both that and frictionless walls
 
 MODE (what one control step runs):
   step           the env's full step (`env.step`: slot refill, 5 physics steps, reward,
@@ -48,6 +51,7 @@ from mujoco import mjx
 from benchmarks._common import environment_stamp, timed, write_result
 from benchmarks.env_throughput import make_random_step
 from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
+from cdan_jax.env.collide import analytic_sphere_box
 from cdan_jax.env.scene import count_collision_pairs
 
 CONFIGS = {
@@ -57,11 +61,14 @@ CONFIGS = {
     "condim1": dict(wall_condim=1),
     "foot1_condim1": dict(foot_slots=1, wall_condim=1),
     "slots1": dict(slots_per_sphere=1),
+    "analytic": dict(wall_collider="analytic"),
+    "analytic_condim1": dict(wall_collider="analytic", wall_condim=1),
 }
 MODES = ("step", "physics", "fixed", "to_collision", "to_constraint")
-DEFAULT_VARIANTS = ("plain:step,nearest:step,condim1:step,foot1:step,foot1_condim1:step,nearest:fixed,"
+DEFAULT_VARIANTS = ("plain:step,nearest:step,analytic:step,analytic_condim1:step,condim1:step,foot1:step,"
+                    "foot1_condim1:step,nearest:fixed,"
                     "nearest:physics,plain:to_constraint,nearest:to_constraint,plain:to_collision,"
-                    "nearest:to_collision,slots1:step")
+                    "nearest:to_collision,analytic:to_collision,slots1:step")
 
 
 def _partial_physics(mode):
@@ -101,7 +108,8 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int, mode: str):
 
             def frame(_, xc):
                 x, c = xc
-                x = phys(model, x)
+                with analytic_sphere_box(env.config.wall_collider == "analytic"):  # chosen while tracing
+                    x = phys(model, x)
                 return x, (c + touch(x) if partial else c)
 
             return jax.lax.fori_loop(0, n_frames, frame, (d, jnp.zeros(())))

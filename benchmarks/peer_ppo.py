@@ -55,7 +55,7 @@ from benchmarks._brax import BRAX_ANT_PPO, brax_policy_fn, make_brax_env, train_
 from benchmarks._common import environment_stamp, write_result
 from cdan_jax.algo.evaluation import eval_to_dict, make_evaluate
 from cdan_jax.algo.trainer import Trainer
-from cdan_jax.config import apply_preset, parse_override
+from cdan_jax.config import ConfigError, apply_preset, parse_override
 from cdan_jax.env import mazes as mazes_lib
 
 MAZES = ("line", "corner1")
@@ -100,7 +100,10 @@ def main(argv=None):
         args.stage_steps, args.eval_episodes, args.eval_steps = 1280, 2, 30
     else:
         cfg = dataclasses.replace(cfg, num_envs=args.num_envs)
-    overrides = dict(parse_override(t) for t in args.ours_set)
+    try:
+        overrides = dict(parse_override(t, flag="--ours-set") for t in args.ours_set)
+    except ConfigError as e:  # one line, naming this benchmark's flag
+        p.error(str(e))
     fixed = sorted(set(overrides) & {"algo", "seeds", "stage_steps", "eval_episodes", "eval_steps", "num_envs"})
     if fixed:  # the benchmark sets these for both trainers alike
         p.error(f"--ours-set cannot change {', '.join(fixed)}: use the benchmark's own flags")

@@ -32,6 +32,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "algo": ALGOS,
     "task_distribution": TASK_DISTRIBUTIONS,
     "wall_mode": WALL_MODES,
+    "wall_collider": ("mjx", "analytic"),
     "activation": ("tanh", "relu", "swish", "elu"),
     "state_head": ("critic", "separate", "actor"),
     "state_loss_reduction": ("mean", "sum"),
@@ -81,6 +82,8 @@ class EnvConfig:
     foot_slots: int = _field(0, '"nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M')
     # 1 is cheaper: one constraint row per contact instead of four
     wall_condim: int = _field(3, "sphere-wall contacts: 3 with friction (the ant's), 1 frictionless")
+    wall_collider: str = _field("mjx", "sphere-wall contacts: mjx (MJX's general sphere-convex) | analytic "
+                                        "(a clamp to the box; the same contacts, cdan_jax/env/collide.py)")
     physics: PhysicsConfig = _field(PhysicsConfig(), "MJX solver settings")
     n_frames: int = _field(5, "physics steps per control step")
     episode_length: int = _field(1000, "time limit in control steps (truncation; the trainer needs >= 1); "
@@ -128,7 +131,7 @@ class EnvConfig:
 
 # EnvConfig fields that a training run sets by a flat flag or --set name (--episode-length,
 # --set healthy_reward=0); the env's other settings are set in code (TrainConfig(env=EnvConfig(...)))
-ENV_FLAGS = ("wall_mode", "episode_length", "context_random_size", "wall_rays", "progress_scale",
+ENV_FLAGS = ("wall_mode", "wall_collider", "episode_length", "context_random_size", "wall_rays", "progress_scale",
              "time_penalty", "ctrl_cost", "goal_bonus", "healthy_reward")
 
 
@@ -537,19 +540,20 @@ def type_name(name: str) -> str:
     return "comma-separated ints" if isinstance(default, tuple) else type(default).__name__
 
 
-def parse_override(text: str) -> tuple[str, Any]:
+def parse_override(text: str, flag: str = "--set") -> tuple[str, Any]:
     """``"field=value"`` -> (flat name, value typed like the setting's default); ConfigError if unknown.
 
     The names are those of `flag_fields` (``num_envs``, ``healthy_reward``; ``-`` for ``_``).
+    ``flag`` is the option the error message names (a benchmark's own ``--ours-set``, say).
     """
     name, sep, raw = text.partition("=")
     name = name.strip().replace("-", "_")
     if not sep or name not in flag_fields() or name == "preset":
-        raise ConfigError(f"--set expects FIELD=VALUE with a TrainConfig field; got {text!r}")
+        raise ConfigError(f"{flag} expects FIELD=VALUE with a TrainConfig field; got {text!r}")
     try:
         return name, parse_value(name, raw)
     except ValueError:
-        raise ConfigError(f"--set {name}: cannot read {raw!r} as {type_name(name)}") from None
+        raise ConfigError(f"{flag} {name}: cannot read {raw!r} as {type_name(name)}") from None
 
 
 def apply_preset(name: str, base: TrainConfig | None = None) -> TrainConfig:

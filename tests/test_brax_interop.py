@@ -110,3 +110,12 @@ def test_peer_benchmark_refuses_overrides_it_sets_for_both(capsys):
     with pytest.raises(SystemExit):
         peer_ppo.main(["--compile-cache", "", "--ours-set", "lr_decay=false", "--ours-set", "algo=de"])
     assert "--ours-set cannot change algo" in capsys.readouterr().err
+
+
+def test_peer_benchmark_names_its_flag_for_an_unknown_field(capsys):
+    from benchmarks import peer_ppo
+
+    with pytest.raises(SystemExit):
+        peer_ppo.main(["--compile-cache", "", "--ours-set", "no_such_field=1"])
+    err = capsys.readouterr().err
+    assert "--ours-set expects FIELD=VALUE" in err and "Traceback" not in err

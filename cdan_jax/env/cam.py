@@ -41,6 +41,7 @@ from mujoco import mjx
 from cdan_jax.env import distance as distance_lib
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.config import EnvConfig  # the env's settings live with the trainer's (one source)
+from cdan_jax.env.collide import analytic_sphere_box
 from cdan_jax.env.scene import PARK_Z, Scene, build_scene
 
 PROPRIO_SIZE = 27  # qpos[2:] (13) + qvel (14): the standard Ant numbers MJX provides
@@ -307,7 +308,8 @@ class ContinualAntMaze(Env):
                          else state.info["distance"])
         action = jnp.clip(action, -1.0, 1.0)
         data = data0.replace(ctrl=action)
-        data = jax.lax.fori_loop(0, cfg.n_frames, lambda _, d: mjx.step(model, d), data)
+        with analytic_sphere_box(cfg.wall_collider == "analytic"):  # MJX picks its collider while tracing
+            data = jax.lax.fori_loop(0, cfg.n_frames, lambda _, d: mjx.step(model, d), data)
         if cfg.contact_cost > 0:
             data = mjx.rne_postconstraint(model, data)
         nan = jnp.any(jnp.isnan(data.qpos)) | jnp.any(jnp.isnan(data.qvel))

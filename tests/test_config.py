@@ -87,8 +87,10 @@ OLD_FLAT_CONFIG = {
 
 def test_old_flat_config_json_loads_into_the_nested_env():
     cfg = TrainConfig.from_dict(OLD_FLAT_CONFIG)
-    # the env the old trainer built: EnvConfig with those nine fields copied, defaults elsewhere
-    old_env = {k: OLD_FLAT_CONFIG[k] for k in ENV_FLAGS}
+    # the env the old trainer built: EnvConfig with its nine flat env fields copied, defaults
+    # elsewhere (fields added to ENV_FLAGS since, such as wall_collider, take their defaults)
+    old_env = {k: OLD_FLAT_CONFIG[k] for k in ENV_FLAGS if k in OLD_FLAT_CONFIG}
+    assert len(old_env) == 9
     assert cfg.env == EnvConfig(**old_env, auto_reset=True)
     assert cfg == apply_preset("smoke").replace(episode_length=120, wall_rays=3, healthy_reward=0.5)
     assert cfg.hidden_sizes == (32, 32) and cfg.seeds == (0,)

@@ -21,6 +21,13 @@ Both are inactive unless the pair has a margin, and the scene's walls have none.
 ``analytic_sphere_box()`` swaps the collider in MJX's table for the duration of a trace. MJX looks
 the function up while it traces ``mjx.step``, so the program compiled inside the ``with`` keeps
 it, and MJX's table is restored on exit: other MJX models in the process are not affected.
+The table is MJX's private ``mujoco.mjx._src.collision_driver._COLLISION_FUNC``, so it is imported
+only when the option is on: a later MJX that moves it fails the analytic option with a clear
+error, and never the default (``wall_collider="mjx"``).
+
+Measured (``benchmarks/results/issue13_h200/env_profile_analytic.json``, one H200, 16384 envs):
+the collision phase 1.13x faster, the whole control step 1.03x (0.634x the plain ant against
+0.617x). Small, so it stays an option, not the default.
 """
 
 from __future__ import annotations
@@ -29,11 +36,7 @@ import contextlib
 
 import jax
 import jax.numpy as jnp
-from mujoco.mjx._src import collision_driver
-from mujoco.mjx._src import math as mjx_math
-from mujoco.mjx._src.types import GeomType
 
-_KEY = (GeomType.SPHERE, GeomType.BOX)
 _EPS = 1e-9
 
 
@@ -72,6 +75,8 @@ def sphere_box_contact(
 
 def sphere_box(m, d, key, geom: jax.Array):
     """MJX collider signature: (model, data, FunctionKey, geom [npair, 2]) -> (dist, pos, frame)."""
+    from mujoco.mjx._src import math as mjx_math
+
     del key
     g1, g2 = geom.T  # MJX orders a pair by geom type: the sphere first
     dist, pos, n = jax.vmap(sphere_box_contact)(
@@ -85,11 +90,22 @@ sphere_box.ncon = 1  # what collision_driver reads to size the contact arrays
 @contextlib.contextmanager
 def analytic_sphere_box(enabled: bool = True):
     """While active (and ``enabled``), MJX traces sphere-box pairs with ``sphere_box``."""
-    table = collision_driver._COLLISION_FUNC
-    old = table[_KEY]
-    if enabled:
-        table[_KEY] = sphere_box
+    if not enabled:
+        yield
+        return
+    try:
+        from mujoco.mjx._src import collision_driver
+        from mujoco.mjx._src.types import GeomType
+
+        table = collision_driver._COLLISION_FUNC
+        key = (GeomType.SPHERE, GeomType.BOX)
+        old = table[key]
+    except (ImportError, AttributeError, KeyError) as e:
+        raise RuntimeError(f"wall_collider='analytic' needs MJX's collider table "
+                           f"(mujoco.mjx._src.collision_driver._COLLISION_FUNC), which this mujoco-mjx "
+                           f"lacks ({e}); use wall_collider='mjx'") from e
+    table[key] = sphere_box
     try:
         yield
     finally:
-        table[_KEY] = old
+        table[key] = old

@@ -42,6 +42,17 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "disc_loss": ("per_step", "window"),
     "sc_loss": ("hidden_l2", "soft_label"),
     "sc_replace": ("ended", "beaten"),
+    "sc_imitation_scope": ("past_stages", "all"),
+    "memory_eviction": ("random", "ring"),
+}
+
+
+# TrainConfig fields whose default changed the trainer's behaviour when they were added: a saved
+# config.json without them reloads (resume, report, Table 1's --collect) with the value that
+# reproduces the run that wrote it, not today's default.
+LEGACY_DEFAULTS: dict[str, Any] = {
+    "sc_imitation_scope": "all",  # self-imitation used every replayed window before the field
+    "memory_eviction": "ring",  # the memory overwrote its oldest window before the field
 }
 
 
@@ -212,6 +223,8 @@ class TrainConfig:
     buffer_capacity: int = _field(10_000, "ring-buffer capacity in windows (authors 10000)")
     replay_batch: int = _field(64, "stored windows replayed per iteration (authors 64)")
     buffer_insert: int = _field(256, "windows inserted into the buffer per iteration")
+    memory_eviction: str = _field("random", "where a new window goes once the memory is full: random (over a "
+                                            "uniformly random slot, the authors' EpiMemory) | ring (over the oldest)")
     sc_loss: str = _field("hidden_l2", "self-correction: L2 between D's LSTM states on the stored real "
                                        "window and the new predicted one (authors' code) or the paper's "
                                        "soft-label eq. 5 (soft_label, minimax)")
@@ -227,6 +240,10 @@ class TrainConfig:
                                       "stored actions where its stored return beats the new rollout's (eq. 5's "
                                       "condition) (0 = off; needs the memory: --algo sc or de+sc)")
     sc_imitation_steps: int = _field(4, "actor steps on the self-imitation loss per iteration (PPO's Adam)")
+    # "all" collapsed on the GPU (results/cdan_probes, 2026-12-16 fourth): stage 1's memory holds the
+    # untrained policy's windows, and imitating them kept the actor from learning to walk
+    sc_imitation_scope: str = _field("past_stages", "memory windows self-imitation may use: past_stages (stored "
+                                                   "before this stage began: nothing in stage 1) | all")
     # --- evaluation, logging, checkpoints
     eval_episodes: int = _field(50, "evaluation episodes per maze at each stage end (paper 50)")
     eval_sampled: bool = _field(True, "also evaluate with sampled actions (the authors' evaluation) beside "
@@ -338,8 +355,12 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         """The inverse of `to_dict` (JSON lists back to tuples). A config.json written before the env
-        settings were nested holds them as flat top-level keys: those move into ``env``."""
+        settings were nested holds them as flat top-level keys: those move into ``env``. A field
+        added since a run was written takes ``LEGACY_DEFAULTS``' value where it has one (the
+        behaviour that run had), else its default."""
         d = dict(d)
+        for name, value in LEGACY_DEFAULTS.items():  # a run written before the field existed
+            d.setdefault(name, value)
         env_names = {f.name for f in dataclasses.fields(EnvConfig)}
         flat = [k for k in d if k in env_names]
         if flat:

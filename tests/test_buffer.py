@@ -9,6 +9,7 @@ from cdan_jax.algo.buffer import (
     Window,
     buffer_init,
     buffer_insert,
+    buffer_insert_random,
     buffer_replace,
     buffer_sample,
     discounted_return,
@@ -76,6 +77,7 @@ def assert_slots(buf, expected_ids):
 
 
 insert = jax.jit(buffer_insert)
+insert_random = jax.jit(buffer_insert_random)
 replace = jax.jit(buffer_replace)
 sample = jax.jit(buffer_sample, static_argnums=2)
 
@@ -241,3 +243,55 @@ def test_small_capacities(capacity):
         want[k % capacity] = k
     assert_slots(buf, want)
     assert int(buf.size) == capacity and int(buf.insert_pos) == 9 % capacity
+
+
+# ---------------------------------------------------------------------- random eviction (the authors')
+def _ids(buf):
+    return [int(i) for i in np.asarray(buf.data.window_id)]
+
+
+def test_random_eviction_fills_like_the_ring_then_overwrites_random_slots():
+    key = jax.random.PRNGKey(0)
+    buf = buffer_init(example_window(), 6)
+    # not full: consecutive slots in batch order, invalid ones skipped (as the ring)
+    buf = insert_random(buf, make_windows([0, 1, 2, 3]), key, jnp.array([True, False, True, True]))
+    assert_slots(buf, [0, 2, 3, None, None, None])
+    assert int(buf.size) == 3 and int(buf.insert_pos) == 3
+    # crossing full: 3 free slots take 10, 11, 12; 13 and 14 overwrite two distinct slots of 0, 2, 3
+    buf = insert_random(buf, make_windows([10, 11, 12, 13, 14]), jax.random.PRNGKey(1))
+    ids = _ids(buf)
+    assert ids[3:] == [10, 11, 12] and int(buf.size) == 6 and int(buf.insert_pos) == 0
+    assert sorted(ids[:3]).count(13) == 1 and ids[:3].count(14) == 1
+    kept = [i for i in ids[:3] if i not in (13, 14)]
+    assert len(kept) == 1 and kept[0] in (0, 2, 3)
+    # every field moved with its id: slot k holds window ids[k] everywhere
+    assert_slots(buf, ids)
+    # full: exactly the batch's valid windows land, once each, over distinct slots
+    before = ids
+    buf = insert_random(buf, make_windows([20, 21, 22]), jax.random.PRNGKey(2), jnp.array([True, False, True]))
+    after = _ids(buf)
+    assert after.count(20) == 1 and after.count(21) == 0 and after.count(22) == 1
+    assert sum(a != b for a, b in zip(after, before)) == 2
+    assert_slots(buf, after)
+
+
+def test_random_eviction_is_uniform_and_keeps_old_windows_past_capacity():
+    """Over many keys each slot is the victim equally often; and after `capacity` further inserts
+    the ring keeps none of the first windows while random eviction keeps about (1 - 1/cap)^cap."""
+    cap = 8
+    full = insert(buffer_init(example_window(), cap), make_windows(list(range(cap))))
+    hits = np.zeros(cap)
+    for k in range(400):
+        b = insert_random(full, make_windows([100]), jax.random.PRNGKey(k))
+        hits[_ids(b).index(100)] += 1
+    assert hits.min() > 400 / cap * 0.5 and hits.max() < 400 / cap * 1.5, hits
+    survivors = []
+    for seed in range(40):
+        b, ring = full, full
+        for t in range(cap):
+            b = insert_random(b, make_windows([100 + t]), jax.random.PRNGKey(1000 * seed + t))
+            ring = insert(ring, make_windows([100 + t]))
+        survivors.append(sum(i < cap for i in _ids(b)))
+        assert all(i >= 100 for i in _ids(ring))
+    expected = cap * (1 - 1 / cap) ** cap  # 2.75
+    assert abs(np.mean(survivors) - expected) < 0.6, (np.mean(survivors), expected)

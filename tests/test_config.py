@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import train as train_cli
-from cdan_jax.config import (CHOICES, ENV_FLAGS, RANGES, ConfigError, EnvConfig, TrainConfig, apply_preset,
+from cdan_jax.config import (CHOICES, ENV_FLAGS, LEGACY_DEFAULTS, RANGES, ConfigError, EnvConfig, TrainConfig, apply_preset,
                              flag_fields, parse_override)
 from cdan_jax.run import table1
 
@@ -92,7 +92,8 @@ def test_old_flat_config_json_loads_into_the_nested_env():
     old_env = {k: OLD_FLAT_CONFIG[k] for k in ENV_FLAGS if k in OLD_FLAT_CONFIG}
     assert len(old_env) == 9
     assert cfg.env == EnvConfig(**old_env, auto_reset=True)
-    assert cfg == apply_preset("smoke").replace(episode_length=120, wall_rays=3, healthy_reward=0.5)
+    assert cfg == apply_preset("smoke").replace(episode_length=120, wall_rays=3, healthy_reward=0.5,
+                                                **LEGACY_DEFAULTS)
     assert cfg.hidden_sizes == (32, 32) and cfg.seeds == (0,)
     # written back nested, it reads the same
     assert TrainConfig.from_dict(json.loads(cfg.to_json())) == cfg
@@ -177,3 +178,16 @@ def test_import_turns_off_the_xla_cpu_scheduler_that_hung_unless_xla_flags_names
     out = subprocess.run([sys.executable, "-c", "import os, cdan_jax; print(os.environ['XLA_FLAGS'])"],
                          env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert out == expected
+
+
+def test_a_saved_config_without_later_fields_keeps_its_behaviour():
+    """`LEGACY_DEFAULTS`: a config.json written before `memory_eviction` / `sc_imitation_scope`
+    existed reloads with the values its run had, while a new config gets today's defaults."""
+    fresh = apply_preset("gpu")
+    assert (fresh.memory_eviction, fresh.sc_imitation_scope) == ("random", "past_stages")
+    old = fresh.to_dict()
+    del old["memory_eviction"], old["sc_imitation_scope"]
+    cfg = TrainConfig.from_dict(old)
+    assert (cfg.memory_eviction, cfg.sc_imitation_scope) == ("ring", "all")
+    assert cfg.replace(memory_eviction="random", sc_imitation_scope="past_stages") == fresh
+    assert TrainConfig.from_dict(fresh.to_dict()) == fresh  # written today: read back as written

@@ -226,7 +226,8 @@ def test_self_imitation_update_moves_the_actor_alone(sc_run):
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     r_batch = ReplayBatch(obs=None, mask=None, stored_real=None, stored_mask=jnp.ones((R, L)),
                           better=jnp.array([True, False, True, False]), valid=jnp.ones(R, bool),
-                          stored_obs=jax.random.normal(k1, (R, L, O)), stored_actions=jax.random.normal(k2, (R, L, A)))
+                          stored_obs=jax.random.normal(k1, (R, L, O)), stored_actions=jax.random.normal(k2, (R, L, A)),
+                          imitate=jnp.array([True, False, True, False]))
     stage = tr.stage_data(1).replace(sc_imitation=jnp.float32(1.0))
     update = jax.jit(tr.self_imitation_update)
 
@@ -250,7 +251,7 @@ def test_self_imitation_update_moves_the_actor_alone(sc_run):
             np.testing.assert_array_equal(new, old)
             value_leaves += 1
     assert value_leaves >= 4  # Adam's mu and nu of the critic's kernels and biases
-    none = r_batch.replace(better=jnp.zeros(R, bool))
+    none = r_batch.replace(imitate=jnp.zeros(R, bool))
     params0, opt0, _ = update(seed0.params, seed0.opt_state, none, stage)
     for a, b in zip(jax.tree.leaves((params0, opt0)), jax.tree.leaves((seed0.params, seed0.opt_state))):
         np.testing.assert_array_equal(a, b)
@@ -260,13 +261,37 @@ def test_self_imitation_update_moves_the_actor_alone(sc_run):
 @pytest.mark.parametrize("algo, extra", [("de", {}), ("sc", {"sc_imitation": 0.5})])
 def test_ablation_modes_run(curriculum, algo, extra):
     tr = Trainer(tiny(curriculum, algo=algo, **extra))
-    ts, m = tr.run_chunk(tr.init(), tr.stage_data(1))
+    ts = tr.init()
+    if extra:  # stage 1 first: with the default scope (past_stages) there is nothing to imitate
+        for it in range(tr.config.iterations_per_stage):
+            ts, m0 = tr.run_chunk(ts, tr.stage_data(0, it))
+            m0 = jax.device_get(m0)
+            assert (m0["sc/imitation_windows"] == 0).all() and (m0["sc/buffer_size"] > 0).all()
+        # the stage boundary StageData names is the trainer's own window counter after stage 1
+        np.testing.assert_array_equal(np.asarray(ts.window_counter), int(tr.stage_data(1).first_window_id))
+        assert int(tr.stage_data(2).first_window_id) == 2 * int(tr.stage_data(1).first_window_id) > 0
+    ts, m = tr.run_chunk(ts, tr.stage_data(1))
     m = jax.device_get(m)
     assert np.isfinite(m["ppo/total_loss"]).all() and np.isfinite(m["disc/disc_loss"]).all()
     assert ("sc/rate" in m) == (algo == "sc")
     assert ("sc/imitation_nll" in m) == ("sc_imitation" in extra)
     if extra:
         assert np.isfinite(m["sc/imitation_nll"]).all() and np.isfinite(m["sc/imitation_grad_norm"]).all()
+
+
+def test_imitation_mask_scopes():
+    """Self-imitation's window choice: `better`, and with past_stages only ids before the stage's first."""
+    from cdan_jax.algo.self_correction import imitation_mask
+
+    better = jnp.array([True, True, False, True, True])
+    ids = jnp.array([0, 99, 5, 100, 250], jnp.int32)
+    np.testing.assert_array_equal(imitation_mask(better, ids, jnp.int32(100), "all"), better)
+    np.testing.assert_array_equal(imitation_mask(better, ids, jnp.int32(100), "past_stages"),
+                                  [True, True, False, False, False])
+    # stage 1 (first id 0): nothing was stored before it
+    assert not imitation_mask(better, ids, jnp.int32(0), "past_stages").any()
+    with pytest.raises(ValueError, match="scope"):
+        imitation_mask(better, ids, jnp.int32(0), "recent")
 
 
 # ---------------------------------------------------------------------- end to end + resume

@@ -83,7 +83,8 @@ KEEP = ("sc/rate", "sc/replaced", "sc/buffer_size", "sc/new_return", "sc/stored_
 
 def config(num_envs: int, iterations: int, curriculum: Path, variant):
     sc_loss, sc_replace = variant[:2]
-    extra = {"sc_imitation": IMITATION_WEIGHTS[0]} if variant == IMITATION else {}
+    # scope "all": the probe was run (sc_variants_cpu.json) before "past_stages" became the default
+    extra = {"sc_imitation": IMITATION_WEIGHTS[0], "sc_imitation_scope": "all"} if variant == IMITATION else {}
     return gpu_preset_at(num_envs, algo="sc", curriculum=str(curriculum), sc_loss=sc_loss, sc_replace=sc_replace,
                          **extra,
                          stage_steps=num_envs * apply_preset("gpu").unroll_length * 2 * iterations,

@@ -173,6 +173,50 @@ def buffer_insert(
     )
 
 
+EVICTIONS = ("random", "ring")
+
+
+def buffer_insert_random(buf: WindowBuffer, windows: Window, key: jax.Array,
+                         valid: jax.Array | None = None) -> WindowBuffer:
+    """Insertion with random eviction, the authors' self-correction memory (``EpiMemory.set`` in
+    ``cppo2/memory.py``): while the buffer has free slots, valid windows fill them in batch order
+    (as :func:`buffer_insert`); once it is full, each further valid window overwrites a uniformly
+    random slot. A window so survives ``n`` later inserts with probability ``(1 - 1/capacity)^n``
+    instead of the ring's cliff at ``capacity``, so a memory of the earlier stages outlives a stage.
+
+    One batch's victims are distinct and among the slots filled before the call (a batch never
+    overwrites itself, and no two rows scatter to one slot). Inserting one by one could, with
+    probability about ``N / capacity``, hit one slot twice; the difference is that small.
+
+    Args:
+        buf: the buffer.
+        windows: a :class:`Window` with leading ``[N]``.
+        key: PRNG key for the victims.
+        valid: ``[N]`` bool, or None for all valid.
+
+    Returns:
+        The updated buffer; ``size = min(size + n_valid, capacity)``, ``insert_pos = size % capacity``.
+    """
+    cap = buf.capacity
+    n = jax.tree_util.tree_leaves(windows)[0].shape[0]
+    valid = jnp.ones((n,), bool) if valid is None else valid.astype(bool)
+    rank = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    n_valid = jnp.sum(valid.astype(jnp.int32))
+    free = cap - buf.size
+    # a uniformly random order of the slots filled before this call (the free ones sort last)
+    u = jnp.where(jnp.arange(cap) < buf.size, jax.random.uniform(key, (cap,)), 2.0)
+    victims = jnp.argsort(u).astype(jnp.int32)
+    j = rank - free  # 0-based among the windows that find no free slot
+    slots = jnp.where(rank < free, buf.size + rank, victims[jnp.clip(j, 0, cap - 1)])
+    ok = valid & ((rank < free) | (j < buf.size))  # more than the filled slots: the rest are dropped
+    slots = jnp.where(ok, slots, cap).astype(jnp.int32)
+    data = jax.tree_util.tree_map(
+        lambda d, w: d.at[slots].set(w.astype(d.dtype), mode="drop"), buf.data, windows
+    )
+    size = jnp.minimum(buf.size + n_valid, cap).astype(jnp.int32)
+    return buf.replace(data=data, insert_pos=(size % cap).astype(jnp.int32), size=size)
+
+
 def buffer_sample(
     buf: WindowBuffer, key: jax.Array, batch_size: int
 ) -> tuple[jax.Array, Window, jax.Array]:

@@ -100,6 +100,22 @@ def replayed_windows(replay: Replay, windows: Transition, state_size: int, gamma
     return make_windows(starts, windows, state_size, gamma, replay.stored.window_id)
 
 
+def imitation_mask(better: jax.Array, stored_ids: jax.Array, first_window_id: jax.Array, scope: str) -> jax.Array:
+    """Which replayed windows self-imitation learns from -> [R] bool.
+
+    Args:
+      better: [R] bool, the stored return beats the new rollout's (eq. 5's condition).
+      stored_ids: [R] int32, the stored windows' ids (a replaced window keeps its start's id).
+      first_window_id: [] int32, the first id stored in this stage (`StageData.first_window_id`).
+      scope: "all" | "past_stages" (only windows stored before this stage: stage 1 imitates none).
+    """
+    if scope == "all":
+        return better
+    if scope != "past_stages":
+        raise ValueError(f"unknown self-imitation scope {scope!r}")
+    return better & (stored_ids < first_window_id)
+
+
 def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rule: str) -> jax.Array:
     """Which replayed memory windows the new rollout replaces -> [R] bool.
 
@@ -119,7 +135,8 @@ def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rul
 
 
 def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buffer_lib.Window,
-                  replayed_done: jax.Array, better: jax.Array, fresh: buffer_lib.Window, rule: str):
+                  replayed_done: jax.Array, better: jax.Array, fresh: buffer_lib.Window, rule: str,
+                  eviction: str = "ring", key: jax.Array | None = None):
     """Replaces the stored windows the new rollout beat, then inserts ``fresh`` -> (buffer, metrics).
 
     Args:
@@ -129,10 +146,18 @@ def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buf
       better: [R] bool, the stored return beats the new one.
       fresh: [N] new windows of the training envs, ids already assigned.
       rule: `memory_replacement`'s rule (``TrainConfig.sc_replace``).
+      eviction: where ``fresh`` goes once the memory is full (``TrainConfig.memory_eviction``):
+        "ring" (over the oldest) | "random" (over a random slot, the authors' ``EpiMemory``).
+      key: PRNG key of the random eviction.
     """
     replaced = memory_replacement(better, replay.valid, replayed_done, rule)
     buffer = buffer_lib.buffer_replace(buffer, replay.slots, replayed, replaced)
-    buffer = buffer_lib.buffer_insert(buffer, fresh)
+    if eviction == "ring":
+        buffer = buffer_lib.buffer_insert(buffer, fresh)
+    elif eviction == "random":
+        buffer = buffer_lib.buffer_insert_random(buffer, fresh, key)
+    else:
+        raise ValueError(f"unknown memory eviction {eviction!r}")
     return buffer, {
         "sc/rate": jnp.sum(better) / jnp.maximum(jnp.sum(replay.valid), 1),
         "sc/replaced": jnp.sum(replaced).astype(jnp.float32),

@@ -70,6 +70,9 @@ class StageData:
     sc_weight: jax.Array
     sc_disc_weight: jax.Array
     sc_imitation: jax.Array
+    # [] int32: memory windows with a smaller id were stored before this stage began
+    # (ids count buffer_insert per iteration from 0; self-imitation's "past_stages" scope)
+    first_window_id: jax.Array
 
 
 @flax.struct.dataclass
@@ -113,6 +116,7 @@ class ReplayBatch:
     # self-imitation only (sc_imitation > 0), else None: the stored window's observations and actions
     stored_obs: Any = None  # [R, L, O] normalised
     stored_actions: Any = None  # [R, L, A]
+    imitate: Any = None  # [R] bool: `better`, and the window is in `sc_imitation_scope`
 
 
 def stage_weights(num_mazes: int, stage: int, distribution: str, mix_weight: float = 0.5) -> np.ndarray:
@@ -268,6 +272,7 @@ class Trainer:
             sc_weight=jnp.float32(cfg.sc_weight),
             sc_disc_weight=jnp.float32(cfg.sc_disc_weight),
             sc_imitation=jnp.float32(cfg.sc_imitation),
+            first_window_id=jnp.int32(stage * cfg.iterations_per_stage * cfg.buffer_insert),
         )
 
     def init(self, seeds: Sequence[int] | None = None) -> TrainState:
@@ -419,7 +424,7 @@ class Trainer:
         r_batch = None
         if R:
             rep_windows = jax.tree.map(lambda x: x[B:], windows)
-            replayed, r_batch = self._replay_batch(ts, replay, rep_windows)
+            replayed, r_batch = self._replay_batch(ts, replay, rep_windows, stage)
             if cfg.sc_imitation != 0:
                 params, opt_state, m = self.self_imitation_update(params, opt_state, r_batch, stage)
                 metrics.update(m)
@@ -436,8 +441,12 @@ class Trainer:
                 sc_lib.env_starts(start, ins), jax.tree.map(lambda x: x[ins], train_windows), self.state_size,
                 cfg.gamma, counter + jnp.arange(cfg.buffer_insert, dtype=jnp.int32))
             buf, m = sc_lib.update_memory(buf, replay, replayed, rep_windows.done, r_batch.better, fresh,
-                                          cfg.sc_replace)
+                                          cfg.sc_replace, cfg.memory_eviction, jax.random.fold_in(k_ins, 1))
             metrics.update(m)
+            # how much of the memory was stored before this stage: what it can still correct towards
+            filled = jnp.arange(buf.capacity) < buf.size
+            metrics["sc/past_stage_share"] = jnp.sum(filled & (buf.data.window_id < stage.first_window_id)) \
+                / jnp.maximum(buf.size, 1)
             counter = counter + cfg.buffer_insert
 
         ep_return, m = rollout_lib.episode_metrics(train, ts.episode_return)
@@ -483,7 +492,7 @@ class Trainer:
                     adv=advantages, ret=returns, target=next_obs_n[..., : self.state_size])
         return data, metrics
 
-    def _replay_batch(self, ts: TrainState, replay: sc_lib.Replay, rep_windows: Transition):
+    def _replay_batch(self, ts: TrainState, replay: sc_lib.Replay, rep_windows: Transition, stage: StageData):
         """The replay envs' rollout [R, L] -> (its memory windows, self-correction's `ReplayBatch`)."""
         replayed = sc_lib.replayed_windows(replay, rep_windows, self.state_size, self.config.gamma)
         better = cdan_losses.self_correction_mask(
@@ -491,7 +500,10 @@ class Trainer:
         imitation = {}
         if self.config.sc_imitation != 0:
             stored_obs = sc_lib.stored_observations(rep_windows.obs[:, 0], replay.stored)
-            imitation = dict(stored_obs=self._normalize(ts.obs_stats, stored_obs), stored_actions=replay.stored.actions)
+            imitate = sc_lib.imitation_mask(better, replay.stored.window_id, stage.first_window_id,
+                                            self.config.sc_imitation_scope)
+            imitation = dict(stored_obs=self._normalize(ts.obs_stats, stored_obs), stored_actions=replay.stored.actions,
+                             imitate=imitate)
         return replayed, ReplayBatch(
             obs=self._normalize(ts.obs_stats, rep_windows.obs), mask=replayed.mask,
             stored_real=self._normalize_states(ts.obs_stats, replay.stored.real_states),
@@ -536,18 +548,19 @@ class Trainer:
 
     def self_imitation_update(self, params, opt_state, r_batch: ReplayBatch, stage: StageData):
         """Beyond the paper (self-imitation): ``sc_imitation_steps`` steps of the actor alone, with
-        PPO's Adam, on `cdan_losses.self_imitation_loss` over the replayed windows [R, L] where the
-        stored return beats the new one. Unlike eq. 5 through the state head, this acts on the
+        PPO's Adam, on `cdan_losses.self_imitation_loss` over the replayed windows [R, L] of
+        ``r_batch.imitate``: the stored return beats the new one, and (scope ``past_stages``) the
+        window was stored before this stage. Unlike eq. 5 through the state head, this acts on the
         policy directly. An iteration with no such window takes no step. -> (params, opt_state, metrics)."""
         net = self.networks
 
         def loss(p):
             out = net.policy_apply(p["policy"], r_batch.stored_obs)
             log_probs = gaussian_log_prob(out.mean, out.log_std, r_batch.stored_actions)  # [R, L]
-            nll, metrics = cdan_losses.self_imitation_loss(log_probs, r_batch.stored_mask, r_batch.better)
+            nll, metrics = cdan_losses.self_imitation_loss(log_probs, r_batch.stored_mask, r_batch.imitate)
             return stage.sc_imitation * nll, metrics
 
-        any_better = jnp.any(r_batch.better)
+        any_better = jnp.any(r_batch.imitate)
 
         def step(carry, _):
             grads, metrics = jax.grad(loss, has_aux=True)(carry[0])

@@ -47,7 +47,7 @@ def test_update_memory_replaces_beaten_windows_then_inserts_fresh_ones(rule, rep
     # slot 3 (id 4): the stored window beats the new one -> kept; slot 1: invalid -> untouched
     better = jnp.array([False, False, True, False])
     np.testing.assert_array_equal(memory_replacement(better, replay.valid, done, rule), replaced)
-    buf, m = update_memory(buf, replay, replayed, done, better, windows([201, 202]), rule)
+    buf, m = update_memory(buf, replay, replayed, done, better, windows([201, 202]), rule, eviction="ring")
     kept = {2: 103 if replaced[0] else 3, 0: 101 if replaced[1] else 1}
     assert_rows(buf, [kept[0], 2, kept[2], 4, 201, 202])
     assert int(buf.size) == 6 and int(buf.insert_pos) == 0

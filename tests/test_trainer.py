@@ -114,7 +114,7 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     new = batch.replace(discounted_return=new_ret, window_id=jnp.arange(4, dtype=jnp.int32) + 100)
     replay = Replay(slots=jnp.arange(4), stored=batch, valid=valid, env_state=None)
     buf, m_sc = update_memory(buf, replay, new, jnp.zeros((4, L)), better, jax.tree.map(lambda x: x[:0], batch),
-                              "beaten")
+                              "beaten", eviction="ring")
     assert float(m_sc["sc/replaced"]) == 2
     np.testing.assert_array_equal(buf.data.window_id, [0, 101, 102, 3])
     np.testing.assert_allclose(buf.data.discounted_return, [5.0, 2.0, 3.0, 2.0])
@@ -267,6 +267,7 @@ def test_ablation_modes_run(curriculum, algo, extra):
             ts, m0 = tr.run_chunk(ts, tr.stage_data(0, it))
             m0 = jax.device_get(m0)
             assert (m0["sc/imitation_windows"] == 0).all() and (m0["sc/buffer_size"] > 0).all()
+            assert (m0["sc/past_stage_share"] == 0).all()
         # the stage boundary StageData names is the trainer's own window counter after stage 1
         np.testing.assert_array_equal(np.asarray(ts.window_counter), int(tr.stage_data(1).first_window_id))
         assert int(tr.stage_data(2).first_window_id) == 2 * int(tr.stage_data(1).first_window_id) > 0
@@ -277,6 +278,8 @@ def test_ablation_modes_run(curriculum, algo, extra):
     assert ("sc/imitation_nll" in m) == ("sc_imitation" in extra)
     if extra:
         assert np.isfinite(m["sc/imitation_nll"]).all() and np.isfinite(m["sc/imitation_grad_norm"]).all()
+        # 2 iterations x 4 windows stored in stage 1, then 4 more: 8 of the 12 are from before stage 2
+        np.testing.assert_allclose(m["sc/past_stage_share"], 8 / 12)
 
 
 def test_imitation_mask_scopes():

@@ -136,7 +136,7 @@ def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rul
 
 def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buffer_lib.Window,
                   replayed_done: jax.Array, better: jax.Array, fresh: buffer_lib.Window, rule: str,
-                  eviction: str = "ring", key: jax.Array | None = None):
+                  *, eviction: str, key: jax.Array | None = None):
     """Replaces the stored windows the new rollout beat, then inserts ``fresh`` -> (buffer, metrics).
 
     Args:
@@ -148,7 +148,7 @@ def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buf
       rule: `memory_replacement`'s rule (``TrainConfig.sc_replace``).
       eviction: where ``fresh`` goes once the memory is full (``TrainConfig.memory_eviction``):
         "ring" (over the oldest) | "random" (over a random slot, the authors' ``EpiMemory``).
-      key: PRNG key of the random eviction.
+      key: PRNG key of the random eviction (unused by the ring).
     """
     replaced = memory_replacement(better, replay.valid, replayed_done, rule)
     buffer = buffer_lib.buffer_replace(buffer, replay.slots, replayed, replaced)

@@ -441,7 +441,8 @@ class Trainer:
                 sc_lib.env_starts(start, ins), jax.tree.map(lambda x: x[ins], train_windows), self.state_size,
                 cfg.gamma, counter + jnp.arange(cfg.buffer_insert, dtype=jnp.int32))
             buf, m = sc_lib.update_memory(buf, replay, replayed, rep_windows.done, r_batch.better, fresh,
-                                          cfg.sc_replace, cfg.memory_eviction, jax.random.fold_in(k_ins, 1))
+                                          cfg.sc_replace, eviction=cfg.memory_eviction,
+                                          key=jax.random.fold_in(k_ins, 1))
             metrics.update(m)
             # how much of the memory was stored before this stage: what it can still correct towards
             filled = jnp.arange(buf.capacity) < buf.size

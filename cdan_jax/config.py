@@ -220,7 +220,7 @@ class TrainConfig:
     sc_weight: float = _field(0.0033, "policy-side weight of self-correction (eq. 5; authors 0.0033)")
     # the discriminator maximises the soft cross-entropy
     sc_disc_weight: float = _field(0.0033, "discriminator-side weight of self-correction")
-    buffer_capacity: int = _field(10_000, "ring-buffer capacity in windows (authors 10000)")
+    buffer_capacity: int = _field(10_000, "memory capacity in windows (authors 10000)")
     replay_batch: int = _field(64, "stored windows replayed per iteration (authors 64)")
     buffer_insert: int = _field(256, "windows inserted into the buffer per iteration")
     memory_eviction: str = _field("random", "where a new window goes once the memory is full: random (over a "

@@ -1,9 +1,11 @@
-"""Device-resident ring buffer of trajectory windows (the self-correction memory M).
+"""Device-resident buffer of trajectory windows (the self-correction memory M).
 
 The memory of the paper (Algorithm 1, ``M <- M u {tau}``) holds fixed-length windows of
 experience together with the physics state at the window's first step, so that a second set of
 envs can be reset to exactly that state and the current policy rolled out from it (the
 authors' code, ``cppo2/memory.py``: 10000 windows, 100 steps each, 64 sampled per update).
+It fills from slot 0; once full, :func:`buffer_insert` overwrites the oldest window (a ring) and
+:func:`buffer_insert_random` a random one (the authors' ``EpiMemory``; ``memory_eviction``).
 
 Everything here is a pure function of pytrees with static shapes: no host syncs, no Python
 branching on array values, so every function can be called inside the trainer's jitted update.

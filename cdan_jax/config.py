@@ -27,6 +27,7 @@ from typing import Any
 ALGOS = ("baseline", "de", "sc", "de+sc")
 TASK_DISTRIBUTIONS = ("current", "seen", "mix")
 WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/env/scene.py
+MEMORY_EVICTIONS = ("random", "ring")  # see cdan_jax/algo/buffer.py
 # string fields with a fixed set of values (validated in TrainConfig.validate)
 CHOICES: dict[str, tuple[str, ...]] = {
     "algo": ALGOS,
@@ -43,7 +44,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "sc_loss": ("hidden_l2", "soft_label"),
     "sc_replace": ("ended", "beaten"),
     "sc_imitation_scope": ("past_stages", "all"),
-    "memory_eviction": ("random", "ring"),
+    "memory_eviction": MEMORY_EVICTIONS,
 }
 
 

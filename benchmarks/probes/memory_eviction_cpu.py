@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cdan_jax.algo import buffer as buffer_lib
-from cdan_jax.config import apply_preset
+from cdan_jax.config import MEMORY_EVICTIONS, apply_preset
 
 
 def id_windows(ids: jax.Array) -> buffer_lib.Window:
@@ -52,12 +52,9 @@ def simulate(eviction: str, capacity: int, per_iter: int, iters_per_stage: int, 
         key, k = jax.random.split(key)
         ids = t * per_iter + jnp.arange(per_iter, dtype=jnp.int32)
         win = id_windows(ids)
-        buf = (buffer_lib.buffer_insert(buf, win) if eviction == "ring"
-               else buffer_lib.buffer_insert_random(buf, win, k))
+        buf = buffer_lib.insert_with_eviction(buf, win, eviction, k)
         first = (t // iters_per_stage) * iters_per_stage * per_iter  # StageData.first_window_id
-        filled = jnp.arange(capacity) < buf.size
-        share = jnp.sum(filled & (buf.data.window_id < first)) / jnp.maximum(buf.size, 1)
-        return (buf, key), share
+        return (buf, key), buffer_lib.past_stage_share(buf, first)
 
     run = jax.jit(lambda: jax.lax.scan(iteration, (buf, jax.random.PRNGKey(seed)),
                                        jnp.arange(stages * iters_per_stage, dtype=jnp.int32))[1])
@@ -72,7 +69,7 @@ def main(argv=None):
     cfg = apply_preset("gpu").replace(algo="sc")
     cap, per, ips = cfg.buffer_capacity, cfg.buffer_insert, cfg.iterations_per_stage
     rows = {}
-    for ev in buffer_lib.EVICTIONS:
+    for ev in MEMORY_EVICTIONS:
         share = simulate(ev, cap, per, ips, a.stages)
         rows[ev] = {"per_iteration": share.round(4).tolist(),
                     **{f"stage{s + 1}_iter{i}": float(share[s * ips + i - 1])

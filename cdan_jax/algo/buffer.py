@@ -78,6 +78,11 @@ class WindowBuffer:
     capacity: int = flax.struct.field(pytree_node=False)
 
 
+def _scatter(data: Window, slots: jax.Array, windows: Window) -> Window:
+    """``data[slots[i]] = windows[i]`` in every field; a slot of ``capacity`` or more is dropped."""
+    return jax.tree_util.tree_map(lambda d, w: d.at[slots].set(w.astype(d.dtype), mode="drop"), data, windows)
+
+
 def discounted_return(rewards: jax.Array, mask: jax.Array, gamma: float) -> jax.Array:
     """``sum_t gamma^t * rewards[..., t] * mask[..., t]``.
 
@@ -165,17 +170,12 @@ def buffer_insert(
     slots = (buf.insert_pos + rank) % cap
     # Rows that are not kept go to an out-of-range slot, dropped by the scatter.
     slots = jnp.where(keep, slots, cap).astype(jnp.int32)
-    data = jax.tree_util.tree_map(
-        lambda d, w: d.at[slots].set(w.astype(d.dtype), mode="drop"), buf.data, windows
-    )
+    data = _scatter(buf.data, slots, windows)
     return buf.replace(
         data=data,
         insert_pos=((buf.insert_pos + n_valid) % cap).astype(jnp.int32),
         size=jnp.minimum(buf.size + n_valid, cap).astype(jnp.int32),
     )
-
-
-EVICTIONS = ("random", "ring")
 
 
 def buffer_insert_random(buf: WindowBuffer, windows: Window, key: jax.Array,
@@ -212,11 +212,27 @@ def buffer_insert_random(buf: WindowBuffer, windows: Window, key: jax.Array,
     slots = jnp.where(rank < free, buf.size + rank, victims[jnp.clip(j, 0, cap - 1)])
     ok = valid & ((rank < free) | (j < buf.size))  # more than the filled slots: the rest are dropped
     slots = jnp.where(ok, slots, cap).astype(jnp.int32)
-    data = jax.tree_util.tree_map(
-        lambda d, w: d.at[slots].set(w.astype(d.dtype), mode="drop"), buf.data, windows
-    )
+    data = _scatter(buf.data, slots, windows)
     size = jnp.minimum(buf.size + n_valid, cap).astype(jnp.int32)
     return buf.replace(data=data, insert_pos=(size % cap).astype(jnp.int32), size=size)
+
+
+def insert_with_eviction(buf: WindowBuffer, windows: Window, eviction: str,
+                         key: jax.Array | None = None) -> WindowBuffer:
+    """:func:`buffer_insert` (``eviction="ring"``) or :func:`buffer_insert_random` (``"random"``,
+    which needs ``key``): ``TrainConfig.memory_eviction``."""
+    if eviction == "ring":
+        return buffer_insert(buf, windows)
+    if eviction == "random":
+        return buffer_insert_random(buf, windows, key)
+    raise ValueError(f"unknown memory eviction {eviction!r}")
+
+
+def past_stage_share(buf: WindowBuffer, first_window_id: jax.Array) -> jax.Array:
+    """[] the share of the filled slots whose window id is below ``first_window_id`` (stored
+    before the current stage began): what self-correction can still correct towards."""
+    filled = jnp.arange(buf.capacity) < buf.size
+    return jnp.sum(filled & (buf.data.window_id < first_window_id)) / jnp.maximum(buf.size, 1)
 
 
 def buffer_sample(
@@ -274,7 +290,5 @@ def buffer_replace(
     )
     write = replace & ~overwritten_later & (indices >= 0) & (indices < cap)
     slots = jnp.where(write, indices, cap)
-    data = jax.tree_util.tree_map(
-        lambda d, w: d.at[slots].set(w.astype(d.dtype), mode="drop"), buf.data, windows
-    )
+    data = _scatter(buf.data, slots, windows)
     return buf.replace(data=data)

@@ -152,12 +152,7 @@ def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buf
     """
     replaced = memory_replacement(better, replay.valid, replayed_done, rule)
     buffer = buffer_lib.buffer_replace(buffer, replay.slots, replayed, replaced)
-    if eviction == "ring":
-        buffer = buffer_lib.buffer_insert(buffer, fresh)
-    elif eviction == "random":
-        buffer = buffer_lib.buffer_insert_random(buffer, fresh, key)
-    else:
-        raise ValueError(f"unknown memory eviction {eviction!r}")
+    buffer = buffer_lib.insert_with_eviction(buffer, fresh, eviction, key)
     return buffer, {
         "sc/rate": jnp.sum(better) / jnp.maximum(jnp.sum(replay.valid), 1),
         "sc/replaced": jnp.sum(replaced).astype(jnp.float32),

@@ -444,10 +444,7 @@ class Trainer:
                                           cfg.sc_replace, eviction=cfg.memory_eviction,
                                           key=jax.random.fold_in(k_ins, 1))
             metrics.update(m)
-            # how much of the memory was stored before this stage: what it can still correct towards
-            filled = jnp.arange(buf.capacity) < buf.size
-            metrics["sc/past_stage_share"] = jnp.sum(filled & (buf.data.window_id < stage.first_window_id)) \
-                / jnp.maximum(buf.size, 1)
+            metrics["sc/past_stage_share"] = buffer_lib.past_stage_share(buf, stage.first_window_id)
             counter = counter + cfg.buffer_insert
 
         ep_return, m = rollout_lib.episode_metrics(train, ts.episode_return)

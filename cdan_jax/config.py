@@ -175,6 +175,11 @@ class TrainConfig:
     learning_rate: float = _field(3e-4, "Adam learning rate of policy and value")
     # per stage, as the authors anneal (baselines' schedule restarted at each stage)
     lr_decay: bool = _field(True, "linear learning-rate decay to 0 within each stage (true/false)")
+    # beyond the paper: legged_gym / rsl_rl's PPO schedule, for the constant rate's KL growing over stages
+    desired_kl: float = _field(0.0, "adaptive learning rate instead of a schedule (> 0; needs --lr-decay false): "
+                                    "after each iteration's PPO epochs the rate is divided by 1.5 when their mean "
+                                    "KL exceeds 2x this, multiplied by 1.5 under half of it, within [1e-5, 1e-2]; "
+                                    "it starts at --learning-rate and carries over stages. 0 = off")
     max_grad_norm: float = _field(0.5, "gradient-norm clip of PPO's step (see --grad-clip-scope)")
     gamma: float = _field(0.99, "discount")
     gae_lambda: float = _field(0.95, "GAE lambda")
@@ -321,6 +326,8 @@ class TrainConfig:
             bad(f"--hidden-sizes must be positive widths; got {','.join(map(str, self.hidden_sizes))}")
         if any(h < 1 for h in self.value_hidden_sizes):
             bad(f"--value-hidden-sizes must be positive widths; got {','.join(map(str, self.value_hidden_sizes))}")
+        if self.desired_kl > 0 and self.lr_decay:
+            bad(f"--desired-kl {self.desired_kl} sets the learning rate from the KL: use it with --lr-decay false")
         if self.num_envs % self.num_minibatches:
             bad(f"--num-envs {self.num_envs} is not divisible by --num-minibatches {self.num_minibatches}")
         if self.iterations_per_stage < 1:
@@ -421,6 +428,7 @@ RANGES: dict[str, tuple[str, str]] = {
     "num_minibatches": ("[1, inf)", ""),
     "update_epochs": ("[1, inf)", ""),
     "learning_rate": ("(0, inf)", ""),
+    "desired_kl": ("[0, inf)", "0 = off"),
     "max_grad_norm": ("(0, inf)", ""),
     "gamma": ("(0, 1]", ""),
     "gae_lambda": ("(0, 1]", ""),

@@ -38,6 +38,8 @@ REPO = Path(__file__).resolve().parents[1]
     (["--progress-scale", "nan"], "error: --progress-scale must be a finite number; got nan"),
     (["--devices", "4"], "error: --devices 4 but only 1 device (cpu) is present"),
     (["--seeds", "-1"], "error: --seeds must be in [0, 2^32)"),
+    (["--desired-kl", "-0.01"], "error: --desired-kl must be >= 0 (0 = off); got -0.01"),
+    (["--desired-kl", "0.01"], "error: --desired-kl 0.01 sets the learning rate from the KL: use it with --lr-decay false"),
 ])
 def test_bad_setting_is_one_line_exit_2_and_no_run_dir(args, message, capsys, tmp_path):
     run = tmp_path / "r"

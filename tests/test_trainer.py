@@ -21,7 +21,7 @@ from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo import cdan_losses
 from cdan_jax.algo import self_correction as sc_lib
 from cdan_jax.algo.self_correction import Replay, update_memory
-from cdan_jax.algo.trainer import ReplayBatch, Trainer, stage_weights
+from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.env.mazes import MAZES_DIR
 from cdan_jax.run.checkpoints import Checkpoints
@@ -191,6 +191,37 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
     # seeds are independent runs: different parameters
     w = ts.params["policy"]["params"]["mean"]["kernel"]
     assert not np.allclose(w[0], w[1])
+
+
+def test_adaptive_learning_rate_rule_by_hand():
+    """rsl_rl's rule at a KL target of 0.01: / 1.5 above 0.02, x 1.5 below 0.005 (not at KL 0),
+    unchanged between, and never outside [1e-5, 1e-2]."""
+    lr = jnp.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1.2e-5])
+    kl = jnp.array([0.03, 0.004, 0.01, 0.0, 0.02, 0.001, 0.5])
+    np.testing.assert_allclose(np.asarray(adaptive_learning_rate(lr, kl, 0.01)),
+                               [1e-3 / 1.5, 1.5e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-5], rtol=1e-6)
+
+
+def test_adaptive_learning_rate_in_the_trainer_follows_the_kl_without_recompiling(sc_run):
+    """Per seed, the rate is what Adam's state holds; each iteration's PPO KL moves it by the rule
+    (a target far below any KL: down 1.5x; far above: up 1.5x), and `desired_kl` is traced data."""
+    tr, ts, _ = sc_run
+    compiled = tr.run_chunk._cache_size()
+    held = np.asarray(ts.opt_state[1].hyperparams["learning_rate"])  # [seeds] the last scheduled rate
+    assert (held > 1e-5).all(), held  # inside the bounds, so both directions show
+    for target, factor in ((1e-12, 1 / 1.5), (1e3, 1.5)):
+        stage = tr.stage_data(1, 2).replace(desired_kl=jnp.float32(target))
+        out, m = tr.run_chunk(jax.tree.map(jnp.array, ts), stage)  # a copy: the fixture's state stays
+        m = jax.device_get(m)
+        np.testing.assert_allclose(m["train/learning_rate"][:, 0], held, rtol=1e-6)  # this iteration's rate
+        kl = m["ppo/approx_kl"][:, 0]
+        assert (kl > 0).all() and (kl > 2 * target).all() == (factor < 1), kl
+        np.testing.assert_allclose(np.asarray(out.opt_state[1].hyperparams["learning_rate"]), held * factor, rtol=1e-6)
+    assert tr.run_chunk._cache_size() == compiled
+    # the schedule (desired_kl 0) leaves the rate it used in the state, as before
+    out, m = tr.run_chunk(jax.tree.map(jnp.array, ts), tr.stage_data(1, 2))
+    np.testing.assert_allclose(np.asarray(out.opt_state[1].hyperparams["learning_rate"]),
+                               jax.device_get(m)["train/learning_rate"][:, 0], rtol=1e-6)
 
 
 def test_replay_from_stored_window_reproduces_its_real_states(sc_run):

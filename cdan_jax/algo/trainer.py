@@ -64,6 +64,7 @@ class StageData:
     stage_iterations: jax.Array  # [] int32, iterations in this stage (learning-rate schedule)
     active_iterations: jax.Array  # [] int32, how many of this call's iterations run (the rest are skipped)
     learning_rate: jax.Array  # [] base learning rate
+    desired_kl: jax.Array  # [] > 0: the adaptive learning rate's KL target (`adaptive_learning_rate`); 0 = schedule
     entropy_coef: jax.Array
     state_loss_weight: jax.Array
     de_weight: jax.Array
@@ -171,6 +172,27 @@ def _subtree_update(optimizer, grads, opt_state, params, owner: str):
     return params, new_state
 
 
+# the adaptive rule's constants (legged_gym / rsl_rl PPO): step factor and the rate's bounds
+ADAPTIVE_LR_FACTOR = 1.5
+ADAPTIVE_LR_BOUNDS = (1e-5, 1e-2)
+
+
+def adaptive_learning_rate(lr, kl, desired_kl):
+    """The next learning rate from this update's mean KL (rsl_rl's ``schedule="adaptive"``, applied
+    once per iteration rather than per minibatch): / 1.5 when ``kl > 2 desired_kl``, x 1.5 when
+    ``0 < kl < desired_kl / 2``, else unchanged; kept within ``ADAPTIVE_LR_BOUNDS``.
+    lr, kl: [] (or any matching shape); desired_kl: [] > 0."""
+    lo, hi = ADAPTIVE_LR_BOUNDS
+    down = jnp.maximum(lr / ADAPTIVE_LR_FACTOR, lo)
+    up = jnp.minimum(lr * ADAPTIVE_LR_FACTOR, hi)
+    return jnp.where(kl > 2.0 * desired_kl, down, jnp.where((kl > 0) & (kl < desired_kl / 2.0), up, lr))
+
+
+def _get_lr(opt_state):
+    """The learning rate held in a `_adam` state (the one `_set_lr` wrote) -> []."""
+    return opt_state[1].hyperparams["learning_rate"]
+
+
 def _set_lr(opt_state, lr):
     """optax.inject_hyperparams keeps the learning rate in the state: set it as traced data."""
     inner = opt_state[1]
@@ -266,6 +288,7 @@ class Trainer:
             stage_iterations=jnp.int32(cfg.iterations_per_stage),
             active_iterations=jnp.int32(k if active is None else active),
             learning_rate=jnp.float32(cfg.learning_rate),
+            desired_kl=jnp.float32(cfg.desired_kl),
             entropy_coef=jnp.float32(cfg.entropy_coef),
             state_loss_weight=jnp.float32(cfg.state_loss_weight),
             de_weight=jnp.float32(cfg.de_weight),
@@ -310,7 +333,8 @@ class Trainer:
             jax.random.split(k_env, cfg.num_envs), weights)
         capacity = cfg.buffer_capacity if self._replays else 1
         return TrainState(
-            params=params, opt_state=self.optimizer.init(params),
+            # the adaptive rate's start (a schedule overwrites it every iteration)
+            params=params, opt_state=_set_lr(self.optimizer.init(params), cfg.learning_rate),
             disc_params=disc_params, disc_opt_state=self.disc_optimizer.init(disc_params),
             aux_opt_state=self.aux_optimizer.init(params[self.networks.state_owner or "policy"]),
             obs_stats=running_statistics.init_state(jnp.zeros(self.env.observation_size)),
@@ -393,7 +417,9 @@ class Trainer:
         B, R = cfg.num_envs, self._replays
         key, k_roll, k_perm, k_de, k_ins, k_rep, k_rep_env = jax.random.split(ts.key, 7)
         frac = jnp.clip(stage.stage_iteration / jnp.maximum(stage.stage_iterations, 1), 0.0, 1.0)
-        lr = stage.learning_rate * jnp.where(cfg.lr_decay, 1.0 - frac, 1.0)
+        adaptive = stage.desired_kl > 0  # then the rate is the one the previous iteration left in Adam's state
+        lr = jnp.where(adaptive, _get_lr(ts.opt_state),
+                       stage.learning_rate * jnp.where(cfg.lr_decay, 1.0 - frac, 1.0))
 
         # the training envs sample new episodes from this stage's p(T_i); their state now is the windows' start
         start = ts.env_state.replace(info={**ts.env_state.info, "maze_weights": jnp.broadcast_to(
@@ -449,6 +475,9 @@ class Trainer:
 
         ep_return, m = rollout_lib.episode_metrics(train, ts.episode_return)
         metrics.update(m)
+        # adaptive: the next iteration's rate from this one's PPO KL (the DE / SC steps above used `lr`)
+        opt_state = _set_lr(opt_state, jnp.where(
+            adaptive, adaptive_learning_rate(lr, metrics["ppo/approx_kl"], stage.desired_kl), lr))
         metrics.update({"train/learning_rate": lr,
                         "train/policy_log_std": jnp.mean(params["policy"]["params"]["log_std"])})
         ts = ts.replace(

@@ -189,6 +189,9 @@ class TrainConfig:
     reward_scaling: float = _field(1.0, "factor on the env's reward before GAE (brax's ant setting: 10); "
                                         "logged rewards stay unscaled")
     normalize_observations: bool = _field(True, "running mean/std observation normalisation (true/false)")
+    # a maze's one-hot entry is 0 until its stage: std 1e-6 in the running statistics, so it enters at 1e6
+    normalize_context: bool = _field(True, "with --normalize-observations: normalise the context part too "
+                                           "(true/false); false passes the one-hot and its random part raw")
     hidden_sizes: tuple[int, ...] = _field((64, 64), "policy/value MLP widths, comma-separated")
     value_hidden_sizes: tuple[int, ...] = _field((), "value MLP widths, comma-separated, if not those of "
                                                      "--hidden-sizes (empty: the same; brax's ant: 5 x 256)")

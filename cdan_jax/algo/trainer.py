@@ -345,9 +345,16 @@ class Trainer:
 
     # ------------------------------------------------------------------ policy
     def _normalize(self, stats, obs):
+        """obs [..., O] -> the policy's input [..., O]: running mean/std normalisation, the context's
+        last C entries left raw with ``normalize_context`` false (a maze not yet trained has std 1e-6
+        there: its one-hot would enter at 1e6, then shrink over its stage as the statistics catch up)."""
         if not self.config.normalize_observations:
             return obs
-        return running_statistics.normalize(obs, stats)
+        out = running_statistics.normalize(obs, stats)
+        if not self.config.normalize_context:
+            raw = jnp.arange(obs.shape[-1]) >= obs.shape[-1] - self.env.context_size
+            out = jnp.where(raw, obs, out)
+        return out
 
     def _eval_policy(self, eval_params, obs, key):
         """Deterministic evaluation policy: the Gaussian's mean, clipped by the env."""

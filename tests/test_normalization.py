@@ -1,0 +1,51 @@
+"""The policy's input normalisation and the context: a maze's one-hot entry before and at its stage.
+No env, no compile: `Trainer._normalize` on a stand-in, and the probe's statistics schedule."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.training.acme import running_statistics
+
+from benchmarks.probes.context_normalization_cpu import schedule_rows
+from cdan_jax.algo.trainer import Trainer
+from cdan_jax.config import TrainConfig
+
+C = 3  # context entries: a 2-maze one-hot and one random number
+
+
+def _stats_before_maze_2():
+    """Statistics of a run that has only seen maze 1: obs [proprio 2, one-hot 2, random 1]."""
+    rows = jnp.array([[1.0, -2.0, 1.0, 0.0, 0.5], [3.0, 2.0, 1.0, 0.0, -0.5]])
+    return running_statistics.update(running_statistics.init_state(jnp.zeros(5)), rows)
+
+
+@pytest.mark.parametrize("normalize_context", [True, False])
+def test_normalize_context_leaves_the_context_raw_and_the_rest_as_before(normalize_context):
+    stats = _stats_before_maze_2()
+    fake = SimpleNamespace(config=TrainConfig(normalize_context=normalize_context), env=SimpleNamespace(context_size=C))
+    obs = jnp.array([[2.0, 0.0, 0.0, 1.0, 0.25]])  # an env of maze 2
+    out = np.asarray(Trainer._normalize(fake, stats, obs))[0]
+    np.testing.assert_allclose(out[:2], [0.0, 0.0], atol=1e-6)  # (2 - 2) / 1, (0 - 0) / 2: normalised either way
+    if normalize_context:
+        # maze 1's entry was always 1 and maze 2's always 0: both have the 1e-6 std floor
+        np.testing.assert_allclose(out[2:4], [-1e6, 1e6], rtol=1e-5)
+        np.testing.assert_allclose(out[4], 0.25 / 0.5, rtol=1e-5)
+    else:
+        np.testing.assert_array_equal(out[2:], [0.0, 1.0, 0.25])
+
+
+def test_new_mazes_one_hot_under_the_running_statistics_by_hand():
+    """2 mazes, 100 samples per iteration, 2 iterations per stage. Stage 2's first rollout sees maze 2's
+    entry at 1 / 1e-6. After that iteration's 50 / 50 update it holds 50 of 300 samples: p = 1/6, so
+    z = (1 - p) / sqrt(p (1 - p)) = sqrt(5). The zero-shot evaluation after stage 1 sees 1e6 too."""
+    rows, zero_shot = schedule_rows(2, 100, 2, "seen")
+    z = {(r["stage"], r["iteration"]): r["z_new_maze"] for r in rows}
+    assert z[(1, 1)] == pytest.approx(1.0)  # fresh statistics: mean 0, std 1
+    assert z[(2, 1)] == pytest.approx(1e6, rel=1e-5)
+    assert z[(2, 2)] == pytest.approx(math.sqrt(5), rel=1e-5)
+    assert zero_shot == [{"after_stage": 1, "maze": 2, "z": pytest.approx(1e6, rel=1e-5)}]

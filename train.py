@@ -42,9 +42,17 @@ def _presets_epilog() -> str:
     return "\n".join(lines)
 
 
+class _OneLineErrors(argparse.ArgumentParser):
+    """A flag argparse cannot read fails like a bad setting: one line on stderr, exit status 2
+    (argparse's default prints the whole usage block first)."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (python train.py --help lists the flags)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, epilog=_presets_epilog(),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _OneLineErrors(description=__doc__, epilog=_presets_epilog(),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help=f"one of {', '.join(PRESETS)}; what each changes is listed below "
                         "(default: gpu on a GPU, smoke on a CPU)")
@@ -117,7 +125,10 @@ def _show(v) -> str:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a flag it cannot read (2, one line already printed)
+        return e.code if isinstance(e.code, int) else 2
     if args.distributed:
         import jax
 

@@ -39,6 +39,9 @@ REPO = Path(__file__).resolve().parents[1]
     (["--devices", "4"], "error: --devices 4 but only 1 device (cpu) is present"),
     (["--seeds", "-1"], "error: --seeds must be in [0, 2^32)"),
     (["--desired-kl", "-0.01"], "error: --desired-kl must be >= 0 (0 = off); got -0.01"),
+    (["--lr-decay", "maybe"], "error: argument --lr-decay: cannot read 'maybe' as bool"),
+    (["--num-envs", "lots"], "error: argument --num-envs: "),
+    (["--no-such-flag"], "error: unrecognized arguments: --no-such-flag"),
     (["--desired-kl", "0.01"], "error: --desired-kl 0.01 sets the learning rate from the KL: use it with --lr-decay false"),
 ])
 def test_bad_setting_is_one_line_exit_2_and_no_run_dir(args, message, capsys, tmp_path):
@@ -108,8 +111,7 @@ def test_resume_with_truncated_config_json(capsys, tmp_path):
 
 
 def test_help_lists_each_default_once_and_the_presets(capsys):
-    with pytest.raises(SystemExit):
-        train_cli.main(["--help"])
+    assert train_cli.main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "(default: mazes/cam.curriculum)" in out
     for action in train_cli.build_parser()._actions:  # each option names its default once

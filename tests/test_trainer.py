@@ -157,8 +157,7 @@ def test_unknown_maze_in_curriculum_and_existing_run_dir(capsys, tmp_path):
 
 
 def test_help_explains_every_field(capsys):
-    with pytest.raises(SystemExit):
-        train_cli.main(["--help"])
+    assert train_cli.main(["--help"]) == 0
     out = capsys.readouterr().out
     for name, f in flag_fields().items():  # TrainConfig's own settings and the env's ENV_FLAGS
         assert "--" + name.replace("_", "-") in out

@@ -141,8 +141,12 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             state, progress, step = found
             if trainer.num_devices > 1:
                 state = jax.device_put(state, trainer.state_shardings(state))
-            log(f"resumed {run_dir} from checkpoint {step}: stage {progress['stage'] + 1}/{trainer.num_stages} "
-                f"iteration {progress['stage_iteration']}/{config.iterations_per_stage}")
+            if progress["stage"] >= trainer.num_stages:  # the last checkpoint is the finished run's
+                log(f"resumed {run_dir} from checkpoint {step}: all {trainer.num_stages} stages are done; "
+                    "nothing to train, the saved results stand")
+            else:
+                log(f"resumed {run_dir} from checkpoint {step}: stage {progress['stage'] + 1}/{trainer.num_stages} "
+                    f"iteration {progress['stage_iteration']}/{config.iterations_per_stage}")
         if main_process:
             dropped = _truncate_metrics(run_dir / "metrics.jsonl", progress["iteration"])
             if dropped:

@@ -328,7 +328,7 @@ def test_imitation_mask_scopes():
 
 
 # ---------------------------------------------------------------------- end to end + resume
-def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_path):
+def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_path, capsys):
     args = ["--preset", "smoke", "--curriculum", str(curriculum), "--num-envs", "8", "--unroll-length", "10",
             "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40", "--eval-episodes", "2",
             "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
@@ -365,3 +365,9 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
     b, _ = Checkpoints(part / "checkpoints").restore(Checkpoints(part / "checkpoints").latest(), template)
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+    # resuming the finished run trains nothing and leaves its results as they were
+    before = (full / "results.json").read_bytes(), (full / "metrics.jsonl").read_bytes()
+    capsys.readouterr()
+    assert train_cli.main(["--resume", str(full)]) == 0
+    assert "all 2 stages are done; nothing to train" in capsys.readouterr().out
+    assert ((full / "results.json").read_bytes(), (full / "metrics.jsonl").read_bytes()) == before

@@ -32,6 +32,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 import argparse
 import json
+import tempfile
 import time
 
 import jax
@@ -53,25 +54,25 @@ def schedule_rows(num_mazes: int, per_iteration: int, iterations: int, distribut
     stats = running_statistics.init_state(jnp.zeros(num_mazes))
     rows, zero_shot = [], []
 
-    def z_of(stats, k):  # the new maze's entry as its own env shows it: (1 - mean) / std
-        return float(running_statistics.normalize(eye[k], stats)[k])
+    def seen_by(stats, k):  # the one-hot of an env of maze k as the networks see it [num_mazes]
+        return np.asarray(running_statistics.normalize(eye[k], stats))
 
     for k in range(num_mazes):
         w = stage_weights(num_mazes, k, distribution)
         for i in range(1, iterations + 1):
             if i in REPORT_ITERATIONS:
-                other = [float(running_statistics.normalize(eye[k], stats)[j]) for j in range(k)]
-                rows.append({"stage": k + 1, "iteration": i, "z_new_maze": z_of(stats, k),
-                             "z_old_entries_min": min(other) if other else None})
+                x = seen_by(stats, k)  # its own entry: (1 - mean) / std; the older mazes': -mean / std
+                rows.append({"stage": k + 1, "iteration": i, "z_new_maze": float(x[k]),
+                             "z_old_entries_min": float(x[:k].min()) if k else None})
             stats = running_statistics.update(stats, eye, weights=jnp.asarray(w) * per_iteration)
         if k + 1 < num_mazes:
-            zero_shot.append({"after_stage": k + 1, "maze": k + 2, "z": z_of(stats, k + 1)})
+            zero_shot.append({"after_stage": k + 1, "maze": k + 2, "z": float(seen_by(stats, k + 1)[k + 1])})
     return rows, zero_shot
 
 
 def policy_rows(iterations: int, seed: int) -> list:
     """Part 2 on a tiny trainer trained on line -> one row per (maze, normalize_context)."""
-    cur = pathlib.Path("/tmp/ctxnorm.curriculum")
+    cur = pathlib.Path(tempfile.mkdtemp()) / "three.curriculum"
     cur.write_text("".join(f"{MAZES_DIR / n}.maze\n" for n in ("line", "corner1", "corner2")))
     cfg = apply_preset("smoke").replace(curriculum=str(cur), num_envs=32, unroll_length=20, num_minibatches=2,
                                         update_epochs=2, stage_steps=640 * iterations, episode_length=200,

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from cdan_jax import paper
-from cdan_jax.run.results import write_results
+from cdan_jax.run.results import ZERO_SHOT_NOTE, write_results
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
 NAMES = ("line", "corner1", "corner2")
@@ -124,4 +124,7 @@ def test_results_md_exact(tmp_path):
     assert md[i + 2:i + 4] == ["| 1 (line) | 50.0 | 12.5 | 31.2 |", "| 2 (corner1) | 25.0 | 75.0 | 50.0 |"]
     assert "Forgetting (best NSD before the end minus final, %): line 25.0" in md
     assert "Zero-shot transfer (NSD on maze i just before stage i, %): corner1 12.5" in md
+    assert ZERO_SHOT_NOTE in md  # the default normalises the context: say what zero-shot means then
     assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT
+    write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg.replace(normalize_context=False))
+    assert ZERO_SHOT_NOTE not in (tmp_path / "results.md").read_text()

@@ -17,6 +17,12 @@ from cdan_jax.config import TrainConfig
 from cdan_jax.paper import BASELINE_NSD_PERCENT
 
 
+# what a zero-shot number means when the context went through the running statistics
+ZERO_SHOT_NOTE = ("The context was normalised with the observation (--normalize-context true): a maze not "
+                  "trained yet shows the policy its one-hot entry at 1e6, which saturates the policy, so its "
+                  "zero-shot NSD is that of one fixed action (README, 'The context and the observation statistics').")
+
+
 def continual_metrics(nsd_matrix: np.ndarray) -> dict:
     """From NSD[stage, maze] (fractions, stage = after training stage i):
     final per-maze NSD, average NSD, forgetting per maze (best NSD before the last stage minus
@@ -101,5 +107,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
               + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True),
               "Zero-shot transfer (NSD on maze i just before stage i, %): "
               + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
+    if config.normalize_observations and config.normalize_context:
+        lines += [ZERO_SHOT_NOTE, ""]
     (run_dir / "results.md").write_text("\n".join(lines))
     return res

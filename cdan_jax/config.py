@@ -28,6 +28,9 @@ ALGOS = ("baseline", "de", "sc", "de+sc")
 TASK_DISTRIBUTIONS = ("current", "seen", "mix")
 WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/env/scene.py
 MEMORY_EVICTIONS = ("random", "ring")  # see cdan_jax/algo/buffer.py
+# --desired-kl's rule (legged_gym / rsl_rl PPO): the rate's step factor and bounds (trainer.adaptive_learning_rate)
+ADAPTIVE_LR_FACTOR = 1.5
+ADAPTIVE_LR_BOUNDS = (1e-5, 1e-2)
 # string fields with a fixed set of values (validated in TrainConfig.validate)
 CHOICES: dict[str, tuple[str, ...]] = {
     "algo": ALGOS,
@@ -177,8 +180,9 @@ class TrainConfig:
     lr_decay: bool = _field(True, "linear learning-rate decay to 0 within each stage (true/false)")
     # beyond the paper: legged_gym / rsl_rl's PPO schedule, for the constant rate's KL growing over stages
     desired_kl: float = _field(0.0, "adaptive learning rate instead of a schedule (> 0; needs --lr-decay false): "
-                                    "after each iteration's PPO epochs the rate is divided by 1.5 when their mean "
-                                    "KL exceeds 2x this, multiplied by 1.5 under half of it, within [1e-5, 1e-2]; "
+                                    f"after each iteration's PPO epochs the rate is divided by {ADAPTIVE_LR_FACTOR} "
+                                    f"when their mean KL exceeds 2x this, multiplied by {ADAPTIVE_LR_FACTOR} under "
+                                    f"half of it, within [{ADAPTIVE_LR_BOUNDS[0]:g}, {ADAPTIVE_LR_BOUNDS[1]:g}]; "
                                     "it starts at --learning-rate and carries over stages. 0 = off")
     max_grad_norm: float = _field(0.5, "gradient-norm clip of PPO's step (see --grad-clip-scope)")
     gamma: float = _field(0.99, "discount")

@@ -49,7 +49,7 @@ from cdan_jax.algo import rollout as rollout_lib
 from cdan_jax.algo import self_correction as sc_lib
 from cdan_jax.algo.ppo_losses import PPOBatch, compute_gae, ppo_loss
 from cdan_jax.algo.rollout import Transition
-from cdan_jax.config import TrainConfig
+from cdan_jax.config import ADAPTIVE_LR_BOUNDS, ADAPTIVE_LR_FACTOR, TrainConfig
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.env.cam import ContinualAntMaze
 from cdan_jax.algo.self_correction import memory_replacement  # noqa: F401  (re-exported: tests, probes)
@@ -170,11 +170,6 @@ def _subtree_update(optimizer, grads, opt_state, params, owner: str):
 
     new_state = jax.tree_util.tree_map_with_path(keep_owner, opt_state, new_state)
     return params, new_state
-
-
-# the adaptive rule's constants (legged_gym / rsl_rl PPO): step factor and the rate's bounds
-ADAPTIVE_LR_FACTOR = 1.5
-ADAPTIVE_LR_BOUNDS = (1e-5, 1e-2)
 
 
 def adaptive_learning_rate(lr, kl, desired_kl):
@@ -594,13 +589,13 @@ class Trainer:
             nll, metrics = cdan_losses.self_imitation_loss(log_probs, r_batch.stored_mask, r_batch.imitate)
             return stage.sc_imitation * nll, metrics
 
-        any_better = jnp.any(r_batch.imitate)
+        any_imitated = jnp.any(r_batch.imitate)
 
         def step(carry, _):
             grads, metrics = jax.grad(loss, has_aux=True)(carry[0])
             new = _subtree_update(self.optimizer, grads, carry[1], carry[0], "policy")
             # nothing to imitate: no step, or Adam's momentum alone would move the actor
-            carry = jax.tree.map(lambda n, o: jnp.where(any_better, n, o), new, carry)
+            carry = jax.tree.map(lambda n, o: jnp.where(any_imitated, n, o), new, carry)
             return carry, {**metrics, "imitation_grad_norm": optax.tree_utils.tree_norm(grads["policy"])}
 
         (params, opt_state), metrics = jax.lax.scan(step, (params, opt_state), None,

@@ -28,6 +28,7 @@ def _stats_before_maze_2():
 def test_normalize_context_leaves_the_context_raw_and_the_rest_as_before(normalize_context):
     stats = _stats_before_maze_2()
     fake = SimpleNamespace(config=TrainConfig(normalize_context=normalize_context), env=SimpleNamespace(context_size=C))
+    fake._raw_inputs = lambda size: Trainer._raw_inputs(fake, size)
     obs = jnp.array([[2.0, 0.0, 0.0, 1.0, 0.25]])  # an env of maze 2
     out = np.asarray(Trainer._normalize(fake, stats, obs))[0]
     np.testing.assert_allclose(out[:2], [0.0, 0.0], atol=1e-6)  # (2 - 2) / 1, (0 - 0) / 2: normalised either way
@@ -49,3 +50,32 @@ def test_new_mazes_one_hot_under_the_running_statistics_by_hand():
     assert z[(2, 1)] == pytest.approx(1e6, rel=1e-5)
     assert z[(2, 2)] == pytest.approx(math.sqrt(5), rel=1e-5)
     assert zero_shot == [{"after_stage": 1, "maze": 2, "z": pytest.approx(1e6, rel=1e-5)}]
+
+
+@pytest.mark.parametrize("normalize_position", [True, False])
+def test_normalize_position_leaves_the_torso_xy_raw(normalize_position):
+    """obs [proprio 1, x-y 2, context 2]; statistics of a run that walked along x only (y always 0)."""
+    rows = jnp.array([[1.0, 0.0, 0.0, 1.0, 0.0], [3.0, 0.4, 0.0, 1.0, 0.0]])
+    stats = running_statistics.update(running_statistics.init_state(jnp.zeros(5)), rows)
+    env = SimpleNamespace(context_size=2, observation_parts=lambda: {"proprio": (0, 1), "position": (1, 3),
+                                                                    "context": (3, 5)})
+    fake = SimpleNamespace(config=TrainConfig(normalize_position=normalize_position, normalize_context=False),
+                           env=env)
+    fake._raw_inputs = lambda size: Trainer._raw_inputs(fake, size)
+    obs = jnp.array([[2.0, 0.2, 0.8, 0.0, 1.0]])  # a corner maze's env, 0.8 up in y
+    out = np.asarray(Trainer._normalize(fake, stats, obs))[0]
+    assert out[0] == pytest.approx(0.0, abs=1e-6)  # (2 - 2) / 1
+    np.testing.assert_array_equal(out[3:], [0.0, 1.0])  # the context raw in both
+    if normalize_position:
+        assert out[1] == pytest.approx(0.0, abs=1e-5)  # (0.2 - 0.2) / 0.2
+        assert out[2] == pytest.approx(0.8 / 1e-6, rel=1e-5)  # y's std is the 1e-6 floor
+    else:
+        np.testing.assert_allclose(out[1:3], [0.2, 0.8])
+
+
+def test_input_metrics_per_part_by_hand():
+    env = SimpleNamespace(observation_parts=lambda: {"proprio": (0, 2), "context": (2, 3)})
+    obs_n = jnp.array([[[1.0, -6.0, 0.0], [2.0, 3.0, 1e6]]])  # [L=1, B=2, O=3]
+    m = Trainer._input_metrics(SimpleNamespace(env=env), obs_n)
+    assert float(m["input/proprio_abs_max"]) == 6.0 and float(m["input/proprio_over_5"]) == 0.25
+    assert float(m["input/context_abs_max"]) == 1e6 and float(m["input/context_over_5"]) == 0.5

@@ -340,15 +340,34 @@ class Trainer:
 
     # ------------------------------------------------------------------ policy
     def _normalize(self, stats, obs):
-        """obs [..., O] -> the policy's input [..., O]: running mean/std normalisation, the context's
-        last C entries left raw with ``normalize_context`` false (a maze not yet trained has std 1e-6
-        there: its one-hot would enter at 1e6, then shrink over its stage as the statistics catch up)."""
+        """obs [..., O] -> the policy's input [..., O]: running mean/std normalisation, with the parts
+        whose ``normalize_<part>`` is false left raw: the context's last C entries (a maze not yet
+        trained has std 1e-6 there: its one-hot would enter at 1e6, then shrink over its stage as the
+        statistics catch up) and the torso's x-y."""
         if not self.config.normalize_observations:
             return obs
         out = running_statistics.normalize(obs, stats)
-        if not self.config.normalize_context:
-            raw = jnp.arange(obs.shape[-1]) >= obs.shape[-1] - self.env.context_size
-            out = jnp.where(raw, obs, out)
+        raw = self._raw_inputs(obs.shape[-1])
+        return out if raw is None else jnp.where(raw, obs, out)
+
+    def _raw_inputs(self, size: int):
+        """[O] bool, true where the input stays raw; None when every part is normalised."""
+        cfg, idx, raw = self.config, np.arange(size), np.zeros(size, bool)
+        if not cfg.normalize_context:
+            raw |= idx >= size - self.env.context_size
+        if not cfg.normalize_position:
+            lo, hi = self.env.observation_parts()["position"]
+            raw |= (idx >= lo) & (idx < hi)
+        return jnp.asarray(raw) if raw.any() else None
+
+    def _input_metrics(self, obs_n: jax.Array) -> dict:
+        """The policy's input [L, B, O] per observation part: its largest |value| and the share of
+        values beyond 5 (a tanh unit that one such input feeds is near saturation)."""
+        out = {}
+        for name, (lo, hi) in self.env.observation_parts().items():
+            a = jnp.abs(obs_n[..., lo:hi])
+            out[f"input/{name}_abs_max"] = jnp.max(a)
+            out[f"input/{name}_over_5"] = jnp.mean(a > 5.0)
         return out
 
     def _eval_policy(self, eval_params, obs, key):
@@ -505,7 +524,7 @@ class Trainer:
         next_obs_n = self._normalize(ts.obs_stats, train.final_obs)
         next_values = net.value_apply(ts.params["value"], next_obs_n)
         terminations = train.done * (1.0 - train.truncation)  # truncation bootstraps from the pre-reset obs
-        reward, metrics = train.reward, {}
+        reward, metrics = train.reward, self._input_metrics(obs_n)
         if cfg.reward_scaling != 1.0:  # brax's `reward_scaling`: the env's reward only, before GAE
             reward = reward * cfg.reward_scaling
         if cfg.diversity_reward != 0:  # beyond the paper: the actor is paid for context-typical states
@@ -513,7 +532,7 @@ class Trainer:
                                                       method=TrajectoryDiscriminator.per_step)
             r_div = cdan_losses.diversity_reward(step_logits, d_batch.labels, d_batch.mask)  # [B, L]
             reward = reward + cfg.diversity_reward * r_div.T
-            metrics = {"reward/diversity": jnp.mean(r_div)}
+            metrics["reward/diversity"] = jnp.mean(r_div)
         advantages, returns = compute_gae(reward, train.value, next_values, terminations,
                                           train.done, cfg.gamma, cfg.gae_lambda)
         # target: s_t, the real next state of eq. 4

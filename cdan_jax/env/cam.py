@@ -186,6 +186,15 @@ class ContinualAntMaze(Env):
         self._slot_owner = np.repeat(np.arange(len(counts)), counts).astype(np.int32)
         self._slot_rank = np.concatenate([np.arange(c) for c in counts]).astype(np.int32) if counts else None
 
+    def observation_parts(self) -> dict[str, tuple[int, int]]:
+        """Each part of the observation -> its [start, stop) entries (see the module docstring)."""
+        p, r = PROPRIO_SIZE, PROPRIO_SIZE + XY_SIZE
+        parts = {"proprio": (0, p), "position": (p, r)}
+        if self.config.wall_rays > 0:
+            parts["rays"] = (r, r + self.config.wall_rays)
+        parts["context"] = (self.disc_observation_size, self._obs_size)
+        return parts
+
     # ------------------------------------------------------------------ brax API
     @property
     def observation_size(self) -> int:

@@ -197,7 +197,8 @@ def _fake_ppo_data(reward_scaling: float, reward: jax.Array):
     L, B = 6, 3
     net = make_networks(OBS, ACT, hidden_sizes=(8,))
     fake = SimpleNamespace(config=TrainConfig(reward_scaling=reward_scaling, normalize_observations=False),
-                           networks=net, state_size=S, _normalize=lambda stats, obs: obs)
+                           networks=net, state_size=S, _normalize=lambda stats, obs: obs,
+                           _input_metrics=lambda obs: {})
     ks = jax.random.split(jax.random.PRNGKey(3), 3)
     done = jnp.zeros((L, B)).at[3, 1].set(1.0)
     train = SimpleNamespace(obs=jax.random.normal(ks[0], (L, B, OBS)), final_obs=jax.random.normal(ks[1], (L, B, OBS)),

@@ -75,7 +75,7 @@ def ppo_term_grads(tr, ts1, trj) -> tuple[dict, object]:
     """Gradients of PPO's loss terms at ``ts1`` (one seed's TrainState) on the rollout ``trj``
     [T, B] (GAE with ``ts1``'s critic, everything normalised with its statistics), each a tree
     like ``ts1.params``: ``"policy"`` the clipped surrogate alone, ``"value"`` value_coef x the
-    value loss, ``"l1"`` state_loss_weight x the L1 of eq. 4 (needs a state head).
+    value loss, ``"l1"`` state_loss_weight x the L1 of eq. 4 (only with a state head).
     -> (grads, the flat PPOBatch [T * B] they were taken on)."""
     import jax.numpy as jnp
 
@@ -105,7 +105,9 @@ def ppo_term_grads(tr, ts1, trj) -> tuple[dict, object]:
         return cfg.state_loss_weight * cdan_losses.state_prediction_loss(
             pred, target, jnp.ones(pred.shape[:-1]), cfg.state_loss_reduction)
 
-    terms = {"policy": surrogate, "value": value, "l1": l1}
+    terms = {"policy": surrogate, "value": value}
+    if net.state_owner is not None:  # the baseline has no state head
+        terms["l1"] = l1
     return {k: jax.grad(f)(ts1.params) for k, f in terms.items()}, batch
 
 

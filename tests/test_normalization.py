@@ -79,3 +79,18 @@ def test_input_metrics_per_part_by_hand():
     m = Trainer._input_metrics(SimpleNamespace(env=env), obs_n)
     assert float(m["input/proprio_abs_max"]) == 6.0 and float(m["input/proprio_over_5"]) == 0.25
     assert float(m["input/context_abs_max"]) == 1e6 and float(m["input/context_over_5"]) == 0.5
+
+
+@pytest.mark.parametrize("normalize_position", [True, False])
+def test_memory_states_are_normalised_as_the_rollouts_are(normalize_position):
+    """The memory stores raw states [S] and normalises them at replay (`_normalize_states`); the
+    rollout's states are the normalised observation's first S entries. Both must agree."""
+    rows = jnp.array([[1.0, 0.0, 0.0, 1.0, 0.0], [3.0, 0.4, 0.0, 1.0, 0.0]])
+    stats = running_statistics.update(running_statistics.init_state(jnp.zeros(5)), rows)
+    env = SimpleNamespace(context_size=2, observation_parts=lambda: {"proprio": (0, 1), "position": (1, 3),
+                                                                    "context": (3, 5)})
+    fake = SimpleNamespace(config=TrainConfig(normalize_position=normalize_position), env=env, state_size=3)
+    fake._raw_inputs = lambda size: Trainer._raw_inputs(fake, size)
+    obs = jnp.array([[2.0, 0.2, 0.8, 0.0, 1.0]])
+    np.testing.assert_array_equal(np.asarray(Trainer._normalize_states(fake, stats, obs[:, :3])),
+                                  np.asarray(Trainer._normalize(fake, stats, obs))[:, :3])

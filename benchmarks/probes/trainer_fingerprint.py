@@ -8,7 +8,8 @@ line + corner1, runs one `run_chunk` (two iterations) of stage 0 then one of sta
 records the float64 sum and sum of squares of every leaf of the final TrainState (params,
 discriminator params, optimiser states, buffer, env state) and of every metric. With
 ``--compare`` it prints each leaf that differs from an earlier fingerprint and exits 1 if any
-does (exact equality is expected on one CPU for a refactor that keeps the op order).
+does (exact equality is expected on one CPU for a refactor that keeps the op order). A metric that
+only the new fingerprint has is listed, not counted: a change may add metrics.
 """
 
 from __future__ import annotations
@@ -79,15 +80,18 @@ def compare(new: dict, old: dict) -> int:
         if variant not in new or variant not in old:
             print(f"{variant}: only in {'new' if variant in new else 'old'}")
             continue
-        n_leaves = 0
+        n_leaves, added = 0, []
         for part in ("state", "metrics"):
             a, b = new[variant][part], old[variant][part]
             for k in sorted(set(a) | set(b)):
+                if part == "metrics" and k not in b:  # a metric the change adds: reported, not a difference
+                    added.append(k)
+                    continue
                 n_leaves += 1
                 if a.get(k) != b.get(k):
                     bad += 1
                     print(f"DIFF {variant} {part} {k}: new={a.get(k)} old={b.get(k)}")
-        print(f"{variant}: {n_leaves} leaves compared")
+        print(f"{variant}: {n_leaves} leaves compared" + (f"; new metrics: {', '.join(added)}" if added else ""))
     print("IDENTICAL" if bad == 0 else f"{bad} leaves differ")
     return 1 if bad else 0
 

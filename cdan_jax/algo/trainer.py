@@ -709,12 +709,16 @@ class Trainer:
         return carry, {f"disc/{k}": v.mean() for k, v in metrics.items()}
 
     def _normalize_states(self, stats, states):
-        """Normalise raw discriminator states [..., S] with the obs statistics' first S entries."""
+        """Normalise raw discriminator states [..., S] with the obs statistics' first S entries, leaving
+        raw what `_normalize` leaves raw (the x-y with ``normalize_position`` false), so the memory's
+        stored states and the rollout's match."""
         if not self.config.normalize_observations:
             return states
         S = self.state_size
         sub = running_statistics.NestedMeanStd(mean=stats.mean[:S], std=stats.std[:S])
-        return running_statistics.normalize(states, sub)
+        out = running_statistics.normalize(states, sub)
+        raw = self._raw_inputs(stats.mean.shape[-1])  # as `_normalize`: the same entries stay raw
+        return out if raw is None else jnp.where(raw[:S], states, out)
 
     # ------------------------------------------------------------------ env-only reference
     def make_env_only_rollout(self):

@@ -27,7 +27,8 @@ def _stats_before_maze_2():
 @pytest.mark.parametrize("normalize_context", [True, False])
 def test_normalize_context_leaves_the_context_raw_and_the_rest_as_before(normalize_context):
     stats = _stats_before_maze_2()
-    fake = SimpleNamespace(config=TrainConfig(normalize_context=normalize_context), env=SimpleNamespace(context_size=C))
+    env = SimpleNamespace(observation_parts=lambda: {"proprio": (0, 2), "context": (2, 2 + C)})
+    fake = SimpleNamespace(config=TrainConfig(normalize_context=normalize_context), env=env)
     fake._raw_inputs = lambda size: Trainer._raw_inputs(fake, size)
     obs = jnp.array([[2.0, 0.0, 0.0, 1.0, 0.25]])  # an env of maze 2
     out = np.asarray(Trainer._normalize(fake, stats, obs))[0]
@@ -57,7 +58,7 @@ def test_normalize_position_leaves_the_torso_xy_raw(normalize_position):
     """obs [proprio 1, x-y 2, context 2]; statistics of a run that walked along x only (y always 0)."""
     rows = jnp.array([[1.0, 0.0, 0.0, 1.0, 0.0], [3.0, 0.4, 0.0, 1.0, 0.0]])
     stats = running_statistics.update(running_statistics.init_state(jnp.zeros(5)), rows)
-    env = SimpleNamespace(context_size=2, observation_parts=lambda: {"proprio": (0, 1), "position": (1, 3),
+    env = SimpleNamespace(observation_parts=lambda: {"proprio": (0, 1), "position": (1, 3),
                                                                     "context": (3, 5)})
     fake = SimpleNamespace(config=TrainConfig(normalize_position=normalize_position, normalize_context=False),
                            env=env)
@@ -87,7 +88,7 @@ def test_memory_states_are_normalised_as_the_rollouts_are(normalize_position):
     rollout's states are the normalised observation's first S entries. Both must agree."""
     rows = jnp.array([[1.0, 0.0, 0.0, 1.0, 0.0], [3.0, 0.4, 0.0, 1.0, 0.0]])
     stats = running_statistics.update(running_statistics.init_state(jnp.zeros(5)), rows)
-    env = SimpleNamespace(context_size=2, observation_parts=lambda: {"proprio": (0, 1), "position": (1, 3),
+    env = SimpleNamespace(observation_parts=lambda: {"proprio": (0, 1), "position": (1, 3),
                                                                     "context": (3, 5)})
     fake = SimpleNamespace(config=TrainConfig(normalize_position=normalize_position), env=env, state_size=3)
     fake._raw_inputs = lambda size: Trainer._raw_inputs(fake, size)

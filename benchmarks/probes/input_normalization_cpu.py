@@ -50,7 +50,7 @@ def first_layer_checks(tr: Trainer, ts1, seed: int = 7) -> dict:
     """On a fresh rollout of ``ts1`` (one seed's state): corner1's envs' first-layer saturation and the
     surrogate gradient's share on the first-layer rows of each part."""
     _, trj = jax.jit(tr.rollout)(ts1, ts1.env_state, jax.random.PRNGKey(seed))
-    hot = np.asarray(trj.obs[..., tr.env.disc_observation_size + 1]) > 0.5  # [T, B] corner1's one-hot entry
+    hot = np.asarray(trj.obs[..., tr.env.observation_parts()["context"][0] + 1]) > 0.5  # [T, B] corner1's entry
     new_maze = hot.all(0)  # [B] envs in corner1 for the whole rollout
     obs_n = tr._normalize(ts1.obs_stats, trj.obs)[:, new_maze]  # [T, B_new, O]
     trunk = ts1.params["policy"]["params"]["trunk"]["hidden_0"]
@@ -71,8 +71,8 @@ def main(argv=None):
     a = cpu_probe_args(__doc__, argv, num_envs=256)
     cur = two_maze_curriculum()
     rows, per_iteration = [], {}
+    unroll = gpu_preset_at(a.num_envs).unroll_length
     for name, overrides in SETTINGS:
-        unroll = gpu_preset_at(a.num_envs).unroll_length
         tr = Trainer(gpu_preset_at(a.num_envs, curriculum=str(cur), iterations_per_call=1,
                                    stage_steps=a.num_envs * unroll * max(a.iterations, STAGE2_ITERATIONS),
                                    seeds=(0,), **overrides))

@@ -352,12 +352,11 @@ class Trainer:
 
     def _raw_inputs(self, size: int):
         """[O] bool, true where the input stays raw; None when every part is normalised."""
-        cfg, idx, raw = self.config, np.arange(size), np.zeros(size, bool)
-        if not cfg.normalize_context:
-            raw |= idx >= size - self.env.context_size
-        if not cfg.normalize_position:
-            lo, hi = self.env.observation_parts()["position"]
-            raw |= (idx >= lo) & (idx < hi)
+        cfg, raw = self.config, np.zeros(size, bool)
+        for part, normalized in (("context", cfg.normalize_context), ("position", cfg.normalize_position)):
+            if not normalized:
+                lo, hi = self.env.observation_parts()[part]
+                raw[lo:hi] = True
         return jnp.asarray(raw) if raw.any() else None
 
     def _input_metrics(self, obs_n: jax.Array) -> dict:

@@ -279,6 +279,14 @@ def test_brax_registry_and_sizes(cam):
     assert env.observation_size == env.disc_observation_size + 7 + env.config.context_random_size
     env_rays = envs.get_environment("continual_ant_maze", wall_rays=20)
     assert env_rays.observation_size == env.observation_size + 20
+    # the parts tile the observation in order, x-y where the tests above read it
+    for e in (env, env_rays):
+        parts = list(e.observation_parts().values())
+        assert parts[0][0] == 0 and parts[-1][1] == e.observation_size
+        assert all(a[1] == b[0] for a, b in zip(parts, parts[1:]))
+        assert e.observation_parts()["position"] == (XY.start, XY.stop)
+    assert "rays" not in env.observation_parts() and env_rays.observation_parts()["rays"][1] - \
+        env_rays.observation_parts()["rays"][0] == 20
 
     # on the harness env: observation layout, disc obs without the context
     c = cam.env

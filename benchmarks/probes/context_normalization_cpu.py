@@ -83,6 +83,7 @@ def policy_rows(iterations: int, seed: int) -> list:
     raw_tr = Trainer(cfg.replace(normalize_context=False))
     params = one.params["policy"]
     first = params["params"]["trunk"]["hidden_0"]
+    lo, hi = tr.env.observation_parts()["context"]
     rows = []
     for m, name in enumerate(("line", "corner1", "corner2")):
         keys = jax.random.split(jax.random.PRNGKey(100 + m), 64)
@@ -93,7 +94,7 @@ def policy_rows(iterations: int, seed: int) -> list:
             mean = tr.networks.policy_apply(params, x).mean
             rows.append({"maze": name, "trained_on": m == 0, "normalize_context": flag,
                          "max_abs_input": float(jnp.abs(x).max()),
-                         "max_abs_context_input": float(jnp.abs(x[:, -tr.env.context_size:]).max()),
+                         "max_abs_context_input": float(jnp.abs(x[:, lo:hi]).max()),
                          "saturated_units": float((jnp.abs(h) > 0.99).mean()),
                          "mean_action_spread": float(mean.std(0).mean())})
     return rows

@@ -61,9 +61,10 @@ def first_layer_checks(tr: Trainer, ts1, seed: int = 7) -> dict:
     g_kernel = g["params"]["trunk"]["hidden_0"]["kernel"]  # [O, H]
     out = {"new_maze_envs": int(new_maze.sum()), "saturated_units": float(jnp.mean(jnp.abs(pre) > 3.0)),
            "policy_grad_norm": total}
+    inputs = tr._input_metrics(obs_n)  # the trainer's own per-part metrics, on corner1's envs
     for part, (lo, hi) in tr.env.observation_parts().items():
         out[f"grad_share_{part}"] = float(jnp.linalg.norm(g_kernel[lo:hi]) / total)
-        out[f"input_abs_max_{part}"] = float(jnp.max(jnp.abs(obs_n[..., lo:hi])))
+        out[f"input_abs_max_{part}"] = float(inputs[f"input/{part}_abs_max"])
     return out
 
 

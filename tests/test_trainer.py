@@ -19,6 +19,8 @@ from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.agent.networks import gaussian_log_prob, make_networks
 from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo import cdan_losses
+from cdan_jax.algo import rollout as rollout_lib
+from cdan_jax.algo.rollout import Transition
 from cdan_jax.algo import self_correction as sc_lib
 from cdan_jax.algo.self_correction import Replay, update_memory
 from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
@@ -165,6 +167,25 @@ def test_help_explains_every_field(capsys):
             assert " ".join(f.metadata["help"].split()[:3]) in " ".join(out.split()), name
 
 
+def test_maze_metrics_by_hand():
+    # L = 2 steps of N = 3 envs; env 2 moves from maze 0 to maze 1 after an episode end
+    maze = jnp.array([[0, 0, 0], [0, 0, 1]], jnp.int32)
+    progress = jnp.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    done = jnp.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    success = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    z = jnp.zeros((2, 3))
+    tr = Transition(obs=z, action=z, log_prob=z, value=z, reward=z, done=done, truncation=z, final_obs=z,
+                    success=success, fell=z, nan=z, overflow=z, progress=progress, maze=maze)
+    m = jax.device_get(rollout_lib.maze_metrics(tr, ["line", "corner1", "maze2"]))
+    assert m["maze/line/progress_per_step"] == pytest.approx((1 + 2 + 3 + 4 + 5) / 5)
+    assert m["maze/line/success"] == pytest.approx(1 / 2)  # 2 episodes ended in line, 1 by success
+    assert m["maze/corner1/progress_per_step"] == pytest.approx(6.0)
+    assert np.isnan(m["maze/corner1/success"])  # no episode ended there
+    assert np.isnan(m["maze/maze2/progress_per_step"]) and np.isnan(m["maze/maze2/success"])  # not in the stage
+    # a maze listed twice keeps one curve per entry
+    assert set(rollout_lib.maze_metrics(tr, ["line", "line", "maze2"])) >= {"maze/line_1/success", "maze/line_2/success"}
+
+
 # ---------------------------------------------------------------------- the compiled step
 @pytest.fixture(scope="module")
 def sc_run(curriculum):
@@ -186,6 +207,11 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
     for k in ("disc/disc_loss", "disc/sc_hidden_l2", "disc/aux_grad_norm", "sc/rate", "ppo/state_l1", "ppo/policy_loss"):
         assert np.isfinite(last[k]).all(), k
     assert float(last["sc/buffer_size"][0, 0]) == 16  # 4 inserts of 4 windows fill capacity 16
+    # per-maze curves: only line in stage 1; in stage 2 corner1 appears as episodes end and reset
+    # into it (a seed whose 8 envs have not reset yet has none there: NaN)
+    assert np.isfinite(metrics[0]["maze/line/progress_per_step"]).all()
+    assert np.isnan(metrics[0]["maze/corner1/progress_per_step"]).all()
+    assert np.isfinite(last["maze/corner1/progress_per_step"]).any()
     assert int(ts.window_counter[0]) == 16
     # seeds are independent runs: different parameters
     w = ts.params["policy"]["params"]["mean"]["kernel"]
@@ -347,7 +373,10 @@ def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_pa
     # the sampled-action evaluation beside the mean action's, per stage and maze
     assert np.array(res_full["nsd_sampled_matrix"]).shape == (2, 2)
     assert np.isfinite(res_full["average_nsd_sampled_percent"])
-    assert len((full / "metrics.jsonl").read_text().splitlines()) == 6  # 3 iterations x 2 stages
+    rows = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 6  # 3 iterations x 2 stages
+    # a maze not in the stage yet is NaN in the log, not 0
+    assert np.isnan(rows[0]["maze/corner1/progress_per_step"]) and np.isfinite(rows[-1]["maze/corner1/progress_per_step"])
 
     # a run killed after 4 iterations (mid stage 2), then resumed
     part = tmp_path / "part"

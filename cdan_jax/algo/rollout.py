@@ -34,6 +34,7 @@ class Transition:
     overflow: jax.Array  # [L, N] wall-slot overflow
     progress: jax.Array  # [L, N] progress reward
     state_pred: Optional[jax.Array] = None  # [L, N, S] the state head's prediction (None: no head)
+    maze: Optional[jax.Array] = None  # [L, N] int32, the maze each env was in when it acted
 
     def envs(self, index) -> "Transition":
         """The envs ``index`` (a slice or an index array) of a time-major rollout."""
@@ -65,7 +66,7 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
             final_obs=nxt.info["final_obs"],
             success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
             overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics["reward/progress"],
-            state_pred=state_pred)
+            state_pred=state_pred, maze=state.info["maze_index"])
         return nxt, tr
 
     return jax.lax.scan(step, env_state, jax.random.split(key, length))
@@ -94,3 +95,25 @@ def episode_metrics(tr: Transition, episode_return: jax.Array):
         "env/reward_per_step": jnp.mean(tr.reward),
         "env/progress_per_step": jnp.mean(tr.progress),
     }
+
+
+def maze_metrics(tr: Transition, names) -> dict:
+    """Per-maze statistics of a time-major rollout [L, N] whose ``maze`` is set, one scalar each:
+    ``maze/<name>/progress_per_step`` (the progress reward per step taken in that maze) and
+    ``maze/<name>/success`` (successes per episode ended there). NaN for a maze with no step
+    (not in the stage yet) or no ended episode: a gap in the curves, not a 0.
+
+    The batch-wide ``env/progress_per_step`` averages the stage's mazes; these show which one
+    learns, e.g. a maze that stays flat at its own stage while the others improve.
+    """
+    out, names = {}, list(names)
+    for k, name in enumerate(names):
+        if names.count(name) > 1:  # a curriculum may list a maze twice: keep one curve per entry
+            name = f"{name}_{k + 1}"
+        here = (tr.maze == k).astype(jnp.float32)
+        n, ended = jnp.sum(here), jnp.sum(here * tr.done)
+        out[f"maze/{name}/progress_per_step"] = jnp.where(n > 0, jnp.sum(here * tr.progress) / jnp.maximum(n, 1.0),
+                                                          jnp.nan)
+        out[f"maze/{name}/success"] = jnp.where(ended > 0, jnp.sum(here * tr.success) / jnp.maximum(ended, 1.0),
+                                                jnp.nan)
+    return out

@@ -214,7 +214,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                "env_steps": g * config.steps_per_iteration}
                         for k, v in m.items():
                             col = np.asarray(v[:, j], float)
-                            if k in EPISODE_KEYS:  # mean over the seeds in which an episode ended
+                            if k in EPISODE_KEYS or k.startswith("maze/"):  # over the seeds that have one
                                 row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
                             else:
                                 row[k] = float(np.mean(col))
@@ -224,8 +224,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:
                             for k, v in row.items():
-                                # an iteration without a finished episode has no return: no event for it
-                                if isinstance(v, float) and not (k in EPISODE_KEYS and np.isnan(v)):
+                                # no value (no episode ended; a maze not in the stage yet): no event
+                                if isinstance(v, float) and not np.isnan(v):
                                     tb.add_scalar(k, v, row["env_steps"])
                     it += active
                     progress["iteration"] += active

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -36,6 +37,7 @@ def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:
     for r in rows:
         by_stage[r["stage"]].append(r)
     stages = {}
+    warnings.simplefilter("ignore", RuntimeWarning)  # a metric that is NaN all stage (a maze not in it): NaN
     for s, rs in sorted(by_stage.items()):
         tail = rs[-max(1, len(rs) // 4):]
         keys = [k for k, v in tail[0].items() if isinstance(v, (int, float)) and k not in ("stage", "iteration")]

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The context / position probe on the three-maze `shaft.curriculum` (line, maze1, maze2) at the gpu
+# preset, probe seeds vmapped: the rows run side by side as separate processes on one GPU (one
+# process of 3 seeds x 4096 envs does not fill an H100; XLA_PYTHON_CLIENT_PREALLOCATE=false lets them
+# share its memory), each through benchmarks/probes/gpu_probe.sh into OUT_DIR/<row>/probes.jsonl.
+#   bash benchmarks/probes/gpu_shaft.sh OUT_DIR [ROWS]      ROWS: any of raw,ref,descraw (default all)
+#     raw      baseline, context and torso x-y raw (--normalize-context/position false)
+#     ref      baseline, everything normalised (the preset)
+#     descraw  de+sc, context and torso x-y raw
+# SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
+# runs it at toy size on a CPU. OUT_DIR/runs.tgz (the run directories without checkpoints, eval
+# files or events) is rewritten every 20 s, so a call cut off by its time limit still returns them.
+# Read the rows: the first read-out is maze2's zero-shot NSD after stage 2 (0.0 in every committed
+# normalised run: benchmarks/results/cdan_probes/README.md, seventh session of 2026-12-16).
+set -u
+out=$1; rows=${2:-raw,ref,descraw}
+cur=$PWD/benchmarks/probes/shaft.curriculum; raw="--normalize-context false --normalize-position false"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PROBE_RUN_ROOT=${PROBE_RUN_ROOT:-/tmp/shaft_runs}
+rm -rf "$PROBE_RUN_ROOT"; mkdir -p "$out" "$PROBE_RUN_ROOT"
+snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
+    -C "$(dirname "$PROBE_RUN_ROOT")" "$(basename "$PROBE_RUN_ROOT")" 2>/dev/null && mv "$out/runs.tmp" "$out/runs.tgz"; }
+(while sleep 20; do snap; done) & snapper=$!
+pids=()
+for row in ${rows//,/ }; do
+  case $row in
+    raw) args="--curriculum $cur $raw --eval-sampled false" ;;
+    ref) args="--curriculum $cur --eval-sampled false" ;;
+    descraw) args="--algo de+sc --curriculum $cur $raw --eval-sampled false" ;;
+    *) echo "unknown row $row (raw, ref, descraw)" >&2; kill $snapper; exit 2 ;;
+  esac
+  bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
+  pids+=($!); sleep 3  # staggered: the compiles do not start in the same second
+done
+wait "${pids[@]}"; kill $snapper 2>/dev/null; snap
+grep -h -E "done:|rc=" "$out"/*/probes.log

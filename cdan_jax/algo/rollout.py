@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
+from cdan_jax.runfiles import MAZE_METRIC_PREFIX
 
 
 @flax.struct.dataclass
@@ -112,8 +113,8 @@ def maze_metrics(tr: Transition, names) -> dict:
             name = f"{name}_{k + 1}"
         here = (tr.maze == k).astype(jnp.float32)
         n, ended = jnp.sum(here), jnp.sum(here * tr.done)
-        out[f"maze/{name}/progress_per_step"] = jnp.where(n > 0, jnp.sum(here * tr.progress) / jnp.maximum(n, 1.0),
-                                                          jnp.nan)
-        out[f"maze/{name}/success"] = jnp.where(ended > 0, jnp.sum(here * tr.success) / jnp.maximum(ended, 1.0),
-                                                jnp.nan)
+        progress = jnp.sum(here * tr.progress) / jnp.maximum(n, 1.0)
+        success = jnp.sum(here * tr.success) / jnp.maximum(ended, 1.0)
+        out[f"{MAZE_METRIC_PREFIX}{name}/progress_per_step"] = jnp.where(n > 0, progress, jnp.nan)
+        out[f"{MAZE_METRIC_PREFIX}{name}/success"] = jnp.where(ended > 0, success, jnp.nan)
     return out

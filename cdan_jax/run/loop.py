@@ -33,7 +33,7 @@ from cdan_jax.paper import BASELINE_NSD_PERCENT
 from cdan_jax.run.checkpoints import Checkpoints, first_line
 from cdan_jax.run.directory import prepare_run_dir
 from cdan_jax.run.results import write_results
-from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
+from cdan_jax.runfiles import EPISODE_KEYS, MAZE_METRIC_PREFIX, STEPS_PER_SECOND
 
 
 class TrainingInterrupted(Exception):
@@ -214,7 +214,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                "env_steps": g * config.steps_per_iteration}
                         for k, v in m.items():
                             col = np.asarray(v[:, j], float)
-                            if k in EPISODE_KEYS or k.startswith("maze/"):  # over the seeds that have one
+                            if k in EPISODE_KEYS or k.startswith(MAZE_METRIC_PREFIX):  # over the seeds that have one
                                 row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
                             else:
                                 row[k] = float(np.mean(col))

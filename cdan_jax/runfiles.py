@@ -20,11 +20,11 @@ __all__ = ["EPISODE_KEYS", "MAZE_METRIC_PREFIX", "STEPS_PER_SECOND", "TIMING_KEY
 
 # metrics.jsonl: episode statistics of the training envs; NaN in an iteration in which no episode ended
 EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
-# env steps per second of wall-clock time (all seeds) over one compiled call, in the row of the call's
-# last iteration (its iterations share one timing). Run directories written before it have none.
 # per-maze training curves, `maze/<name>/progress_per_step` and `maze/<name>/success`: NaN for a
 # maze without steps (or ended episodes) in an iteration, averaged over the seeds that have one
 MAZE_METRIC_PREFIX = "maze/"
+# env steps per second of wall-clock time (all seeds) over one compiled call, in the row of the call's
+# last iteration (its iterations share one timing). Run directories written before it have none.
 STEPS_PER_SECOND = "train/steps_per_second"
 TIMING_KEYS = (STEPS_PER_SECOND,)  # the columns that differ between two runs of one config
 

@@ -37,12 +37,13 @@ def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:
     for r in rows:
         by_stage[r["stage"]].append(r)
     stages = {}
-    warnings.simplefilter("ignore", RuntimeWarning)  # a metric that is NaN all stage (a maze not in it): NaN
     for s, rs in sorted(by_stage.items()):
         tail = rs[-max(1, len(rs) // 4):]
         keys = [k for k, v in tail[0].items() if isinstance(v, (int, float)) and k not in ("stage", "iteration")]
-        stages[str(s)] = {k: float(np.nanmean([r[k] for r in tail if isinstance(r.get(k), (int, float))]))
-                          for k in keys}
+        with warnings.catch_warnings():  # a metric NaN all along (a maze not in the stage) stays NaN, quietly
+            warnings.simplefilter("ignore", RuntimeWarning)
+            stages[str(s)] = {k: float(np.nanmean([r[k] for r in tail if isinstance(r.get(k), (int, float))]))
+                              for k in keys}
     out["stage_metric_means"] = stages
     out["iterations_logged"] = len(rows)
     return out

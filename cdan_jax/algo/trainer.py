@@ -495,7 +495,7 @@ class Trainer:
 
         ep_return, m = rollout_lib.episode_metrics(train, ts.episode_return)
         metrics.update(m)
-        metrics.update(rollout_lib.maze_metrics(train, [m.name for m in self.maze_list]))
+        metrics.update(rollout_lib.maze_metrics(train, [maze.name for maze in self.maze_list]))
         # adaptive: the next iteration's rate from this one's PPO KL (the DE / SC steps above used `lr`)
         opt_state = _set_lr(opt_state, jnp.where(
             adaptive, adaptive_learning_rate(lr, metrics["ppo/approx_kl"], stage.desired_kl), lr))

@@ -70,6 +70,12 @@ class _StopOnSigint:
         return False
 
 
+def _gappy(key: str) -> bool:
+    """A metric that is NaN by design where it has no value: episode statistics of an iteration in
+    which no episode ended, and the per-maze curves of a maze with no envs yet."""
+    return key in EPISODE_KEYS or key.startswith(MAZE_METRIC_PREFIX)
+
+
 def _mask_episode_metrics(m: dict) -> dict:
     """The trainer reports 0 for episode statistics of an iteration in which no episode ended;
     make those NaN (per seed and iteration) so that logs and curves show a gap, not a 0."""
@@ -214,7 +220,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                "env_steps": g * config.steps_per_iteration}
                         for k, v in m.items():
                             col = np.asarray(v[:, j], float)
-                            if k in EPISODE_KEYS or k.startswith(MAZE_METRIC_PREFIX):  # over the seeds that have one
+                            if _gappy(k):  # mean over the seeds that have a value
                                 row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
                             else:
                                 row[k] = float(np.mean(col))
@@ -224,8 +230,9 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         metrics_file.write(json.dumps(row) + "\n")
                         if tb is not None:
                             for k, v in row.items():
-                                # no value (no episode ended; a maze not in the stage yet): no event
-                                if isinstance(v, float) and not np.isnan(v):
+                                # no value (no episode ended; a maze not in the stage yet): no event;
+                                # any other NaN (a diverged loss) is logged as it is
+                                if isinstance(v, float) and not (_gappy(k) and np.isnan(v)):
                                     tb.add_scalar(k, v, row["env_steps"])
                     it += active
                     progress["iteration"] += active

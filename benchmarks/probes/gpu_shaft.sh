@@ -14,7 +14,8 @@
 # normalised run: benchmarks/results/cdan_probes/README.md, seventh session of 2026-12-16).
 set -u
 out=$1; rows=${2:-raw,ref,descraw}
-cur=$PWD/benchmarks/probes/shaft.curriculum; raw="--normalize-context false --normalize-position false"
+common="--curriculum $PWD/benchmarks/probes/shaft.curriculum --eval-sampled false"
+raw="--normalize-context false --normalize-position false"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PROBE_RUN_ROOT=${PROBE_RUN_ROOT:-/tmp/shaft_runs}
 rm -rf "$PROBE_RUN_ROOT"; mkdir -p "$out" "$PROBE_RUN_ROOT"
 snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
@@ -23,9 +24,9 @@ snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude=
 pids=()
 for row in ${rows//,/ }; do
   case $row in
-    raw) args="--curriculum $cur $raw --eval-sampled false" ;;
-    ref) args="--curriculum $cur --eval-sampled false" ;;
-    descraw) args="--algo de+sc --curriculum $cur $raw --eval-sampled false" ;;
+    raw) args="$common $raw" ;;
+    ref) args="$common" ;;
+    descraw) args="--algo de+sc $common $raw" ;;
     *) echo "unknown row $row (raw, ref, descraw)" >&2; kill $snapper; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &

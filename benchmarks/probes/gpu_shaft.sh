@@ -3,10 +3,13 @@
 # preset, probe seeds vmapped: the rows run side by side as separate processes on one GPU (one
 # process of 3 seeds x 4096 envs does not fill an H100; XLA_PYTHON_CLIENT_PREALLOCATE=false lets them
 # share its memory), each through benchmarks/probes/gpu_probe.sh into OUT_DIR/<row>/probes.jsonl.
-#   bash benchmarks/probes/gpu_shaft.sh OUT_DIR [ROWS]      ROWS: any of raw,ref,descraw (default all)
+#   bash benchmarks/probes/gpu_shaft.sh OUT_DIR [ROWS]      ROWS: comma-separated (default raw,ref,descraw)
 #     raw      baseline, context and torso x-y raw (--normalize-context/position false)
 #     ref      baseline, everything normalised (the preset)
 #     descraw  de+sc, context and torso x-y raw
+#     mix      baseline, normalised, --task-distribution mix (the new maze half of each stage)
+#     mixraw   baseline, raw context and x-y, --task-distribution mix
+#     descmixraw  de+sc, raw context and x-y, --task-distribution mix
 # SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
 # runs it at toy size on a CPU. OUT_DIR/runs.tgz (the run directories without checkpoints, eval
 # files or events) is rewritten every 20 s, so a call cut off by its time limit still returns them.
@@ -16,6 +19,7 @@ set -u
 out=$1; rows=${2:-raw,ref,descraw}
 common="--curriculum $PWD/benchmarks/probes/shaft.curriculum --eval-sampled false"
 raw="--normalize-context false --normalize-position false"
+mix="--task-distribution mix"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PROBE_RUN_ROOT=${PROBE_RUN_ROOT:-/tmp/shaft_runs}
 rm -rf "$PROBE_RUN_ROOT"; mkdir -p "$out" "$PROBE_RUN_ROOT"
 snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
@@ -27,7 +31,10 @@ for row in ${rows//,/ }; do
     raw) args="$common $raw" ;;
     ref) args="$common" ;;
     descraw) args="--algo de+sc $common $raw" ;;
-    *) echo "unknown row $row (raw, ref, descraw)" >&2; kill $snapper; exit 2 ;;
+    mix) args="$common $mix" ;;
+    mixraw) args="$common $raw $mix" ;;
+    descmixraw) args="--algo de+sc $common $raw $mix" ;;
+    *) echo "unknown row $row (raw, ref, descraw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

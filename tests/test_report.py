@@ -24,7 +24,7 @@ from cdan_jax.analysis import figures, report, rundir, video
 from cdan_jax.config import apply_preset
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.run.results import write_results
-from cdan_jax.runfiles import STEPS_PER_SECOND, nsd_matrix_markdown
+from cdan_jax.runfiles import MAZE_METRIC_PREFIX, STEPS_PER_SECOND, nsd_matrix_markdown
 
 REPO = Path(__file__).resolve().parents[1]
 MAZES = ("line", "corner1")
@@ -36,10 +36,16 @@ def sps_of(iteration: int) -> float:
     return 1000.0 + 10.0 * iteration
 
 
+def maze_progress_of(iteration: int, maze: int) -> float:
+    """The fake ``maze/<name>/progress_per_step`` of maze ``maze`` (curriculum index) at ``iteration``."""
+    return 0.01 * iteration + maze
+
+
 def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int = 5,
-              steps_per_second: bool = True) -> Path:
-    """A fake run directory with `stages` finished stages; without ``steps_per_second`` its
-    metrics.jsonl is that of a run written before steps/s was logged there."""
+              steps_per_second: bool = True, maze_metrics: bool = True) -> Path:
+    """A fake run directory with `stages` finished stages; without ``steps_per_second`` (or
+    ``maze_metrics``) its metrics.jsonl is that of a run written before steps/s (or the per-maze
+    curves) were logged there. A maze's curves are NaN before its stage, as the trainer logs them."""
     d.mkdir(parents=True)
     cur = d.parent / f"{d.name}.curriculum"
     cur.write_text("; test curriculum\n" + "".join(f"{mazes_lib.MAZES_DIR / n}.maze\n" for n in MAZES))
@@ -64,6 +70,11 @@ def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int
                     row["sc/rate"] = float(rng.uniform(0, 0.5))
                 if steps_per_second and it % 2 == 0:  # two iterations per compiled call
                     row[STEPS_PER_SECOND] = sps_of(it)
+                if maze_metrics:
+                    for m, name in enumerate(MAZES):
+                        row[f"{MAZE_METRIC_PREFIX}{name}/progress_per_step"] = (
+                            maze_progress_of(it, m) if m <= stage else float("nan"))
+                        row[f"{MAZE_METRIC_PREFIX}{name}/success"] = 0.1 * m if m <= stage else float("nan")
                 fh.write(json.dumps(row) + "\n")  # NaN is written as NaN
     (d / "eval").mkdir()
     start = np.array([m.cell_center(m.start) for m in mazes])  # [n, 2]
@@ -98,6 +109,7 @@ def expected_figures(n_stages: int = 2) -> dict[str, tuple[int, int]]:
     figs = {"trajectories_final.png": px(figures.traj_figsize(n)),
             "diversity.png": px(figures.DIVERSITY_FIGSIZE),
             "curves.png": px(figures.CURVES_FIGSIZE),
+            "maze_curves.png": px(figures.MAZE_CURVES_FIGSIZE),
             "nsd_matrix.png": px(figures.nsd_figsize(n_stages, n))}
     for i in range(n_stages):
         figs[f"trajectories_stage_{i + 1}.png"] = px(figures.traj_figsize(min(i, n - 1) + 1))
@@ -108,7 +120,8 @@ def test_figure_sizes_are_whole_pixels():
     assert px(figures.traj_figsize(2)) == (700, 425)
     assert px(figures.traj_figsize(7)) == (1400, 775)  # 4 columns, 2 rows
     assert px(figures.nsd_figsize(2, 2)) == (625, 250)
-    for size in (figures.traj_figsize(5), figures.nsd_figsize(7, 7), figures.CURVES_FIGSIZE):
+    for size in (figures.traj_figsize(5), figures.nsd_figsize(7, 7), figures.CURVES_FIGSIZE,
+                 figures.MAZE_CURVES_FIGSIZE):
         assert all(float(v * figures.DPI).is_integer() for v in size)
 
 
@@ -174,6 +187,31 @@ def test_a_run_without_steps_per_second_still_reports(tmp_path, monkeypatch):
     ax = next(a for a in figs["curves.png"].axes if a.get_title() == "env steps / s")
     assert not ax.lines and "predates" in " ".join(t.get_text() for t in ax.texts)
     assert all(a.lines for a in figs["curves.png"].axes if a.get_title() != "env steps / s")
+
+
+def test_maze_curves_draw_each_maze_from_its_stage_on(tmp_path, monkeypatch):
+    d = write_run(tmp_path / "mazes", algo="baseline")
+    figs = _capture_figures(monkeypatch)
+    report.make_report(d)
+    ax = next(a for a in figs["maze_curves.png"].axes if a.get_title().startswith("progress toward the goal"))
+    per_iteration = apply_preset("smoke").steps_per_iteration
+    solid = [ln for ln in ax.lines if ln.get_linestyle() == "-"]
+    raw = solid[0::2]  # per maze: the per-iteration line, then its moving mean
+    assert [ln.get_label() for ln in solid[1::2]] == list(MAZES)
+    for m, ln in enumerate(raw):
+        np.testing.assert_array_equal(ln.get_xdata(), [it * per_iteration for it in range(1, 11)])
+        y = np.asarray(ln.get_ydata(), float)
+        expect = [maze_progress_of(it, m) if (it - 1) // 5 >= m else np.nan for it in range(1, 11)]
+        np.testing.assert_allclose(y, expect)  # corner1 a gap (NaN) through stage 1
+    assert len([ln for ln in ax.lines if ln.get_linestyle() == "--"]) == 1  # one stage boundary
+
+
+def test_a_run_without_maze_curves_says_so(tmp_path):
+    d = write_run(tmp_path / "nomaze", maze_metrics=False)
+    md = report.make_report(d).read_text()
+    assert not (d / "maze_curves.png").exists()
+    assert "the run predates the per-maze metrics" in md
+    assert (d / "curves.png").is_file()
 
 
 def test_partial_run(tmp_path):

@@ -3,6 +3,7 @@
   trajectories_final.png / trajectories_stage_<i>.png   `plot_trajectories`
   diversity.png     `plot_diversity`
   curves.png        `plot_curves`: metrics.jsonl against env steps, stage boundaries dashed
+  maze_curves.png   `plot_maze_curves`: the per-maze training curves (maze/<name>/...), one line per maze
   nsd_matrix.png    `plot_nsd_matrix`
   table1.png        `plot_table1`
 
@@ -21,10 +22,11 @@ from cdan_jax.analysis.rundir import CELL_SIZE, RunData, Table1Data
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.env.distance import start_goal_distance
 from cdan_jax.paper import UNIT_M
-from cdan_jax.runfiles import EPISODE_KEYS, STEPS_PER_SECOND
+from cdan_jax.runfiles import EPISODE_KEYS, MAZE_METRIC_PREFIX, STEPS_PER_SECOND
 
 __all__ = ["DPI", "CURVES_FIGSIZE", "DIVERSITY_FIGSIZE", "TABLE1_FIGSIZE", "traj_figsize", "nsd_figsize",
-           "draw_maze", "plot_trajectories", "plot_diversity", "plot_curves", "stage_boundaries",
+           "MAZE_CURVES_FIGSIZE", "draw_maze", "plot_trajectories", "plot_diversity", "plot_curves",
+           "plot_maze_curves", "stage_boundaries",
            "plot_nsd_matrix", "plot_table1"]
 
 DPI = 100
@@ -33,6 +35,7 @@ DPI = 100
 PANEL_IN = 3.5
 TITLE_IN = 0.75
 CURVES_FIGSIZE = (15.0, 8.0)
+MAZE_CURVES_FIGSIZE = (15.0, 4.5)
 DIVERSITY_FIGSIZE = (7.0, 7.0)
 TABLE1_FIGSIZE = (16.0, 6.0)
 CURVE_PANELS = (  # (metrics key(s), title, y-axis label); the first key present is drawn
@@ -42,6 +45,10 @@ CURVE_PANELS = (  # (metrics key(s), title, y-axis label); the first key present
     (("sc/rate", "disc/sc_rate"), "self-correction rate", "fraction of replayed windows"),
     ((STEPS_PER_SECOND,), "env steps / s", "env steps / s (one point per compiled call)"),
     (("train/learning_rate",), "learning rate", "learning rate"),
+)
+MAZE_CURVE_PANELS = (  # (metric under maze/<name>/, title, y-axis label); cdan_jax.algo.rollout.maze_metrics
+    ("progress_per_step", "progress toward the goal per env step, per maze", "progress per step"),
+    ("success", "episode success, per maze", "fraction of ended episodes"),
 )
 
 
@@ -279,10 +286,7 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
                 marker="." if x.size < 30 else None, label=src)
         if window > 1:
             ax.plot(x, _smooth(y, window), "-", color="tab:blue", linewidth=1.8, label=f"moving mean over {window} points")
-        for s, x0, x1, _ in bounds[1:]:
-            prev = [b for b in bounds if b[0] == s - 1]
-            xb = prev[0][2] if prev else x0
-            ax.axvline(xb, color="0.5", linestyle="--", linewidth=0.8)
+        _stage_lines(ax, bounds)
         ax.grid(alpha=0.3)
         ax.set_xlabel("env steps", fontsize=8)
         ax.set_ylabel(ylabel, fontsize=8)
@@ -301,6 +305,48 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
     fig.suptitle(f"{run.algo}: training curves (dashed lines: stage boundaries)", fontsize=11)
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.07, top=0.9, wspace=0.22, hspace=0.35)
     return _save(fig, out / "curves.png"), notes
+
+
+def _stage_lines(ax, bounds) -> None:
+    """Dashed lines at the stage boundaries (the last x of each stage before the next)."""
+    for s, x0, _, _ in bounds[1:]:
+        prev = [b for b in bounds if b[0] == s - 1]
+        ax.axvline(prev[0][2] if prev else x0, color="0.5", linestyle="--", linewidth=0.8)
+
+
+def plot_maze_curves(run: RunData, out: Path) -> Path | None:
+    """maze_curves.png: each maze's training curve (``maze/<name>/<metric>``, mean over seeds) in
+    curriculum order, one colour per maze; a maze is NaN (a gap) before its first stage. None for a
+    run directory written before the per-maze metrics were logged."""
+    rows = run.metrics
+    if not any(k.startswith(MAZE_METRIC_PREFIX) for r in rows for k in r):
+        return None
+    fig = _figure(MAZE_CURVES_FIGSIZE)
+    axes = fig.subplots(1, len(MAZE_CURVE_PANELS))
+    bounds = stage_boundaries(rows)
+    colours = [f"C{i % 10}" for i in range(len(run.maze_names))]
+    for ax, (metric, title, ylabel) in zip(axes, MAZE_CURVE_PANELS):
+        ax.set_title(title, fontsize=10)
+        for name, colour in zip(run.maze_names, colours):
+            x, y = _series(rows, f"{MAZE_METRIC_PREFIX}{name}/{metric}")
+            if not np.isfinite(y).any():
+                continue
+            window = max(1, x.size // 50)
+            ax.plot(x, y, "-", color=colour, linewidth=0.6, alpha=0.3 if window > 1 else 1.0,
+                    marker="." if x.size < 30 else None)
+            ax.plot(x, _smooth(y, window), "-", color=colour, linewidth=1.6, label=name)
+        _stage_lines(ax, bounds)
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("env steps", fontsize=8)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+        if ax.lines:
+            ax.legend(fontsize=7, loc="best")
+    fig.suptitle(f"{run.algo}: training curves per maze (thin: per iteration; thick: moving mean; dashed: "
+                 "stage boundaries)", fontsize=11)
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.12, top=0.85, wspace=0.18)
+    return _save(fig, out / "maze_curves.png")
 
 
 # ---------------------------------------------------------------------------------- NSD matrix

@@ -18,6 +18,9 @@ with relative links:
                              policy entropy, discriminator accuracy, self-correction rate,
                              steps/s, learning rate (all from metrics.jsonl; runs written
                              before steps/s was logged there show that panel empty)
+  maze_curves.png            each maze's progress per step and episode success in training,
+                             one line per maze (runs written before the per-maze metrics
+                             were logged have none)
   nsd_matrix.png             NSD[after stage i, maze] heat map in percent
   table1.png                 (--table1) % NSD per model with the seed spread, per-maze SD
   video_<maze>.gif           (--video) the final policy in each maze, MuJoCo offscreen
@@ -47,7 +50,8 @@ from typing import Sequence
 import numpy as np
 
 from cdan_jax import paper, runfiles
-from cdan_jax.analysis.figures import plot_curves, plot_diversity, plot_nsd_matrix, plot_table1, plot_trajectories
+from cdan_jax.analysis.figures import (plot_curves, plot_diversity, plot_maze_curves, plot_nsd_matrix, plot_table1,
+                                       plot_trajectories)
 from cdan_jax.analysis.rundir import ReportError, RunData, Table1Data, load_run, load_table1, looks_like_table1
 from cdan_jax.analysis.video import make_videos
 
@@ -76,6 +80,7 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
     traj_paths = plot_trajectories(run, out)
     div_path, div_note = plot_diversity(run, out)
     curves_path, curve_notes = plot_curves(run, out)
+    maze_curves_path = plot_maze_curves(run, out)
     nsd_path = plot_nsd_matrix(run, out)
     stage, ev = run.final
     n = len(run.maze_names)
@@ -117,6 +122,11 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
     if curve_notes:
         lines += ["Missing panels: " + "; ".join(curve_notes) + ".", ""]
     lines += [_img(curves_path, out, "training curves"), ""]
+    lines += ["### Per maze", "",
+              "Each maze's envs in training: progress toward the goal per env step and the success of the "
+              "episodes that ended (mean over seeds); a maze is absent before its stage.", ""]
+    lines += ([_img(maze_curves_path, out, "training curves per maze"), ""] if maze_curves_path else
+              ["Not in metrics.jsonl (the run predates the per-maze metrics, `maze/<name>/...`).", ""])
     if video:
         said: list[str] = []
         vids = make_videos(run, out, log=lambda m: (said.append(m), log(m)))

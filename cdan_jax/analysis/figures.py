@@ -243,6 +243,19 @@ def stage_boundaries(rows: Sequence[dict]) -> list[tuple[int, float, float, str]
     return [tuple(o) for o in out]
 
 
+def _style_curve_axes(ax, bounds, ylabel: str) -> None:
+    """A curve panel against env steps: dashed lines at the stage boundaries (the last x of each
+    stage before the next), grid, labels."""
+    for s, x0, _, _ in bounds[1:]:
+        prev = [b for b in bounds if b[0] == s - 1]
+        ax.axvline(prev[0][2] if prev else x0, color="0.5", linestyle="--", linewidth=0.8)
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("env steps", fontsize=8)
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+
+
 def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
     """curves.png; returns (path, notes about missing series)."""
     rows = run.metrics
@@ -286,12 +299,7 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
                 marker="." if x.size < 30 else None, label=src)
         if window > 1:
             ax.plot(x, _smooth(y, window), "-", color="tab:blue", linewidth=1.8, label=f"moving mean over {window} points")
-        _stage_lines(ax, bounds)
-        ax.grid(alpha=0.3)
-        ax.set_xlabel("env steps", fontsize=8)
-        ax.set_ylabel(ylabel, fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+        _style_curve_axes(ax, bounds, ylabel)
         if len(ax.get_legend_handles_labels()[0]) > 1:
             ax.legend(fontsize=6, loc="best")
     if bounds:
@@ -307,11 +315,6 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
     return _save(fig, out / "curves.png"), notes
 
 
-def _stage_lines(ax, bounds) -> None:
-    """Dashed lines at the stage boundaries (the last x of each stage before the next)."""
-    for s, x0, _, _ in bounds[1:]:
-        prev = [b for b in bounds if b[0] == s - 1]
-        ax.axvline(prev[0][2] if prev else x0, color="0.5", linestyle="--", linewidth=0.8)
 
 
 def plot_maze_curves(run: RunData, out: Path) -> Path | None:
@@ -335,12 +338,7 @@ def plot_maze_curves(run: RunData, out: Path) -> Path | None:
             ax.plot(x, y, "-", color=colour, linewidth=0.6, alpha=0.3 if window > 1 else 1.0,
                     marker="." if x.size < 30 else None)
             ax.plot(x, _smooth(y, window), "-", color=colour, linewidth=1.6, label=name)
-        _stage_lines(ax, bounds)
-        ax.grid(alpha=0.3)
-        ax.set_xlabel("env steps", fontsize=8)
-        ax.set_ylabel(ylabel, fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+        _style_curve_axes(ax, bounds, ylabel)
         if ax.lines:
             ax.legend(fontsize=7, loc="best")
     fig.suptitle(f"{run.algo}: training curves per maze (thin: per iteration; thick: moving mean; dashed: "

@@ -315,8 +315,6 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
     return _save(fig, out / "curves.png"), notes
 
 
-
-
 def plot_maze_curves(run: RunData, out: Path) -> Path | None:
     """maze_curves.png: each maze's training curve (``maze/<name>/<metric>``, mean over seeds) in
     curriculum order, one colour per maze; a maze is NaN (a gap) before its first stage. None for a

@@ -181,6 +181,9 @@ def test_failed_restore_futures_are_dropped_from_asyncio_logs_and_others_kept(ca
 
     from cdan_jax.run import checkpoints
 
+    # A failed restore's future left by an earlier test in this process (an xdist worker runs many)
+    # is collected now, under that process's real count, not inside the capture below.
+    gc.collect()
     monkeypatch.setattr(checkpoints, "_failed_restores", 0)
     checkpoints._drop_closed_loop_errors()
 

@@ -195,9 +195,8 @@ def test_maze_curves_draw_each_maze_from_its_stage_on(tmp_path, monkeypatch):
     report.make_report(d)
     ax = next(a for a in figs["maze_curves.png"].axes if a.get_title().startswith("progress toward the goal"))
     per_iteration = apply_preset("smoke").steps_per_iteration
-    solid = [ln for ln in ax.lines if ln.get_linestyle() == "-"]
-    raw = solid[0::2]  # per maze: the per-iteration line, then its moving mean
-    assert [ln.get_label() for ln in solid[1::2]] == list(MAZES)
+    raw = [ln for ln in ax.lines if ln.get_linestyle() == "-"]  # 10 points: no moving mean, one line per maze
+    assert [ln.get_label() for ln in raw] == list(MAZES)
     for m, ln in enumerate(raw):
         np.testing.assert_array_equal(ln.get_xdata(), [it * per_iteration for it in range(1, 11)])
         y = np.asarray(ln.get_ydata(), float)

@@ -333,9 +333,11 @@ def plot_maze_curves(run: RunData, out: Path) -> Path | None:
             if not np.isfinite(y).any():
                 continue
             window = max(1, x.size // 50)
-            ax.plot(x, y, "-", color=colour, linewidth=0.6, alpha=0.3 if window > 1 else 1.0,
-                    marker="." if x.size < 30 else None)
-            ax.plot(x, _smooth(y, window), "-", color=colour, linewidth=1.6, label=name)
+            # as in plot_curves: the moving mean only where it differs from the per-iteration line
+            ax.plot(x, y, "-", color=colour, linewidth=0.6 if window > 1 else 1.6, alpha=0.3 if window > 1 else 1.0,
+                    marker="." if x.size < 30 else None, label=None if window > 1 else name)
+            if window > 1:
+                ax.plot(x, _smooth(y, window), "-", color=colour, linewidth=1.6, label=name)
         _style_curve_axes(ax, bounds, ylabel)
         if ax.lines:
             ax.legend(fontsize=7, loc="best")

@@ -6,6 +6,7 @@
 #   bash benchmarks/probes/gpu_shaft.sh OUT_DIR [ROWS]      ROWS: comma-separated (default raw,ref,descraw)
 #     raw      baseline, context and torso x-y raw (--normalize-context/position false)
 #     ref      baseline, everything normalised (the preset)
+#     rawctx   baseline, the context raw, torso x-y normalised (which of raw's two inputs matters)
 #     descraw  de+sc, context and torso x-y raw
 #     mix      baseline, normalised, --task-distribution mix (the new maze half of each stage)
 #     mixraw   baseline, raw context and x-y, --task-distribution mix
@@ -30,11 +31,12 @@ for row in ${rows//,/ }; do
   case $row in
     raw) args="$common $raw" ;;
     ref) args="$common" ;;
+    rawctx) args="$common --normalize-context false" ;;
     descraw) args="--algo de+sc $common $raw" ;;
     mix) args="$common $mix" ;;
     mixraw) args="$common $raw $mix" ;;
     descmixraw) args="--algo de+sc $common $raw $mix" ;;
-    *) echo "unknown row $row (raw, ref, descraw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
+    *) echo "unknown row $row (raw, ref, rawctx, descraw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

@@ -17,14 +17,8 @@ from pathlib import Path
 import numpy as np
 
 
-def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:
-    out: dict = {"name": name, "run_dir": str(run_dir), "wall_s": wall}
-    cfg = run_dir / "config.json"
-    if cfg.is_file():
-        out["config"] = json.loads(cfg.read_text())
-    res = run_dir / "results.json"
-    if res.is_file():
-        out["results"] = json.loads(res.read_text())
+def read_metrics(run_dir: Path) -> list[dict]:
+    """metrics.jsonl's rows up to the first line a kill cut short ([] without the file)."""
     rows = []
     mf = run_dir / "metrics.jsonl"
     if mf.is_file():
@@ -33,6 +27,18 @@ def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:
                 rows.append(json.loads(line))
             except json.JSONDecodeError:
                 break  # a line cut by a kill
+    return rows
+
+
+def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:
+    out: dict = {"name": name, "run_dir": str(run_dir), "wall_s": wall}
+    cfg = run_dir / "config.json"
+    if cfg.is_file():
+        out["config"] = json.loads(cfg.read_text())
+    res = run_dir / "results.json"
+    if res.is_file():
+        out["results"] = json.loads(res.read_text())
+    rows = read_metrics(run_dir)
     by_stage = defaultdict(list)
     for r in rows:
         by_stage[r["stage"]].append(r)

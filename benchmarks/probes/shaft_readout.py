@@ -1,0 +1,144 @@
+"""Read out a curriculum probe (e.g. `shaft.curriculum`): per-seed NSD, zero-shot transfer and each new
+maze's training progress at the start of its own stage, per row, with paired differences by seed.
+
+    python benchmarks/probes/shaft_readout.py raw=RUN_DIR[,RUN_DIR...] ref=RUN_DIR[,...] \
+        [--start-iterations 5] [--out readout.json]
+
+A row may span several run directories (seeds run in separate calls); their seeds are concatenated
+and must not repeat. Differences are `row - first row`, paired by seed, over the seeds both rows have,
+with the 95% Student-t half-width (`cdan_jax.run.results.ci95_half_width`).
+
+Read-outs, all in % NSD except the progress ones:
+- `nsd_per_seed[seed][stage][maze]`: the evaluation after each stage (results.json).
+- `zero_shot[maze]`: maze j's NSD after stage j-1, before it was ever trained (from stage 2 on).
+- `own_stage[maze]`: maze j's NSD after its own stage j (the diagonal).
+- `final_average`: the average over mazes after the last stage.
+- `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
+  the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
+  what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
+  last iterations of the stage.
+"""
+
+from __future__ import annotations
+
+import sys, pathlib  # noqa: E401
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.probes.summarize_run import read_metrics
+from cdan_jax.run.results import ci95_half_width
+
+
+def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, dict]:
+    """({maze: mean over the first k iterations of its own stage}, {maze: same over the last k}).
+
+    Stage i (1-based) introduces mazes[i-1]; NaN entries (no env of that maze reset yet) are skipped.
+    """
+    start, end = {}, {}
+    for i, maze in enumerate(mazes, start=1):
+        key = f"maze/{maze}/progress_per_step"
+        vals = [r[key] for r in rows if r.get("stage") == i and isinstance(r.get(key), (int, float))]
+        vals = [v for v in vals if np.isfinite(v)]
+        start[maze] = float(np.mean(vals[:k])) if vals else float("nan")
+        end[maze] = float(np.mean(vals[-k:])) if vals else float("nan")
+    return start, end
+
+
+def read_row(run_dirs: list[Path], k: int) -> dict:
+    """One row's read-outs over its run directories (seeds concatenated)."""
+    seeds, nsd, mazes = [], [], None
+    start, end = [], []
+    for rd in run_dirs:
+        res = json.loads((rd / "results.json").read_text())
+        if mazes is not None and res["mazes"] != mazes:
+            raise ValueError(f"{rd}: mazes {res['mazes']} differ from {mazes}")
+        mazes = res["mazes"]
+        seeds += list(res["seeds"])
+        nsd.append(100 * np.asarray(res["nsd_matrix_per_seed"], np.float64))  # [S, stages, mazes]
+        s, e = stage_progress(read_metrics(rd), mazes, k)
+        start.append(s)
+        end.append(e)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds repeat across {run_dirs}: {seeds}")
+    m = np.concatenate(nsd)  # [S, stages, mazes]
+    n_st = m.shape[1]
+    return {
+        "run_dirs": [str(p) for p in run_dirs], "seeds": seeds, "mazes": mazes,
+        "nsd_per_seed": np.round(m, 3).tolist(),
+        "final_average": np.round(m[:, -1].mean(-1), 3).tolist(),
+        "zero_shot": {mazes[j]: np.round(m[:, j - 1, j], 3).tolist() for j in range(1, min(n_st + 1, len(mazes)))},
+        "own_stage": {mazes[j]: np.round(m[:, j, j], 3).tolist() for j in range(min(n_st, len(mazes)))},
+        "stage_start_progress": start, "stage_end_progress": end,
+    }
+
+
+def _paired(a: dict, b: dict, pick) -> dict:
+    """`pick(row)` gives one value per seed; the difference a - b over the seeds both rows have."""
+    common = [s for s in a["seeds"] if s in b["seeds"]]
+    va = dict(zip(a["seeds"], pick(a)))
+    vb = dict(zip(b["seeds"], pick(b)))
+    d = np.array([va[s] - vb[s] for s in common])
+    return {"seeds": common, "per_seed": np.round(d, 3).tolist(),
+            "mean": float(d.mean()) if d.size else float("nan"), "ci95": ci95_half_width(d)}
+
+
+def compare(rows: dict) -> dict:
+    """Each later row against the first, paired by seed: the final average, each maze's final NSD,
+    and each maze's zero-shot NSD."""
+    names = list(rows)
+    ref = rows[names[0]]
+    out = {}
+    for name in names[1:]:
+        r = rows[name]
+        d = {"final_average": _paired(r, ref, lambda x: x["final_average"])}
+        for j, maze in enumerate(ref["mazes"]):
+            d[f"final/{maze}"] = _paired(r, ref, lambda x, j=j: [s[-1][j] for s in x["nsd_per_seed"]])
+        for maze in ref["zero_shot"]:
+            if maze in r["zero_shot"]:
+                d[f"zero_shot/{maze}"] = _paired(r, ref, lambda x, m=maze: x["zero_shot"][m])
+        out[f"{name} - {names[0]}"] = d
+    return out
+
+
+def format_readout(rows: dict, diffs: dict) -> str:
+    lines = []
+    for name, r in rows.items():
+        lines.append(f"== {name}: seeds {r['seeds']}, final average {r['final_average']}")
+        for s, stage_rows in enumerate(np.asarray(r["nsd_per_seed"]).transpose(1, 0, 2), start=1):
+            lines.append(f"  after stage {s}: " + "; ".join(
+                f"{mz} " + ",".join(f"{v:.1f}" for v in stage_rows[:, j]) for j, mz in enumerate(r["mazes"])))
+        lines.append("  zero-shot: " + "; ".join(f"{m} {v}" for m, v in r["zero_shot"].items()))
+        lines.append("  progress per step at the start / end of the maze's own stage, per run dir: " + "; ".join(
+            f"{m} " + ",".join(f"{s[m]:.3f}/{e[m]:.3f}" for s, e in zip(r["stage_start_progress"], r["stage_end_progress"]))
+            for m in r["mazes"]))
+    for name, d in diffs.items():
+        lines.append(f"-- {name}, paired by seed:")
+        for k, v in d.items():
+            lines.append(f"  {k}: {v['mean']:+.2f} ± {v['ci95']:.2f} (per seed {v['per_seed']})")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("rows", nargs="+", help="NAME=RUN_DIR[,RUN_DIR...]; the first row is the reference")
+    ap.add_argument("--start-iterations", type=int, default=5, help="iterations averaged at a stage's start and end")
+    ap.add_argument("--out", type=Path, default=None, help="write the read-out as JSON here")
+    a = ap.parse_args(argv)
+    rows = {}
+    for spec in a.rows:
+        name, dirs = spec.split("=", 1)
+        rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations)
+    diffs = compare(rows)
+    print(format_readout(rows, diffs))
+    if a.out:
+        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "rows": rows, "differences": diffs},
+                                    indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

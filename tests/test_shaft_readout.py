@@ -1,0 +1,90 @@
+"""The curriculum probe's read-out (benchmarks/probes/shaft_readout.py) on hand-made run directories."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks.probes.shaft_readout import compare, read_row, stage_progress
+
+MAZES = ["line", "maze1", "maze2"]
+
+
+def _run_dir(path, seeds, nsd, progress):
+    """nsd: [S, stages, mazes] in fractions; progress: {(stage, maze): [per-iteration values]}."""
+    path.mkdir()
+    (path / "results.json").write_text(json.dumps({"mazes": MAZES, "seeds": seeds, "nsd_matrix_per_seed": nsd}))
+    rows = []
+    for stage in (1, 2, 3):
+        n = max(len(v) for (s, _), v in progress.items() if s == stage)
+        for it in range(n):
+            r = {"stage": stage, "iteration": it + 1}
+            for m in MAZES:
+                vals = progress.get((stage, m))
+                r[f"maze/{m}/progress_per_step"] = vals[it] if vals else float("nan")
+            rows.append(r)
+    # NaN is written as the bare token, as json.dumps does for the trainer's metrics.jsonl
+    (path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n{\"stage\": 3, \"itera")
+    return path
+
+
+def _nsd(offset):
+    # after stage s (rows) x maze (cols); one seed
+    return [[[0.1 + offset, 0.0, 0.0], [0.2 + offset, 0.3, 0.05 + offset], [0.3, 0.4, 0.5 + offset]]]
+
+
+@pytest.fixture
+def rows(tmp_path):
+    prog = {(1, "line"): [0.0, 0.1, 0.2, 0.3], (2, "maze1"): [math.nan, 0.4, 0.6, 0.8], (2, "line"): [1, 1, 1, 1],
+            (3, "maze2"): [0.1, 0.3, 0.5, 0.7]}
+    a = _run_dir(tmp_path / "a", [100], _nsd(0.0), prog)
+    b = _run_dir(tmp_path / "b", [101], _nsd(0.1), prog)
+    c = _run_dir(tmp_path / "c", [100, 101], [_nsd(0.02)[0], _nsd(0.14)[0]], prog)
+    return {"ref": read_row([a, b], k=2), "new": read_row([c], k=2)}
+
+
+def test_stage_progress_skips_nan_and_reads_only_the_maze_own_stage(tmp_path):
+    d = _run_dir(tmp_path / "a", [0], _nsd(0.0), {(1, "line"): [0.0, 0.1, 0.2, 0.3], (2, "maze1"): [math.nan, 0.4, 0.6, 0.8],
+                                                  (2, "line"): [9, 9, 9, 9], (3, "maze2"): [0.1, 0.3, 0.5, 0.7]})
+    rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()[:-1]]
+    start, end = stage_progress(rows, MAZES, k=2)
+    assert start == pytest.approx({"line": 0.05, "maze1": 0.5, "maze2": 0.2})
+    assert end == pytest.approx({"line": 0.25, "maze1": 0.7, "maze2": 0.6})
+
+
+def test_read_row_concatenates_seeds_and_reads_zero_shot_and_diagonal(rows):
+    ref = rows["ref"]
+    assert ref["seeds"] == [100, 101]
+    # zero-shot: maze1 after stage 1 (0.0), maze2 after stage 2 (0.05 + offset), in %
+    assert ref["zero_shot"]["maze1"] == pytest.approx([0.0, 0.0])
+    assert ref["zero_shot"]["maze2"] == pytest.approx([5.0, 15.0])
+    assert ref["own_stage"]["line"] == pytest.approx([10.0, 20.0])
+    assert ref["own_stage"]["maze2"] == pytest.approx([50.0, 60.0])
+    assert ref["final_average"] == pytest.approx([100 * 1.2 / 3, 100 * 1.3 / 3], abs=1e-3)  # rounded to 3 places
+    assert len(ref["stage_start_progress"]) == 2
+
+
+def test_compare_pairs_by_seed(rows):
+    d = compare(rows)["new - ref"]
+    # final maze2: seed 100 0.52 - 0.50, seed 101 0.64 - 0.60, in %
+    assert d["final/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
+    assert d["final/maze2"]["mean"] == pytest.approx(3.0)
+    # t(0.975, 1) * std([2, 4], ddof=1) / sqrt(2) = 12.706 * 1.4142 / 1.4142
+    assert d["final/maze2"]["ci95"] == pytest.approx(12.7062, rel=1e-4)
+    assert d["zero_shot/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
+    assert d["final/line"]["per_seed"] == pytest.approx([0.0, 0.0])
+
+
+def test_repeated_seeds_are_refused(tmp_path):
+    a = _run_dir(tmp_path / "a", [100], _nsd(0.0), {(1, "line"): [0.1], (2, "maze1"): [0.1], (3, "maze2"): [0.1]})
+    with pytest.raises(ValueError, match="seeds repeat"):
+        read_row([a, a], k=1)
+
+
+def test_zero_shot_of_a_row_cut_after_two_stages(tmp_path):
+    nsd = np.asarray(_nsd(0.0))[:, :2].tolist()  # the run was killed during stage 3
+    a = _run_dir(tmp_path / "a", [100], nsd, {(1, "line"): [0.1], (2, "maze1"): [0.1], (3, "maze2"): [0.1]})
+    r = read_row([a], k=1)
+    assert set(r["zero_shot"]) == {"maze1", "maze2"}
+    assert set(r["own_stage"]) == {"line", "maze1"}

@@ -88,3 +88,9 @@ def test_zero_shot_of_a_row_cut_after_two_stages(tmp_path):
     r = read_row([a], k=1)
     assert set(r["zero_shot"]) == {"maze1", "maze2"}
     assert set(r["own_stage"]) == {"line", "maze1"}
+
+
+def test_a_run_without_results_is_named(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        read_row([tmp_path / "empty"], k=1)

@@ -54,6 +54,8 @@ def read_row(run_dirs: list[Path], k: int) -> dict:
     seeds, nsd, mazes = [], [], None
     start, end = [], []
     for rd in run_dirs:
+        if not (rd / "results.json").is_file():
+            raise FileNotFoundError(f"{rd}: no results.json (the run ended before its first evaluation?)")
         res = json.loads((rd / "results.json").read_text())
         if mazes is not None and res["mazes"] != mazes:
             raise ValueError(f"{rd}: mazes {res['mazes']} differ from {mazes}")

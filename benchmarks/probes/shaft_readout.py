@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.probes.summarize_run import read_metrics
-from cdan_jax.run.results import ci95_half_width
+from cdan_jax.run.results import ci95_half_width, continual_metrics
 
 
 def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, dict]:
@@ -68,13 +68,15 @@ def read_row(run_dirs: list[Path], k: int) -> dict:
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds repeat across {run_dirs}: {seeds}")
     m = np.concatenate(nsd)  # [S, stages, mazes]
-    n_st = m.shape[1]
+    per_seed = [continual_metrics(ms) for ms in m]  # Table 1's own final average and zero-shot row
+    zero_shot = np.stack([c["zero_shot"] for c in per_seed])  # [S, mazes], NaN where undefined
     return {
         "run_dirs": [str(p) for p in run_dirs], "seeds": seeds, "mazes": mazes,
         "nsd_per_seed": np.round(m, 3).tolist(),
-        "final_average": np.round(m[:, -1].mean(-1), 3).tolist(),
-        "zero_shot": {mazes[j]: np.round(m[:, j - 1, j], 3).tolist() for j in range(1, min(n_st + 1, len(mazes)))},
-        "own_stage": {mazes[j]: np.round(m[:, j, j], 3).tolist() for j in range(min(n_st, len(mazes)))},
+        "final_average": np.round([c["average_nsd"] for c in per_seed], 3).tolist(),
+        "zero_shot": {mz: np.round(zero_shot[:, j], 3).tolist() for j, mz in enumerate(mazes)
+                      if np.isfinite(zero_shot[:, j]).any()},
+        "own_stage": {mazes[j]: np.round(m[:, j, j], 3).tolist() for j in range(min(m.shape[1], len(mazes)))},
         "stage_start_progress": start, "stage_end_progress": end,
     }
 

@@ -74,6 +74,9 @@ def test_compare_pairs_by_seed(rows):
     assert d["final/maze2"]["ci95"] == pytest.approx(12.7062, rel=1e-4)
     assert d["zero_shot/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
     assert d["final/line"]["per_seed"] == pytest.approx([0.0, 0.0])
+    # line after stage 1: seed 100 0.12 - 0.10, seed 101 0.24 - 0.20, in %
+    assert d["own_stage/line"]["per_seed"] == pytest.approx([2.0, 4.0])
+    assert d["own_stage/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
 
 
 def test_repeated_seeds_are_refused(tmp_path):

@@ -93,7 +93,7 @@ def _paired(a: dict, b: dict, pick) -> dict:
 
 def compare(rows: dict) -> dict:
     """Each later row against the first, paired by seed: the final average, each maze's final NSD,
-    and each maze's zero-shot NSD."""
+    each maze's zero-shot NSD and its NSD after its own stage."""
     names = list(rows)
     ref = rows[names[0]]
     out = {}
@@ -105,6 +105,9 @@ def compare(rows: dict) -> dict:
         for maze in ref["zero_shot"]:
             if maze in r["zero_shot"]:
                 d[f"zero_shot/{maze}"] = _paired(r, ref, lambda x, m=maze: x["zero_shot"][m])
+        for maze in ref["own_stage"]:
+            if maze in r["own_stage"]:
+                d[f"own_stage/{maze}"] = _paired(r, ref, lambda x, m=maze: x["own_stage"][m])
         out[f"{name} - {names[0]}"] = d
     return out
 

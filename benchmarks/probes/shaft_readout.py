@@ -102,12 +102,10 @@ def compare(rows: dict) -> dict:
         d = {"final_average": _paired(r, ref, lambda x: x["final_average"])}
         for j, maze in enumerate(ref["mazes"]):
             d[f"final/{maze}"] = _paired(r, ref, lambda x, j=j: [s[-1][j] for s in x["nsd_per_seed"]])
-        for maze in ref["zero_shot"]:
-            if maze in r["zero_shot"]:
-                d[f"zero_shot/{maze}"] = _paired(r, ref, lambda x, m=maze: x["zero_shot"][m])
-        for maze in ref["own_stage"]:
-            if maze in r["own_stage"]:
-                d[f"own_stage/{maze}"] = _paired(r, ref, lambda x, m=maze: x["own_stage"][m])
+        for key in ("zero_shot", "own_stage"):
+            for maze in ref[key]:
+                if maze in r[key]:
+                    d[f"{key}/{maze}"] = _paired(r, ref, lambda x, k=key, m=maze: x[k][m])
         out[f"{name} - {names[0]}"] = d
     return out
 

@@ -35,6 +35,13 @@ SCRIPT = textwrap.dedent("""
         if n == 2:  # a second call must not recompile (shardings in == shardings out)
             ts2, _ = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1))
             assert tr.run_chunk._cache_size() == 1, tr.run_chunk._cache_size()
+            # a call with its last iteration skipped (a stage's iterations not a multiple of
+            # iterations_per_call): one iteration's step, NaN metrics for the other, same program
+            ts3, m3 = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1, active=1))
+            assert tr.run_chunk._cache_size() == 1, tr.run_chunk._cache_size()
+            np.testing.assert_array_equal(np.asarray(ts3.iteration), np.asarray(ts.iteration) + 1)
+            loss3 = np.asarray(m3["ppo/total_loss"])  # [seeds, iterations]
+            assert loss3.shape == (2, 2) and np.isfinite(loss3[:, 0]).all() and np.isnan(loss3[:, 1]).all(), loss3
         out[n] = (jax.device_get(ts.params), jax.device_get(m["ppo/total_loss"]), len(ts.env_state.obs.sharding.device_set))
     assert out[2][2] == 2, "env axis not sharded after the step"
     for a, b in zip(jax.tree.leaves(out[1][0]), jax.tree.leaves(out[2][0])):

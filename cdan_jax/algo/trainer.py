@@ -370,14 +370,12 @@ class Trainer:
         return out
 
     def _eval_policy(self, eval_params, obs, key):
-        """Deterministic evaluation policy: the Gaussian's mean, clipped by the env."""
-        policy_params, stats = eval_params
-        return self.networks.policy_apply(policy_params, self._normalize(stats, obs)).mean
-
-    def _eval_policy_sampled(self, eval_params, obs, key):
-        """The authors' evaluation policy: an action sampled from the Gaussian."""
-        policy_params, stats = eval_params
-        return sample_action(key, self.networks.policy_apply(policy_params, self._normalize(stats, obs)))
+        """The evaluation policy: the Gaussian's mean (clipped by the env), or where the traced flag
+        ``sampled`` is true an action drawn from it (the authors' evaluation). One flag in the data,
+        not two programs: the mean-action and sampled-action evaluations share one compile."""
+        policy_params, stats, sampled = eval_params
+        dist = self.networks.policy_apply(policy_params, self._normalize(stats, obs))
+        return jnp.where(sampled, sample_action(key, dist), dist.mean)
 
     def open_room_index(self) -> int:
         """The curriculum maze with the most free cells (square2 in CAM): the diversity plot's room."""
@@ -386,16 +384,15 @@ class Trainer:
     def _rollout_eval(self, ts: TrainState, key: jax.Array, episodes: int, steps: int,
                       layout_maze: int | None = None, sampled: bool = False, record_qpos: bool = False):
         """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program."""
-        spec = (episodes, steps, layout_maze, sampled, record_qpos)
+        spec = (episodes, steps, layout_maze, record_qpos)
         if spec not in self._eval_programs:
             from cdan_jax.algo.evaluation import make_evaluate
 
-            policy = self._eval_policy_sampled if sampled else self._eval_policy
             self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(
-                self.env, policy, episodes, steps, layout_maze=layout_maze, record_qpos=record_qpos),
-                in_axes=(0, 0)))
+                self.env, self._eval_policy, episodes, steps, layout_maze=layout_maze, record_qpos=record_qpos),
+                in_axes=((0, 0, None), 0)))
         keys = jax.random.split(key, ts.iteration.shape[0])
-        return self._eval_programs[spec](self.eval_params(ts), keys)
+        return self._eval_programs[spec]((*self.eval_params(ts), jnp.asarray(sampled)), keys)
 
     def diversity(self, ts: TrainState, key: jax.Array, episodes: int = 10, steps: int | None = None):
         """Trajectories in the open room under each maze's context -> EvalResult [S, ...]
@@ -418,17 +415,29 @@ class Trainer:
     def _chunk(self, ts: TrainState, stage: StageData):
         """`iterations_per_call` iterations (the inactive tail is skipped by an unbatched cond)."""
 
+        # The skipped branch needs the metrics' shapes. lax.cond traces the taken branch first, so
+        # `run` records them there; the skipped branch reads them instead of tracing the whole
+        # iteration (MJX step and all) a second time, which was half of the step's trace time.
+        traced = {}
+
+        def run(t, k):
+            t, metrics = self._iteration(t, stage.replace(stage_iteration=stage.stage_iteration + k))
+            traced["metrics"] = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), metrics)
+            return t, metrics
+
         def body(ts, k):
             return jax.lax.cond(
                 k < stage.active_iterations,
-                lambda t: self._iteration(t, stage.replace(stage_iteration=stage.stage_iteration + k)),
-                lambda t: (t, self._zero_metrics(t, stage)),
+                lambda t: run(t, k),
+                lambda t: (t, self._nan_metrics(t, stage, traced.get("metrics"))),
                 ts)
 
         return jax.lax.scan(body, ts, jnp.arange(self.config.iterations_per_call))
 
-    def _zero_metrics(self, ts, stage):
-        shapes = jax.eval_shape(lambda t: self._iteration(t, stage)[1], ts)
+    def _nan_metrics(self, ts, stage, shapes=None):
+        """NaN metrics of one iteration (a skipped one); ``shapes`` if known, else traced here."""
+        if shapes is None:
+            shapes = jax.eval_shape(lambda t: self._iteration(t, stage)[1], ts)
         return jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
 
     def _iteration(self, ts: TrainState, stage: StageData):

@@ -78,7 +78,9 @@ def test_brax_wrappers_count_steps_and_restore_distance():
 
     env = make_brax_env(MAZES, maze_weights=[1.0, 0.0])
     wrapped = wrappers.wrap(env, episode_length=3)
-    state = wrapped.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    # jitted, as brax's trainers do: an eager reset dispatches MJX op by op (about 15 s on a CPU), and
+    # its outputs, not committed to a device, make the jitted step compile again on its second call
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     goal = (env.tables.goal_lo[0] + env.tables.goal_hi[0]) / 2
     towards = (goal - env.tables.start_xy[0]) / np.linalg.norm(goal - env.tables.start_xy[0])
     ps = state.pipeline_state
@@ -100,6 +102,7 @@ def test_brax_wrappers_count_steps_and_restore_distance():
     assert np.abs(np.asarray(state.metrics["distance"]) - start_d).max() < 0.5
     assert np.abs(np.asarray(state.metrics["reward/progress"])).max() < 0.2 * env.config.progress_scale
     np.testing.assert_array_equal(np.asarray(state.info["maze_index"]), maze0)  # each env keeps its maze
+    assert step._cache_size() == 1
 
 
 def test_peer_benchmark_refuses_overrides_it_sets_for_both(capsys):

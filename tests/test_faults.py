@@ -1,11 +1,13 @@
-"""Faults: a kill during a checkpoint save, a corrupt newest checkpoint, Ctrl-C.
+"""train.py end to end: an uninterrupted run's outputs, then faults: a kill during a checkpoint
+save, a corrupt newest checkpoint, Ctrl-C, and a resume of a finished run.
 
 Each run is a train.py subprocess on the smoke preset (shrunk further) over two mazes,
-3 iterations per stage (6 in all), no diversity rollout. The subprocesses share the session's persistent XLA cache
-(tests/conftest.py), so only the first one pays the compiles. The reference is one
-uninterrupted run; a faulted run, once resumed, must write the same metrics.jsonl to the bit but
-for its wall-clock steps/s, and a byte-identical results.json (seeded runs are deterministic on one
-device).
+3 iterations per stage (6 in all), with the sampled-action evaluation and a one-episode diversity
+rollout. The subprocesses share the session's persistent XLA cache (tests/conftest.py), so only the
+first one pays the compiles. The reference is one uninterrupted run; a faulted run, once resumed,
+must write the same metrics.jsonl to the bit but for its wall-clock steps/s, a byte-identical
+results.json and the same final training state, every leaf to the bit (seeded runs are
+deterministic on one device).
 """
 
 from __future__ import annotations
@@ -44,12 +46,10 @@ def _env(**extra) -> dict:
 def args(tmp_path_factory) -> list[str]:
     cur = tmp_path_factory.mktemp("faults") / "two.curriculum"
     cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
-    # test_trainer's end-to-end run uses the same flags: the two share their compiled programs through
-    # the persistent cache (the diversity rollout, off here, is a program of its own)
     return [sys.executable, "train.py", "--preset", "smoke", "--curriculum", str(cur), "--num-envs", "8",
             "--unroll-length", "10", "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40",
             "--eval-episodes", "2", "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
-            "--hidden-sizes", "16", "--seeds", "3", "--diversity-episodes", "0"]
+            "--hidden-sizes", "16", "--seeds", "3", "--diversity-episodes", "1", "--eval-sampled", "true"]
 
 
 def _run(cmd, **env) -> subprocess.CompletedProcess:
@@ -75,6 +75,15 @@ def _metrics_rows(run: Path) -> list[dict]:
     return rows
 
 
+def _final_state(run: Path) -> dict:
+    """The newest checkpoint's training state as saved: {leaf name: array} (no trainer, no template)."""
+    import orbax.checkpoint as ocp
+
+    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    with ocp.StandardCheckpointer() as c:
+        return {k: np.asarray(v) for k, v in c.restore((run / "checkpoints" / str(steps[-1]) / "state").resolve()).items()}
+
+
 def _same_as_full(run: Path, full: Path) -> None:
     # every other column is the same to the bit (json writes floats exactly), NaN included
     assert json.dumps(_metrics_rows(run)) == json.dumps(_metrics_rows(full))
@@ -83,6 +92,39 @@ def _same_as_full(run: Path, full: Path) -> None:
     for i in (1, 2):
         with np.load(run / "eval" / f"stage_{i}.npz") as a, np.load(full / "eval" / f"stage_{i}.npz") as b:
             np.testing.assert_array_equal(a["nsd"], b["nsd"])
+    # the final state: parameters, optimiser moments, env states, keys, normaliser, to the bit
+    a, b = _final_state(run), _final_state(full)
+    assert a.keys() == b.keys() and len(a) > 100
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_uninterrupted_run_writes_every_output(full):
+    for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",
+              "eval/stage_1.npz", "eval/stage_2.npz", "eval/diversity.npz"):
+        assert (full / f).is_file(), f
+    res = json.loads((full / "results.json").read_text())
+    assert np.array(res["nsd_matrix"]).shape == (2, 2)  # [stage, maze]
+    # the sampled-action evaluation beside the mean action's, per stage and maze
+    assert np.array(res["nsd_sampled_matrix"]).shape == (2, 2)
+    assert np.isfinite(res["average_nsd_sampled_percent"])
+    rows = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 6  # 3 iterations x 2 stages
+    # a maze not in the stage yet is NaN in the log, not 0
+    assert np.isnan(rows[0]["maze/corner1/progress_per_step"]) and np.isfinite(rows[-1]["maze/corner1/progress_per_step"])
+    with np.load(full / "eval" / "diversity.npz") as d:  # [seeds, contexts, episodes, T_rec, 2]
+        assert d["trajectories"].shape[:3] == (1, 2, 1) and np.isfinite(d["trajectories"]).all()
+
+
+def test_resuming_a_finished_run_trains_nothing(args, full, tmp_path):
+    run = tmp_path / "finished"
+    shutil.copytree(full, run)
+    before = (run / "results.json").read_bytes(), (run / "metrics.jsonl").read_bytes()
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "all 2 stages are done; nothing to train" in r.stdout
+    assert "compiling the training step" not in r.stdout
+    assert ((run / "results.json").read_bytes(), (run / "metrics.jsonl").read_bytes()) == before
 
 
 def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, full, tmp_path):

@@ -6,7 +6,6 @@ few tiny trainers through module fixtures, on a two-maze curriculum.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
@@ -26,8 +25,6 @@ from cdan_jax.algo.self_correction import Replay, update_memory
 from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.env.mazes import MAZES_DIR
-from cdan_jax.run.checkpoints import Checkpoints
-from cdan_jax.run.loop import run_training
 from cdan_jax.run.results import continual_metrics
 
 
@@ -256,8 +253,10 @@ def test_replay_from_stored_window_reproduces_its_real_states(sc_run):
     data = jax.tree.map(lambda x: x[0], ts.buffer.data)  # seed 0: [capacity, ...]
     j = int(np.argmax(np.asarray(data.mask).sum(-1)))  # the longest-lived window
     w = jax.tree.map(lambda x: x[j], data)
-    state = env.reset_from_physics(w.qpos, w.qvel, w.maze_index, w.context, jax.random.PRNGKey(0),
-                                   w.step_count, w.qacc_warmstart)
+    # jitted: run eagerly, the reset's MJX kinematics dispatches op by op (about 20 s on a CPU), and
+    # its uncommitted outputs would make the jitted step compile a second time on its next call
+    state = jax.jit(env.reset_from_physics)(w.qpos, w.qvel, w.maze_index, w.context, jax.random.PRNGKey(0),
+                                            w.step_count, w.qacc_warmstart)
     step = jax.jit(env.step)
     n = int(np.asarray(w.mask).sum())
     # self-imitation's inputs, rebuilt from the window alone (obs 0 is the reset env's)
@@ -271,6 +270,7 @@ def test_replay_from_stored_window_reproduces_its_real_states(sc_run):
     np.testing.assert_allclose(np.stack(replayed), np.asarray(w.real_states[:n]), atol=2e-4, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(stored_obs[:n]), np.stack(seen), atol=2e-4, rtol=1e-4)
     assert n > 1  # more than the reset obs was checked
+    assert step._cache_size() == 1  # one compile for every step
 
 
 def test_self_imitation_update_moves_the_actor_alone(sc_run):
@@ -351,52 +351,3 @@ def test_imitation_mask_scopes():
     assert not imitation_mask(better, ids, jnp.int32(0), "past_stages").any()
     with pytest.raises(ValueError, match="scope"):
         imitation_mask(better, ids, jnp.int32(0), "recent")
-
-
-# ---------------------------------------------------------------------- end to end + resume
-def test_smoke_run_end_to_end_and_resume_equals_uninterrupted(curriculum, tmp_path, capsys):
-    args = ["--preset", "smoke", "--curriculum", str(curriculum), "--num-envs", "8", "--unroll-length", "10",
-            "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40", "--eval-episodes", "2",
-            "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
-            "--hidden-sizes", "16", "--seeds", "3", "--eval-sampled", "true"]
-    full = tmp_path / "full"
-    # JAX's lowering depends on what this process traced before (shared private functions), and the
-    # persistent cache's key on the lowered text: a fresh trace for each run lets the killed run
-    # and its resume reuse the first run's programs (measured: the killed run 55 s -> 23 s)
-    jax.clear_caches()
-    assert train_cli.main(args + ["--run-dir", str(full)]) == 0
-    for f in ("config.json", "metrics.jsonl", "results.json", "results.csv", "results.md",
-              "eval/stage_1.npz", "eval/stage_2.npz", "eval/diversity.npz"):
-        assert (full / f).is_file(), f
-    res_full = json.loads((full / "results.json").read_text())
-    assert np.array(res_full["nsd_matrix"]).shape == (2, 2)
-    # the sampled-action evaluation beside the mean action's, per stage and maze
-    assert np.array(res_full["nsd_sampled_matrix"]).shape == (2, 2)
-    assert np.isfinite(res_full["average_nsd_sampled_percent"])
-    rows = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 6  # 3 iterations x 2 stages
-    # a maze not in the stage yet is NaN in the log, not 0
-    assert np.isnan(rows[0]["maze/corner1/progress_per_step"]) and np.isfinite(rows[-1]["maze/corner1/progress_per_step"])
-
-    # a run killed after 4 iterations (mid stage 2), then resumed
-    part = tmp_path / "part"
-    cfg, _ = train_cli.config_from_args(train_cli.build_parser().parse_args(args + ["--run-dir", str(part)]))
-    jax.clear_caches()
-    assert run_training(cfg, part, stop_after_iterations=4, log=lambda s: None) is None
-    jax.clear_caches()
-    assert train_cli.main(["--resume", str(part)]) == 0
-    res_part = json.loads((part / "results.json").read_text())
-    np.testing.assert_allclose(res_part["nsd_matrix"], res_full["nsd_matrix"], atol=1e-6)
-    # and the final parameters are the same
-    tr = Trainer(cfg)
-    template = tr.init()
-    a, _ = Checkpoints(full / "checkpoints").restore(Checkpoints(full / "checkpoints").latest(), template)
-    b, _ = Checkpoints(part / "checkpoints").restore(Checkpoints(part / "checkpoints").latest(), template)
-    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
-    # resuming the finished run trains nothing and leaves its results as they were
-    before = (full / "results.json").read_bytes(), (full / "metrics.jsonl").read_bytes()
-    capsys.readouterr()
-    assert train_cli.main(["--resume", str(full)]) == 0
-    assert "all 2 stages are done; nothing to train" in capsys.readouterr().out
-    assert ((full / "results.json").read_bytes(), (full / "metrics.jsonl").read_bytes()) == before

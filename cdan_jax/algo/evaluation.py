@@ -150,6 +150,14 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
             return (state, done, ret, length), qpos if record_qpos else qpos[:, :2]
 
         carry0 = (state, jnp.zeros(batch, bool), jnp.zeros(batch), jnp.zeros(batch, jnp.int32))
+        # Under an outer vmap over keys (the trainer's seeds) the counters above and the reset's
+        # constant fields start unbatched and leave the first step batched; lax.scan's batching rule
+        # then batches the body a second time (its fixpoint), the MJX step included. Tied to the
+        # key-dependent start obs (`select(tie, x, x)` is x, to the bit) they are batched from the
+        # start: about 30% less trace time for the trainer's one-seed evaluation (CPU, runs interleaved:
+        # 10.5-12.4 s against 15.7-17.5 s).
+        tie = state.obs.ravel()[0] > 0
+        carry0 = jax.tree.map(lambda x: jax.lax.select(jnp.broadcast_to(tie, x.shape), x, x), carry0)
         (state, done, ret, length), recorded = jax.lax.scan(
             body, carry0, jax.random.split(k_policy, horizon))  # [horizon, B, nq or 2]
         xy = recorded[..., :2]

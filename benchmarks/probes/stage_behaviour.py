@@ -10,10 +10,14 @@ return; and over the whole stage, PPO's value loss and KL. Then each row's mean 
 
 from __future__ import annotations
 
-import argparse
-import json
-import math
-from pathlib import Path
+import sys, pathlib  # noqa: E401
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))  # run as a script from anywhere
+import argparse  # noqa: E402
+import math  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from benchmarks.probes.summarize_run import read_metrics  # noqa: E402
 
 COLUMNS = (  # (header, metric, window): window "last" = the stage's last iterations, "stage" = all of it
     ("ended/it", "episode/count", "last"),
@@ -32,16 +36,8 @@ def _mean(values) -> float:
 
 
 def stage_rows(run: Path, stage: int) -> list[dict]:
-    """metrics.jsonl's rows of one stage; a last line cut off by a killed run is skipped."""
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    rows = []
-    for i, line in enumerate(lines):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i < len(lines) - 1:
-                raise
-    rows = [r for r in rows if r.get("stage") == stage]
+    """metrics.jsonl's rows of one stage (up to a line a kill cut short)."""
+    rows = [r for r in read_metrics(run) if r.get("stage") == stage]
     if not rows:
         raise SystemExit(f"{run}: no metrics rows of stage {stage}")
     return rows

@@ -10,12 +10,30 @@ from __future__ import annotations
 import dataclasses
 import os
 
-# XLA's CPU backend at optimisation level 0: the suite's time is mostly compiling tiny programs, and
-# unoptimised code compiles faster (the two-device check alone: 64 s instead of 90 s). Float
-# semantics are the same; only the generated code runs slower. Subprocesses inherit the flag.
-# Set before jax creates its backend (it reads XLA_FLAGS then).
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# The suite's time is mostly compiling tiny programs, so XLA's CPU backend is told to compile fast:
+# - optimisation level 0: unoptimised code compiles faster (the two-device check alone: 64 s instead
+#   of 90 s);
+# - the legacy elemental emitters instead of the MLIR fusion emitters: one MJX env step compiles in
+#   8.8-9.9 s instead of 18.5-19.7 s at level 0 (jax 0.10.2, 2-core CPU; README, "Test").
+# Float semantics are the same; only the generated code differs. Subprocesses inherit the flags.
+# Set before jax creates its backend (it reads XLA_FLAGS then). XLA aborts on a flag it does not
+# know, so a flag a newer jaxlib dropped is tried in a subprocess first and left out if it fails.
+import subprocess as _subprocess
+import sys as _sys
+
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+
+
+def _xla_knows(flag: str) -> bool:
+    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
+    probe = "import jax; jax.devices()"
+    return _subprocess.run([_sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0
+
+
+for _flag in FAST_COMPILE_FLAGS:
+    _name = _flag.split("=")[0]
+    if _name not in os.environ.get("XLA_FLAGS", "") and (_flag == FAST_COMPILE_FLAGS[0] or _xla_knows(_flag)):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp

@@ -21,18 +21,20 @@ import os
 import subprocess as _subprocess
 import sys as _sys
 
-FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+# (flag, try it in a subprocess first): the optimisation level is an old flag every jaxlib has; the
+# emitter switch is recent, and a later jaxlib may drop it.
+FAST_COMPILE_FLAGS = (("--xla_backend_optimization_level=0", False), ("--xla_cpu_use_fusion_emitters=false", True))
 
 
 def _xla_knows(flag: str) -> bool:
+    """Whether a fresh jax starts its CPU backend with `flag` in XLA_FLAGS (about 3 s)."""
     env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
     probe = "import jax; jax.devices()"
     return _subprocess.run([_sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0
 
 
-for _flag in FAST_COMPILE_FLAGS:
-    _name = _flag.split("=")[0]
-    if _name not in os.environ.get("XLA_FLAGS", "") and (_flag == FAST_COMPILE_FLAGS[0] or _xla_knows(_flag)):
+for _flag, _check in FAST_COMPILE_FLAGS:
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", "") and (not _check or _xla_knows(_flag)):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 import jax  # noqa: E402

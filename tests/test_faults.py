@@ -75,11 +75,16 @@ def _metrics_rows(run: Path) -> list[dict]:
     return rows
 
 
+def _saved_steps(run: Path) -> list[int]:
+    """The finalized checkpoint numbers on disk, read from the directory names (not through orbax)."""
+    return sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+
+
 def _final_state(run: Path) -> dict:
     """The newest checkpoint's training state as saved: {leaf name: array} (no trainer, no template)."""
     import orbax.checkpoint as ocp
 
-    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    steps = _saved_steps(run)
     with ocp.StandardCheckpointer() as c:
         return {k: np.asarray(v) for k, v in c.restore((run / "checkpoints" / str(steps[-1]) / "state").resolve()).items()}
 
@@ -147,7 +152,7 @@ def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, fu
 def test_corrupt_newest_checkpoint_falls_back_to_the_previous_one(args, full, tmp_path):
     run = tmp_path / "corrupt"
     shutil.copytree(full, run)
-    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    steps = _saved_steps(run)
     assert len(steps) == 2
     newest = run / "checkpoints" / str(steps[-1])
     for f in (newest / "state").rglob("*"):
@@ -186,7 +191,7 @@ def test_sigint_saves_and_leaves_a_resumable_directory(args, full, tmp_path):
     last = err.strip().splitlines()[-1]
     assert re.fullmatch(rf"interrupted (at stage \d iteration \d/3|after stage \d): checkpoint saved; "
                         rf"resume with: python train.py --resume {re.escape(str(run))}", last), err
-    assert any(p.name.isdigit() for p in (run / "checkpoints").iterdir())
+    assert _saved_steps(run)
     r = _run(args[:2] + ["--resume", str(run)])
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     _same_as_full(run, full)

@@ -9,6 +9,8 @@
 #     rawctx   baseline, the context raw, torso x-y normalised (which of raw's two inputs matters)
 #     descraw  de+sc, context and torso x-y raw
 #     headraw  the next-state head alone (de+sc with DE and SC weights 0), context and torso x-y raw
+#     deraw    de (the head with DE), context and torso x-y raw
+#     scraw    sc (the head with SC and the memory), context and torso x-y raw
 #     mix      baseline, normalised, --task-distribution mix (the new maze half of each stage)
 #     mixraw   baseline, raw context and x-y, --task-distribution mix
 #     descmixraw  de+sc, raw context and x-y, --task-distribution mix
@@ -35,10 +37,12 @@ for row in ${rows//,/ }; do
     rawctx) args="$common --normalize-context false" ;;
     descraw) args="--algo de+sc $common $raw" ;;
     headraw) args="--algo de+sc --de-weight 0 --sc-weight 0 $common $raw" ;;
+    deraw) args="--algo de $common $raw" ;;
+    scraw) args="--algo sc $common $raw" ;;
     mix) args="$common $mix" ;;
     mixraw) args="$common $raw $mix" ;;
     descmixraw) args="--algo de+sc $common $raw $mix" ;;
-    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
+    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

@@ -11,6 +11,7 @@
 #     headraw  the next-state head alone (de+sc with DE and SC weights 0), context and torso x-y raw
 #     deraw    de (the head with DE), context and torso x-y raw
 #     scraw    sc (the head with SC and the memory), context and torso x-y raw
+#     descw0raw  de+sc with --sc-weight 0 (de in de+sc's batch, the memory kept), context and x-y raw
 #     mix      baseline, normalised, --task-distribution mix (the new maze half of each stage)
 #     mixraw   baseline, raw context and x-y, --task-distribution mix
 #     descmixraw  de+sc, raw context and x-y, --task-distribution mix
@@ -39,10 +40,11 @@ for row in ${rows//,/ }; do
     headraw) args="--algo de+sc --de-weight 0 --sc-weight 0 $common $raw" ;;
     deraw) args="--algo de $common $raw" ;;
     scraw) args="--algo sc $common $raw" ;;
+    descw0raw) args="--algo de+sc --sc-weight 0 $common $raw" ;;
     mix) args="$common $mix" ;;
     mixraw) args="$common $raw $mix" ;;
     descmixraw) args="--algo de+sc $common $raw $mix" ;;
-    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
+    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

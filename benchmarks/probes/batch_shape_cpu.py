@@ -1,6 +1,6 @@
 """CPU check (issue 10): how far the same envs drift apart when only the batch they are stepped in grows.
 
-    python benchmarks/probes/batch_shape_cpu.py [--num-envs 16] [--extra 4] [--steps 100] [--out FILE.json]
+    python benchmarks/probes/batch_shape_cpu.py [--num-envs 64] [--extra 16] [--steps 100] [--out FILE.json]
 
 Why: at one seed, `--algo de` and `--algo de+sc` (or `sc`) differ in the first iteration's
 training reward already (0.4581 against 0.4524, seed 100 of `cdan_probes/shaft_paper_cpu/`), while
@@ -13,7 +13,8 @@ The probe resets B envs of the paper-cpu shaft configuration (seed 100; stage 1'
 steps them ``--steps`` steps under uniform random actions in [-1, 1], once as a batch of B and once
 with ``--extra`` copies of the first envs appended, the same actions for the B, and reports per
 step the largest |difference| of the B envs' observations, how many of them differ at all, and how
-many have a torso x-y further apart than 1e-3 and 1e-2 (metres). A second [B] run checks the step is deterministic (0 difference).
+many have a torso x-y further apart than 1e-3 and 1e-2 (metres). A second [B] run checks that the
+step is deterministic (0 difference). The defaults are `paper-cpu`'s ``num_envs`` and ``replay_batch``.
 """
 
 from __future__ import annotations
@@ -39,9 +40,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def parse_args(argv=None):
+    paper_cpu = apply_preset("paper-cpu")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num-envs", type=int, default=16, help="B, the envs compared")
-    ap.add_argument("--extra", type=int, default=4, help="R, envs appended after them")
+    ap.add_argument("--num-envs", type=int, default=paper_cpu.num_envs, help="B, the envs compared")
+    ap.add_argument("--extra", type=int, default=paper_cpu.replay_batch, help="R, envs appended after them")
     ap.add_argument("--steps", type=int, default=100, help="steps (the paper-cpu unroll is 100)")
     ap.add_argument("--out", type=Path, default=None)
     return ap.parse_args(argv)
@@ -86,7 +88,8 @@ def main(argv=None) -> dict:
         if t <= T:
             r = rows[t - 1]
             print(f"step {t:4d}  max |obs diff| {r['max_abs_obs_diff']:.3g}  median over envs "
-                  f"{r['median_env_max_diff']:.3g}  envs differing {r['envs_not_bit_identical']}/{B}  torso x-y max {r['max_torso_xy_diff']:.3g}  envs apart "
+                  f"{r['median_env_max_diff']:.3g}  envs differing {r['envs_not_bit_identical']}/{B}  "
+                  f"torso x-y max {r['max_torso_xy_diff']:.3g}  envs apart "
                   f">1e-3: {r['envs_xy_apart_1e-3']}/{B}, >1e-2: {r['envs_xy_apart_1e-2']}/{B}")
     print("same shape twice bit-identical:", out["deterministic_same_shape"])
     if a.out:

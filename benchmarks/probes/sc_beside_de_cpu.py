@@ -8,7 +8,8 @@ probe measures the term's direct effect in one iteration, where everything else 
 
 RUN_DIR is a `de+sc` run directory with checkpoints (its config.json builds the trainer; a
 `descw0` run: the DE-trained state, SC off so far). Its checkpoint ``--checkpoint`` (one saved at a
-stage's end, before the last stage) is restored, and from it, with the same key, one iteration of the next stage runs per variant:
+stage's end, before the last stage) is restored, and from it, with the same key, one iteration of
+the next stage runs per variant:
   a. DE and SC (``de_weight`` 1, ``sc_weight`` the default 0.0033);
   b. DE alone (``sc_weight`` 0);
   c. SC alone (``de_weight`` 0);
@@ -25,8 +26,8 @@ head's network with ``state_head=critic``):
   * ``|d_key|`` = |a - a'|: how far another key moves the same iteration.
 The same split (a, b, c) is repeated under ``--keys`` key shifts, each with its ``sc/rate``: SC
 acts only where a replayed window's stored return beats the new rollout's, which one key may not
-give. Then 4 more iterations (one call) from a and b each, same key, to see how the SC term's difference
-grows against the key's (``|a4 - b4|`` against ``|a4 - a'4|``, all layers together).
+give. Then one more call (``iterations_per_call`` iterations) from a, b and a' each, to see how
+the SC term's difference grows against the key's (|a - b| against |a - a'| over all parameters).
 """
 
 from __future__ import annotations
@@ -122,7 +123,8 @@ def main(argv=None) -> dict:
     # one call (iterations_per_call iterations) more from a and b, and from a' for the key's spread
     full = tr.stage_data(stage_index, 1)
     grown = {}
-    for k, (de_w, sc_w) in (("a_de_sc", variants["a_de_sc"]), ("b_de", variants["b_de"]), ("a_other_key", (1.0, sc_default))):
+    for k in ("a_de_sc", "b_de", "a_other_key"):
+        de_w, sc_w = variants.get(k, variants["a_de_sc"])  # a' has a's weights
         ts = jax.tree.map(jnp.array, res[k][0])
         out, _ = tr.run_chunk(ts, full.replace(de_weight=jnp.float32(de_w), sc_weight=jnp.float32(sc_w)))
         grown[k] = jax.device_get(out).params
@@ -141,8 +143,8 @@ def main(argv=None) -> dict:
               f"cos {r['cos_sc_de']:+.2f}  key {r['d_key']:.3g}")
     print("per variant:", json.dumps(metrics))
     for r in per_key:
-        print(f"  key shift {r['key_shift']}: sc/rate {r['sc_rate']:.3f}  |d_sc| {r['d_sc']:.3g}  |d_de| {r['d_de']:.3g}"
-              f"  |d_iter| {r['d_iter']:.3g}")
+        print(f"  key shift {r['key_shift']}: sc/rate {r['sc_rate']:.3f}  |d_sc| {r['d_sc']:.3g}  "
+              f"|d_de| {r['d_de']:.3g}  |d_iter| {r['d_iter']:.3g}")
     print("after", later["iterations"], "iterations, all parameters:", json.dumps(later))
     if a.out:
         a.out.write_text(json.dumps(out, indent=2) + "\n")

@@ -41,6 +41,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
@@ -48,11 +49,6 @@ from benchmarks._common import environment_stamp  # noqa: E402
 from cdan_jax.algo.trainer import Trainer  # noqa: E402
 from cdan_jax.config import TrainConfig  # noqa: E402
 from cdan_jax.run.checkpoints import Checkpoints  # noqa: E402
-
-
-def flat(tree) -> jnp.ndarray:
-    """Every leaf of a tree, raveled into one vector."""
-    return jnp.concatenate([x.ravel() for x in jax.tree.leaves(tree)])
 
 
 def main(argv=None) -> dict:
@@ -81,44 +77,47 @@ def main(argv=None) -> dict:
     sc_default = TrainConfig().sc_weight
     base = tr.stage_data(stage_index, 0, active=1)  # one iteration per call
 
-    def run(de_w, sc_w, key_shift=0, stage=base):
-        ts = jax.tree.map(jnp.array, host)
-        if key_shift:
-            ts = ts.replace(key=jax.vmap(lambda k: jax.random.fold_in(k, key_shift))(ts.key))
-        out, m = tr.run_chunk(ts, stage.replace(de_weight=jnp.float32(de_w), sc_weight=jnp.float32(sc_w)))
-        return jax.device_get(out), jax.device_get(m)
-
     variants = {"a_de_sc": (1.0, sc_default), "b_de": (1.0, 0.0), "c_sc": (0.0, sc_default), "d_none": (0.0, 0.0)}
-    res = {k: run(*w) for k, w in variants.items()}
-    res["a_other_key"] = run(1.0, sc_default, key_shift=1)
+    runs = {}
+
+    def run(variant, key_shift=0):
+        """(state, metrics) after one iteration of ``variant`` from the checkpoint, each run once."""
+        if (variant, key_shift) not in runs:
+            de_w, sc_w = variants[variant]
+            ts = jax.tree.map(jnp.array, host)
+            if key_shift:
+                ts = ts.replace(key=jax.vmap(lambda k: jax.random.fold_in(k, key_shift))(ts.key))
+            out, m = tr.run_chunk(ts, base.replace(de_weight=jnp.float32(de_w), sc_weight=jnp.float32(sc_w)))
+            runs[variant, key_shift] = jax.device_get(out), jax.device_get(m)
+        return runs[variant, key_shift]
+
+    res = {k: run(k) for k in variants}
+    res["a_other_key"] = run("a_de_sc", key_shift=1)
     p = {k: v[0].params[owner] for k, v in res.items()}
     start = host.params[owner]
-    diff = lambda x, y: jax.tree.map(lambda u, w: u - w, x, y)  # noqa: E731
+    diff, norm = optax.tree_utils.tree_sub, lambda t: float(optax.tree_utils.tree_norm(t))  # noqa: E731
     d_sc, d_de, d_iter = diff(p["a_de_sc"], p["b_de"]), diff(p["a_de_sc"], p["c_sc"]), diff(p["b_de"], start)
     d_key, d_none = diff(p["a_de_sc"], p["a_other_key"]), diff(p["d_none"], start)
     layers = []
     for (path, s), de_, it, ky, no in zip(jax.tree_util.tree_leaves_with_path(d_sc), jax.tree.leaves(d_de),
                                           jax.tree.leaves(d_iter), jax.tree.leaves(d_key), jax.tree.leaves(d_none)):
-        ns, nd = float(jnp.linalg.norm(s)), float(jnp.linalg.norm(de_))
-        layers.append({"layer": jax.tree_util.keystr(path), "d_iter": float(jnp.linalg.norm(it)), "d_sc": ns,
+        ns, nd = norm(s), norm(de_)
+        layers.append({"layer": jax.tree_util.keystr(path), "d_iter": norm(it), "d_sc": ns,
                        "d_de": nd, "cos_sc_de": float(jnp.vdot(s.ravel(), de_.ravel()) / max(ns * nd, 1e-30)),
-                       "d_key": float(jnp.linalg.norm(ky)), "d_none_vs_start": float(jnp.linalg.norm(no))})
+                       "d_key": norm(ky), "d_none_vs_start": norm(no)})
     metrics = {k: {m: float(np.nanmean(v[1][m])) for m in ("disc/aux_grad_norm", "disc/sc_hidden_l2", "sc/rate",
                                                             "ppo/approx_kl") if m in v[1]} for k, v in res.items()}
-    total = {k: float(jnp.linalg.norm(flat(t))) for k, t in
+    total = {k: norm(t) for k, t in
              {"d_iter": d_iter, "d_sc": d_sc, "d_de": d_de, "d_key": d_key, "d_none_vs_start": d_none}.items()}
 
     # the same one-iteration split under other keys: SC acts only where a replayed window beat the
     # new rollout (sc/rate), which one key may not give
     per_key = []
     for shift in range(a.keys):
-        ra, rb, rc = (run(de_w, sc_w, key_shift=shift) for de_w, sc_w in
-                      (variants["a_de_sc"], variants["b_de"], variants["c_sc"]))
+        ra, rb, rc = (run(k, key_shift=shift) for k in ("a_de_sc", "b_de", "c_sc"))
         pa, pb, pc = (r[0].params[owner] for r in (ra, rb, rc))
         per_key.append({"key_shift": shift, "sc_rate": float(np.nanmean(ra[1]["sc/rate"])),
-                        "d_sc": float(jnp.linalg.norm(flat(diff(pa, pb)))),
-                        "d_de": float(jnp.linalg.norm(flat(diff(pa, pc)))),
-                        "d_iter": float(jnp.linalg.norm(flat(diff(pb, start))))})
+                        "d_sc": norm(diff(pa, pb)), "d_de": norm(diff(pa, pc)), "d_iter": norm(diff(pb, start))})
 
     # one call (iterations_per_call iterations) more from a and b, and from a' for the key's spread
     full = tr.stage_data(stage_index, 1)
@@ -128,7 +127,7 @@ def main(argv=None) -> dict:
         ts = jax.tree.map(jnp.array, res[k][0])
         out, _ = tr.run_chunk(ts, full.replace(de_weight=jnp.float32(de_w), sc_weight=jnp.float32(sc_w)))
         grown[k] = jax.device_get(out).params
-    gap = lambda x, y: float(jnp.linalg.norm(flat(diff(grown[x], grown[y]))))  # noqa: E731
+    gap = lambda x, y: norm(diff(grown[x], grown[y]))  # noqa: E731
     later = {"iterations": 1 + cfg.iterations_per_call,
              "all_params_a_vs_b": gap("a_de_sc", "b_de"), "all_params_a_vs_other_key": gap("a_de_sc", "a_other_key")}
 

@@ -14,7 +14,7 @@ steps them ``--steps`` steps under uniform random actions in [-1, 1], once as a 
 with ``--extra`` copies of the first envs appended, the same actions for the B, and reports per
 step the largest |difference| of the B envs' observations, how many of them differ at all, and how
 many have a torso x-y further apart than 1e-3 and 1e-2 (metres). A second [B] run checks that the
-step is deterministic (0 difference). The defaults are `paper-cpu`'s ``num_envs`` and ``replay_batch``.
+step is deterministic (0 difference). The defaults are `paper-cpu`'s ``num_envs``, ``replay_batch`` and ``unroll_length``.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--num-envs", type=int, default=paper_cpu.num_envs, help="B, the envs compared")
     ap.add_argument("--extra", type=int, default=paper_cpu.replay_batch, help="R, envs appended after them")
-    ap.add_argument("--steps", type=int, default=100, help="steps (the paper-cpu unroll is 100)")
+    ap.add_argument("--steps", type=int, default=paper_cpu.unroll_length, help="steps (one paper-cpu unroll)")
     ap.add_argument("--out", type=Path, default=None)
     return ap.parse_args(argv)
 

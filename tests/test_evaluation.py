@@ -60,15 +60,28 @@ class TeleportAntMaze(ContinualAntMaze):
 
 @pytest.fixture(scope="module")
 def evaluation():
-    """One compiled evaluate on line + corner1; params = the constant action (0: stand, 1: teleport)."""
+    """One compiled evaluate on line + corner1: ``evaluate(a, key, layout=-1)``. The action is the
+    constant ``a`` (0: stand, 1: teleport), or with ``a`` of shape [2] the entry of the env's context
+    (``a[c]`` in the context of maze c). ``layout`` is always passed traced: one program for all."""
     env = TeleportAntMaze(maze_list=[mazes_lib.resolve_maze("line"), mazes_lib.resolve_maze("corner1")])
+    return env, _evaluation(env)
+
+
+def _evaluation(env, **kw):
+    """`make_evaluate` with the fixture's policy, called as ``evaluate(a, key, layout=-1)``."""
+    lo = env.disc_observation_size  # the context's one-hot follows the physical observation
 
     def policy(params, obs, key):
         del key
-        return jnp.full((obs.shape[0], env.action_size), params, jnp.float32)
+        level = obs[:, lo:lo + env.num_mazes] @ params  # [B] params[context's maze]
+        return jnp.broadcast_to(level[:, None], (obs.shape[0], env.action_size))
 
-    evaluate = make_evaluate(env, policy, episodes_per_maze=N_EPS, max_steps=MAX_STEPS, record_every=RECORD)
-    return env, evaluate
+    program = make_evaluate(env, policy, episodes_per_maze=N_EPS, max_steps=MAX_STEPS, record_every=RECORD, **kw)
+
+    def evaluate(a, key, layout=-1):
+        return program(jnp.broadcast_to(jnp.float32(a), (env.num_mazes,)), key, jnp.int32(layout))
+
+    return evaluate
 
 
 def test_evaluate_standing_ant(evaluation):
@@ -127,23 +140,36 @@ def test_evaluate_teleport_to_goal(evaluation):
     assert d["nsd_percent"] > 98.0 and d["mean_success_rate"] == 1.0
 
 
+def test_open_room_layout_keeps_each_envs_context(evaluation):
+    """``layout`` j (the diversity rollout's open room): every env starts in maze j, and env b keeps
+    the context of maze b // N. Here only the context of corner1 teleports, to the goal of the maze
+    the env stands in, so each group's outcome shows both its maze and its context."""
+    env, evaluate = evaluation
+    a = jnp.array([0.0, 1.0])  # stand in the context of line, teleport in that of corner1
+    start = np.asarray(env.tables.start_xy)  # [2, 2]
+    goal = (np.asarray(env.tables.goal_lo) + np.asarray(env.tables.goal_hi)) / 2
+    for layout in (-1, 0, 1):
+        res = evaluate(a, jax.random.PRNGKey(2), layout)
+        maze = [0, 1] if layout < 0 else [layout, layout]  # the maze each context's group stands in
+        np.testing.assert_allclose(np.asarray(res.trajectories[:, :, 0]), np.broadcast_to(start[maze][:, None], (2, N_EPS, 2)),
+                                   atol=1e-5, err_msg=str(layout))
+        np.testing.assert_array_equal(np.asarray(res.lengths), [[MAX_STEPS] * N_EPS, [1] * N_EPS])
+        np.testing.assert_allclose(np.asarray(res.final_xy[1]), np.broadcast_to(goal[maze[1]], (N_EPS, 2)), atol=0.1)
+        np.testing.assert_array_equal(np.asarray(res.success_rate), [0.0, 1.0])
+        assert abs(float(res.nsd[0])) < 0.05 and float(res.nsd[1]) > 0.98, (layout, res.nsd)
+
+
 def test_recorded_qpos_is_what_the_evaluation_stepped(evaluation):
     """``record_qpos=True`` (the report's video renders these states) changes no number, and its
     states are the loop's own: the recorded trajectory every RECORD steps, the end position at the
     episode's length, and that position's distance gives the NSD the evaluation reports."""
     env, evaluate = evaluation
-
-    def policy(params, obs, key):
-        del key
-        return jnp.full((obs.shape[0], env.action_size), params, jnp.float32)
-
-    evaluate_qpos = make_evaluate(env, policy, episodes_per_maze=N_EPS, max_steps=MAX_STEPS, record_every=RECORD,
-                                  record_qpos=True)
+    evaluate_qpos = _evaluation(env, record_qpos=True)
     n, nq = env.num_mazes, int(env.mj_model.nq)
     maze = np.repeat(np.arange(n), N_EPS)
     for action, seed, length in ((0.0, 0, MAX_STEPS), (1.0, 1, 1)):  # standing: never done; teleport: done at once
-        plain = evaluate(jnp.float32(action), jax.random.PRNGKey(seed))
-        res = evaluate_qpos(jnp.float32(action), jax.random.PRNGKey(seed))
+        plain = evaluate(action, jax.random.PRNGKey(seed))
+        res = evaluate_qpos(action, jax.random.PRNGKey(seed))
         assert plain.qpos is None
         q = np.asarray(res.qpos)
         assert q.shape == (n, N_EPS, MAX_STEPS + 1, nq)

@@ -2,9 +2,9 @@
 save, a corrupt newest checkpoint, Ctrl-C, and a resume of a finished run.
 
 Each run is a train.py subprocess on the smoke preset (shrunk further) over two mazes,
-3 iterations per stage (6 in all), with the sampled-action evaluation and a one-episode diversity
-rollout. The subprocesses share the session's persistent XLA cache (tests/conftest.py), so only the
-first one pays the compiles. The reference is one uninterrupted run; a faulted run, once resumed,
+3 iterations per stage (6 in all), with the sampled-action evaluation and a diversity rollout of as
+many episodes as the evaluation (so both run one compiled program). The subprocesses share the
+session's persistent XLA cache (tests/conftest.py), so only the first one pays the compiles. The reference is one uninterrupted run; a faulted run, once resumed,
 must write the same metrics.jsonl to the bit but for its wall-clock steps/s, a byte-identical
 results.json and the same final training state, every leaf to the bit (seeded runs are
 deterministic on one device).
@@ -49,7 +49,7 @@ def args(tmp_path_factory) -> list[str]:
     return [sys.executable, "train.py", "--preset", "smoke", "--curriculum", str(cur), "--num-envs", "8",
             "--unroll-length", "10", "--num-minibatches", "2", "--stage-steps", "240", "--episode-length", "40",
             "--eval-episodes", "2", "--eval-steps", "15", "--iterations-per-call", "1", "--checkpoint-every", "1",
-            "--hidden-sizes", "16", "--seeds", "3", "--diversity-episodes", "1", "--eval-sampled", "true"]
+            "--hidden-sizes", "16", "--seeds", "3", "--diversity-episodes", "2", "--eval-sampled", "true"]
 
 
 def _run(cmd, **env) -> subprocess.CompletedProcess:
@@ -118,7 +118,7 @@ def test_uninterrupted_run_writes_every_output(full):
     # a maze not in the stage yet is NaN in the log, not 0
     assert np.isnan(rows[0]["maze/corner1/progress_per_step"]) and np.isfinite(rows[-1]["maze/corner1/progress_per_step"])
     with np.load(full / "eval" / "diversity.npz") as d:  # [seeds, contexts, episodes, T_rec, 2]
-        assert d["trajectories"].shape[:3] == (1, 2, 1) and np.isfinite(d["trajectories"]).all()
+        assert d["trajectories"].shape[:3] == (1, 2, 2) and np.isfinite(d["trajectories"]).all()
 
 
 def test_resuming_a_finished_run_trains_nothing(args, full, tmp_path):

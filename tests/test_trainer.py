@@ -1,4 +1,5 @@
-"""The fused trainer, the curriculum loop, resume and train.py's configuration errors.
+"""The fused trainer, its sharded step on two emulated devices, the curriculum loop, resume and
+train.py's configuration errors.
 
 Compiles are the cost here (~30-50 s each on a 2-core CPU), so the tests share a
 few tiny trainers through module fixtures, on a two-maze curriculum.
@@ -6,6 +7,10 @@ few tiny trainers through module fixtures, on a two-maze curriculum.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import jax
@@ -25,6 +30,8 @@ from cdan_jax.algo.self_correction import Replay, update_memory
 from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.env.mazes import MAZES_DIR
+
+ROOT = Path(__file__).resolve().parents[1]
 from cdan_jax.run.results import continual_metrics
 
 
@@ -186,12 +193,13 @@ def test_maze_metrics_by_hand():
 # ---------------------------------------------------------------------- the compiled step
 @pytest.fixture(scope="module")
 def sc_run(curriculum):
-    """A de+sc trainer (two seeds) driven through two stages, two calls each."""
-    tr = Trainer(tiny(curriculum, algo="de+sc", seeds=(0, 1)))
+    """A de+sc trainer (two seeds, two iterations per compiled call) driven through two stages, one
+    call each. The two-device test below compares its sharded step with this trainer's program."""
+    tr = Trainer(tiny(curriculum, algo="de+sc", seeds=(0, 1), iterations_per_call=2))
     ts = tr.init()
     metrics = []
-    for stage, it in [(0, 0), (0, 1), (1, 0), (1, 1)]:
-        ts, m = tr.run_chunk(ts, tr.stage_data(stage, it))
+    for stage in (0, 1):
+        ts, m = tr.run_chunk(ts, tr.stage_data(stage))
         metrics.append(jax.device_get(m))
     return tr, ts, metrics
 
@@ -200,10 +208,10 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
     tr, ts, metrics = sc_run
     assert tr.run_chunk._cache_size() == 1
     last = metrics[-1]
-    assert last["episode/return"].shape == (2, 1)  # [seeds, iterations]
+    assert last["episode/return"].shape == (2, 2)  # [seeds, iterations]
     for k in ("disc/disc_loss", "disc/sc_hidden_l2", "disc/aux_grad_norm", "sc/rate", "ppo/state_l1", "ppo/policy_loss"):
         assert np.isfinite(last[k]).all(), k
-    assert float(last["sc/buffer_size"][0, 0]) == 16  # 4 inserts of 4 windows fill capacity 16
+    assert float(last["sc/buffer_size"][0, -1]) == 16  # 4 inserts of 4 windows fill capacity 16
     # per-maze curves: only line in stage 1; in stage 2 corner1 appears as episodes end and reset
     # into it (a seed whose 8 envs have not reset yet has none there: NaN)
     assert np.isfinite(metrics[0]["maze/line/progress_per_step"]).all()
@@ -213,6 +221,60 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
     # seeds are independent runs: different parameters
     w = ts.params["policy"]["params"]["mean"]["kernel"]
     assert not np.allclose(w[0], w[1])
+
+
+# Several devices: the sharded step gives the parameters of the one-device step on the same global
+# batch. The emulated CPU devices must be set before JAX starts, so the two-device trainer runs in a
+# subprocess (XLA_FLAGS=--xla_force_host_platform_device_count=2) on `sc_run`'s config; the
+# one-device side is `sc_run`'s own compiled program, so the test compiles one trainer, not two.
+SHARDED_SCRIPT = textwrap.dedent("""
+    import dataclasses, json, sys, jax, numpy as np
+    from cdan_jax.algo.trainer import Trainer
+    from cdan_jax.config import TrainConfig
+    assert jax.device_count() == 2, jax.devices()
+    config_path, out_path = sys.argv[1:]
+    tr = Trainer(dataclasses.replace(TrainConfig.from_dict(json.load(open(config_path))), devices=2))
+    ts = tr.init()
+    assert len(ts.env_state.obs.sharding.device_set) == 2
+    ts, m = tr.run_chunk(ts, tr.stage_data(1))
+    assert len(ts.env_state.obs.sharding.device_set) == 2, "env axis not sharded after the step"
+    # a second call must not recompile (shardings in == shardings out)
+    tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1))
+    assert tr.run_chunk._cache_size() == 1, tr.run_chunk._cache_size()
+    # a call with its last iteration skipped (a stage's iterations not a multiple of
+    # iterations_per_call): one iteration's step, NaN metrics for the other, same program
+    ts3, m3 = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1, active=1))
+    assert tr.run_chunk._cache_size() == 1, tr.run_chunk._cache_size()
+    np.testing.assert_array_equal(np.asarray(ts3.iteration), np.asarray(ts.iteration) + 1)
+    loss3 = np.asarray(m3["ppo/total_loss"])  # [seeds, iterations]
+    assert loss3.shape == (2, 2) and np.isfinite(loss3[:, 0]).all() and np.isnan(loss3[:, 1]).all(), loss3
+    leaves = jax.tree.leaves(jax.device_get(ts.params))
+    np.savez(out_path, loss=np.asarray(m["ppo/total_loss"]), **{f"p{i}": x for i, x in enumerate(leaves)})
+    print("SHARDED_OK")
+""")
+
+
+def test_two_device_step_matches_one_device(sc_run, tmp_path):
+    tr = sc_run[0]
+    assert tr.config.iterations_per_call == 2 and tr.config.num_envs % 2 == 0
+    (tmp_path / "config.json").write_text(tr.config.to_json())
+    env = dict(os.environ, JAX_PLATFORMS="cpu",  # the suite's XLA flags (conftest) and two host devices
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
+    r = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT, str(tmp_path / "config.json"), str(tmp_path / "two.npz")],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and "SHARDED_OK" in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
+    compiled = tr.run_chunk._cache_size()
+    ts, m = tr.run_chunk(tr.init(), tr.stage_data(1))  # the same first call on one device
+    assert tr.run_chunk._cache_size() == compiled
+    one = jax.tree.leaves(jax.device_get(ts.params))
+    with np.load(tmp_path / "two.npz") as two:
+        assert len(two.files) == len(one) + 1
+        for i, a in enumerate(one):
+            np.testing.assert_allclose(a, two[f"p{i}"], atol=2e-5, rtol=2e-4)
+        # the losses of the second iteration come from rollouts under parameters that already differ
+        # by float reduction order (above); the policy's log-prob divides by its std (0.37 at init),
+        # which magnifies those differences about 3x, hence a looser bound than on the parameters
+        np.testing.assert_allclose(np.asarray(m["ppo/total_loss"]), two["loss"], rtol=1e-3, atol=1e-5)
 
 
 def test_adaptive_learning_rate_rule_by_hand():
@@ -231,8 +293,8 @@ def test_adaptive_learning_rate_in_the_trainer_follows_the_kl_without_recompilin
     compiled = tr.run_chunk._cache_size()
     held = np.asarray(ts.opt_state[1].hyperparams["learning_rate"])  # [seeds] the last scheduled rate
     assert (held > 1e-5).all(), held  # inside the bounds, so both directions show
-    for target, factor in ((1e-12, 1 / 1.5), (1e3, 1.5)):
-        stage = tr.stage_data(1, 2).replace(desired_kl=jnp.float32(target))
+    for target, factor in ((1e-12, 1 / 1.5), (1e3, 1.5)):  # one iteration of the call's two
+        stage = tr.stage_data(1, 2, active=1).replace(desired_kl=jnp.float32(target))
         out, m = tr.run_chunk(jax.tree.map(jnp.array, ts), stage)  # a copy: the fixture's state stays
         m = jax.device_get(m)
         np.testing.assert_allclose(m["train/learning_rate"][:, 0], held, rtol=1e-6)  # this iteration's rate
@@ -241,7 +303,7 @@ def test_adaptive_learning_rate_in_the_trainer_follows_the_kl_without_recompilin
         np.testing.assert_allclose(np.asarray(out.opt_state[1].hyperparams["learning_rate"]), held * factor, rtol=1e-6)
     assert tr.run_chunk._cache_size() == compiled
     # the schedule (desired_kl 0) leaves the rate it used in the state, as before
-    out, m = tr.run_chunk(jax.tree.map(jnp.array, ts), tr.stage_data(1, 2))
+    out, m = tr.run_chunk(jax.tree.map(jnp.array, ts), tr.stage_data(1, 2, active=1))
     np.testing.assert_allclose(np.asarray(out.opt_state[1].hyperparams["learning_rate"]),
                                jax.device_get(m)["train/learning_rate"][:, 0], rtol=1e-6)
 

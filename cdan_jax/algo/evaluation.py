@@ -85,7 +85,7 @@ def _select(mask: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
 def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Array],
                   episodes_per_maze: int, max_steps: int | None = None, record_every: int = 10,
                   layout_maze: int | None = None, record_qpos: bool = False):
-    """Returns a jitted ``evaluate(params, key) -> EvalResult``.
+    """Returns a jitted ``evaluate(params, key, layout=-1) -> EvalResult``.
 
     Args:
       env: a `ContinualAntMaze` (any config; ``auto_reset`` is not used: episodes are
@@ -102,6 +102,9 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
       layout_maze: if given, every env stands in this one maze (e.g. an open room) and only
         its *context* is that of maze ``b // episodes_per_maze``: the paper's diversity plot
         (trajectories by context in one open square). Per-"maze" numbers then describe contexts.
+        Without it, the program's ``layout`` argument (an int, traced) does the same where it is
+        ``>= 0``, so the diversity rollout and the evaluation can share one compiled program;
+        its default, -1, puts every env in its own maze.
       record_qpos: also return every step's full ``qpos`` (``EvalResult.qpos``), e.g. to render
         the episodes; off by default, since it holds ``max_steps + 1`` x B x nq floats.
 
@@ -120,20 +123,24 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
         raise ValueError("record_every must be >= 1")
     batch = n_mazes * n_eps
     context_index = jnp.repeat(jnp.arange(n_mazes, dtype=jnp.int32), n_eps)
-    maze_index = context_index if layout_maze is None else jnp.full(batch, layout_maze, jnp.int32)
     start_distance = env.start_distance  # [n_mazes]
 
     def per_maze(x):
         return x.reshape((n_mazes, n_eps) + x.shape[1:])
 
-    def evaluate(params, key) -> EvalResult:
+    def evaluate(params, key, layout=-1) -> EvalResult:
         k_reset, k_policy, k_ctx = jax.random.split(key, 3)
+        layout = jnp.asarray(layout if layout_maze is None else layout_maze, jnp.int32)
+        in_room = layout >= 0  # [] every env in maze `layout`, with the context of maze b // N
+        maze_index = jnp.where(in_room, layout, context_index)
         state = jax.vmap(env.reset_to_maze, in_axes=(0, 0, None))(
             jax.random.split(k_reset, batch), maze_index, env.default_maze_weights)
-        if layout_maze is not None:  # same room, the context of another maze
-            ctx = jax.vmap(env.sample_context)(jax.random.split(k_ctx, batch), context_index)
-            state = state.replace(obs=jnp.concatenate([env.disc_observation(state.obs), ctx], -1),
-                                  info={**state.info, "context": ctx})
+        # same room, the context of another maze (a select, not a branch: one program for both;
+        # where in_room is false the reset's own obs and context are kept, to the bit)
+        ctx = jax.vmap(env.sample_context)(jax.random.split(k_ctx, batch), context_index)
+        room_obs = jnp.concatenate([env.disc_observation(state.obs), ctx], -1)
+        state = state.replace(obs=jnp.where(in_room, room_obs, state.obs),
+                              info={**state.info, "context": jnp.where(in_room, ctx, state.info["context"])})
         q0 = state.pipeline_state.qpos  # [B, nq]
         p0 = q0[:, :2]
 

@@ -229,7 +229,7 @@ class Trainer:
         # network get an Adam state of their own; "shared" (authors) steps PPO's (`_subtree_update`)
         self.aux_optimizer = _adam(cfg.max_grad_norm)
         self._eval_steps = cfg.eval_steps or cfg.env.episode_length
-        self._eval_programs = {}  # (episodes, steps, layout maze) -> jitted evaluation, built on first use
+        self._eval_programs = {}  # (episodes, steps, record_qpos) -> jitted evaluation, built on first use
         self._setup_devices()
         self.run_chunk = jax.jit(self._chunk_all_seeds, donate_argnums=0)
 
@@ -383,16 +383,18 @@ class Trainer:
 
     def _rollout_eval(self, ts: TrainState, key: jax.Array, episodes: int, steps: int,
                       layout_maze: int | None = None, sampled: bool = False, record_qpos: bool = False):
-        """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program."""
-        spec = (episodes, steps, layout_maze, record_qpos)
+        """Runs (building and caching on first use) a seed-vmapped `make_evaluate` program. The open-room
+        layout and the sampled actions are traced flags: the evaluation and the diversity rollout share
+        one program where their episode counts are the same (the smoke preset's)."""
+        spec = (episodes, steps, record_qpos)
         if spec not in self._eval_programs:
             from cdan_jax.algo.evaluation import make_evaluate
 
             self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(
-                self.env, self._eval_policy, episodes, steps, layout_maze=layout_maze, record_qpos=record_qpos),
-                in_axes=((0, 0, None), 0)))
+                self.env, self._eval_policy, episodes, steps, record_qpos=record_qpos), in_axes=((0, 0, None), 0, None)))
         keys = jax.random.split(key, ts.iteration.shape[0])
-        return self._eval_programs[spec]((*self.eval_params(ts), jnp.asarray(sampled)), keys)
+        layout = jnp.int32(-1 if layout_maze is None else layout_maze)
+        return self._eval_programs[spec]((*self.eval_params(ts), jnp.asarray(sampled)), keys, layout)
 
     def diversity(self, ts: TrainState, key: jax.Array, episodes: int = 10, steps: int | None = None):
         """Trajectories in the open room under each maze's context -> EvalResult [S, ...]

@@ -155,3 +155,32 @@ def cam() -> CamHarness:
 def cam_union() -> CamHarness:
     """The same mazes with wall_mode='union' (its own compile: only the layout test uses it)."""
     return CamHarness(dataclasses.replace(TEST_CONFIG, wall_mode="union"))
+
+
+# ------------------------------------------------------------------ the order modules run in
+# README's test command, `-n 2 --dist loadfile --no-loadscope-reorder`, hands each pytest-xdist worker
+# one whole module at a time, in collection order (a module's fixtures are built on one worker, once).
+# Collecting the heaviest modules first makes that a longest-first schedule: the two big modules start
+# at once on the two workers, and the light ones fill in at the end. Seconds per module, alone on a
+# 2-core CPU (pytest --durations, 2026-12-17, jax 0.10.2); a module not listed counts 1 s per test.
+# Only the order depends on these numbers, never a result.
+MODULE_SECONDS = {
+    "test_faults.py": 300,  # train.py subprocesses: a run, a kill and its resume, a corrupt checkpoint, Ctrl-C
+    "test_trainer.py": 280,  # the de+sc, de and sc trainers, and the two-device subprocess
+    "test_brax_interop.py": 120,  # brax's PPO on one and two mazes
+    "test_env.py": 75,  # the shared `cam` harness and the union-slot one
+    "test_wall_options.py": 70,  # three wall designs
+    "test_report.py": 40,
+    "test_evaluation.py": 35,
+    "test_cdan_variants.py": 20,
+    "test_input_checks.py": 15,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Heaviest module first (a stable sort: the tests of a module keep their order)."""
+    per_module = {}
+    for item in items:
+        per_module[item.path.name] = per_module.get(item.path.name, 0) + 1
+    cost = {name: MODULE_SECONDS.get(name, n) for name, n in per_module.items()}
+    items.sort(key=lambda item: -cost[item.path.name])

@@ -4,10 +4,10 @@ save, a corrupt newest checkpoint, Ctrl-C, and a resume of a finished run.
 Each run is a train.py subprocess on the smoke preset (shrunk further) over two mazes,
 3 iterations per stage (6 in all), with the sampled-action evaluation and a diversity rollout of as
 many episodes as the evaluation (so both run one compiled program). The subprocesses share the
-session's persistent XLA cache (tests/conftest.py), so only the first one pays the compiles. The reference is one uninterrupted run; a faulted run, once resumed,
-must write the same metrics.jsonl to the bit but for its wall-clock steps/s, a byte-identical
-results.json and the same final training state, every leaf to the bit (seeded runs are
-deterministic on one device).
+session's persistent XLA cache (tests/conftest.py), so only the first one pays the compiles. The
+reference is one uninterrupted run; a faulted run, once resumed, must write the same metrics.jsonl
+to the bit but for its wall-clock steps/s, a byte-identical results.json and the same final
+training state, every leaf to the bit (seeded runs are deterministic on one device).
 """
 
 from __future__ import annotations

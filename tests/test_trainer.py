@@ -30,9 +30,9 @@ from cdan_jax.algo.self_correction import Replay, update_memory
 from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.env.mazes import MAZES_DIR
+from cdan_jax.run.results import continual_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
-from cdan_jax.run.results import continual_metrics
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ the same dtypes (`CamHarness.reset` pads and casts), and nothing recompiles.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 
@@ -179,8 +180,6 @@ MODULE_SECONDS = {
 
 def pytest_collection_modifyitems(config, items):
     """Heaviest module first (a stable sort: the tests of a module keep their order)."""
-    per_module = {}
-    for item in items:
-        per_module[item.path.name] = per_module.get(item.path.name, 0) + 1
-    cost = {name: MODULE_SECONDS.get(name, n) for name, n in per_module.items()}
+    tests = collections.Counter(item.path.name for item in items)
+    cost = {name: MODULE_SECONDS.get(name, n) for name, n in tests.items()}
     items.sort(key=lambda item: -cost[item.path.name])

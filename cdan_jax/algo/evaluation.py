@@ -84,7 +84,7 @@ def _select(mask: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
 
 def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Array],
                   episodes_per_maze: int, max_steps: int | None = None, record_every: int = 10,
-                  layout_maze: int | None = None, record_qpos: bool = False):
+                  record_qpos: bool = False):
     """Returns a jitted ``evaluate(params, key, layout=-1) -> EvalResult``.
 
     Args:
@@ -98,15 +98,14 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
         time limit still applies: an episode truncated by it is over.
       record_every: trajectory sampling period in steps; ``T_rec = max_steps // record_every + 1``
         points, the first being the start position.
-
-      layout_maze: if given, every env stands in this one maze (e.g. an open room) and only
-        its *context* is that of maze ``b // episodes_per_maze``: the paper's diversity plot
-        (trajectories by context in one open square). Per-"maze" numbers then describe contexts.
-        Without it, the program's ``layout`` argument (an int, traced) does the same where it is
-        ``>= 0``, so the diversity rollout and the evaluation can share one compiled program;
-        its default, -1, puts every env in its own maze.
       record_qpos: also return every step's full ``qpos`` (``EvalResult.qpos``), e.g. to render
         the episodes; off by default, since it holds ``max_steps + 1`` x B x nq floats.
+
+    The program's ``layout`` (an int, traced): -1, the default, puts env ``b`` in maze
+    ``b // episodes_per_maze``; ``j >= 0`` puts every env in maze ``j`` (e.g. an open room) and only
+    its *context* is that of maze ``b // episodes_per_maze``: the paper's diversity plot
+    (trajectories by context in one open square), whose per-"maze" numbers then describe contexts.
+    Traced, so the evaluation and the diversity rollout share one compiled program.
 
     Each episode starts from the centre of its maze's start cell with a random pose
     (``env.reset_to_maze``). Once an episode is done its state is frozen (``jnp.where``), so
@@ -130,7 +129,7 @@ def make_evaluate(env, policy_fn: Callable[[Any, jax.Array, jax.Array], jax.Arra
 
     def evaluate(params, key, layout=-1) -> EvalResult:
         k_reset, k_policy, k_ctx = jax.random.split(key, 3)
-        layout = jnp.asarray(layout if layout_maze is None else layout_maze, jnp.int32)
+        layout = jnp.asarray(layout, jnp.int32)
         in_room = layout >= 0  # [] every env in maze `layout`, with the context of maze b // N
         maze_index = jnp.where(in_room, layout, context_index)
         state = jax.vmap(env.reset_to_maze, in_axes=(0, 0, None))(

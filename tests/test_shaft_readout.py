@@ -97,3 +97,30 @@ def test_a_run_without_results_is_named(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no results.json"):
         read_row([tmp_path / "empty"], k=1)
+
+
+def test_metric_contrast_pairs_units_and_pools_joined_dirs(tmp_path):
+    """benchmarks/probes/metric_contrast.py: stage means per unit, a unit of two dirs is their mean,
+    A - B paired by position with the t half-width; a metric a unit never logged is skipped."""
+    from benchmarks.probes.metric_contrast import contrast
+
+    def run(name, per_stage):  # per_stage: {stage: [values of "x" per iteration]}
+        d = tmp_path / name
+        d.mkdir()
+        rows = [{"stage": s, "x": v, "y": float("nan")} for s, vals in per_stage.items() for v in vals]
+        (d / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+        return d
+
+    a = [[run("a0", {1: [1.0, 3.0]})], [run("a1", {1: [5.0]})], [run("a2", {1: [4.0, 4.0, 7.0]})]]
+    b = [[run("b0", {1: [0.0]})], [run("b1", {1: [2.0]}), run("b2", {1: [4.0, 6.0]})], [run("b3", {1: [3.0]})]]
+    out = contrast(a, b, [1], ["x", "y"])[1]
+    assert "y" not in out  # only NaN logged
+    # unit means: A 2, 5, 5; B 0, (2 + 5) / 2 = 3.5, 3 -> differences 2, 1.5, 2
+    np.testing.assert_allclose(out["x"]["per_pair"], [2.0, 1.5, 2.0])
+    assert out["x"]["diff"] == pytest.approx(5.5 / 3)
+    d = np.array([2.0, 1.5, 2.0])
+    assert out["x"]["half_width"] == pytest.approx(4.302652729911275 * d.std(ddof=1) / math.sqrt(3))
+    # the last third of each stage: A 3, 5, 7; B 0, (2 + 6) / 2 = 4, 3
+    np.testing.assert_allclose(contrast(a, b, [1], ["x"], tail=1 / 3)[1]["x"]["per_pair"], [3.0, 1.0, 4.0])
+    with pytest.raises(ValueError, match="pair by position"):
+        contrast(a, b[:2], [1], ["x"])

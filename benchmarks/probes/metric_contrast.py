@@ -6,8 +6,9 @@ Each row is a comma-separated list of units paired by position: unit i of A agai
 A unit is one run directory, or several joined by ``+`` whose means are averaged (a vmapped
 two-seed run directory logs means over its seeds, so its partner is the two one-seed runs of the
 same seeds, ``descw0_s101+descw0_s102``). Per stage and metric: the mean over the stage's logged
-iterations of each unit (``--tail``: the last share of them), A - B per pair, and the mean difference with its 95% Student-t half-width
-over pairs; ``*`` marks a difference clear of zero. Metrics absent or non-numeric are skipped.
+iterations of each unit (``--tail``: over the last share of them), A - B per pair, and the mean
+difference with its 95% Student-t half-width over pairs; ``*`` marks a difference clear of zero.
+Metrics absent or non-numeric are skipped.
 """
 
 from __future__ import annotations
@@ -43,21 +44,23 @@ def stage_mean(rows: list[dict], stage: int, key: str, tail: float = 1.0) -> flo
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def unit_mean(dirs: list[Path], stage: int, key: str, tail: float = 1.0) -> float:
-    """The unit's stage mean: the mean over its run directories of each one's stage mean."""
-    return float(np.mean([stage_mean(read_metrics(d), stage, key, tail) for d in dirs]))
+def unit_mean(unit_rows: list[list[dict]], stage: int, key: str, tail: float = 1.0) -> float:
+    """The unit's stage mean: the mean over its run directories' metric rows of each one's stage mean."""
+    return float(np.mean([stage_mean(rows, stage, key, tail) for rows in unit_rows]))
 
 
 def contrast(a_units: list[list[Path]], b_units: list[list[Path]], stages, metrics, tail: float = 1.0) -> dict:
     """{stage: {metric: {a, b, diff, half_width, per_pair}}} for A - B, paired by unit position."""
     if len(a_units) != len(b_units):
         raise ValueError(f"rows have {len(a_units)} and {len(b_units)} units: they pair by position")
+    a_rows = [[read_metrics(d) for d in u] for u in a_units]  # each metrics.jsonl read once
+    b_rows = [[read_metrics(d) for d in u] for u in b_units]
     out = {}
     for s in stages:
         per = {}
         for k in metrics:
-            a = np.array([unit_mean(u, s, k, tail) for u in a_units])
-            b = np.array([unit_mean(u, s, k, tail) for u in b_units])
+            a = np.array([unit_mean(u, s, k, tail) for u in a_rows])
+            b = np.array([unit_mean(u, s, k, tail) for u in b_rows])
             d = a - b
             if np.isnan(d).any():
                 continue

@@ -10,13 +10,47 @@ Stages count from 1, as everywhere a user sees them.
 
 from __future__ import annotations
 
+import gzip
 import math
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-__all__ = ["EPISODE_KEYS", "MAZE_METRIC_PREFIX", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
+__all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "EPISODE_KEYS", "MAZE_METRIC_PREFIX", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
            "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
+
+# One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
+# it gzipped (METRICS_FILE + ".gz", a tenth of the size: the working tree a GPU call sends is capped),
+# and every reader takes either.
+METRICS_FILE = "metrics.jsonl"
+
+
+def metrics_path(run_dir: Path) -> Path | None:
+    """run_dir/metrics.jsonl, else run_dir/metrics.jsonl.gz, else None."""
+    for name in (METRICS_FILE, METRICS_FILE + ".gz"):
+        if (Path(run_dir) / name).is_file():
+            return Path(run_dir) / name
+    return None
+
+
+def read_metrics_text(run_dir: Path) -> str | None:
+    """The text of run_dir's metrics file (plain or gzipped; see metrics_path), None without one. A
+    gzip stream a kill cut short gives what it holds up to the cut."""
+    path = metrics_path(run_dir)
+    if path is None:
+        return None
+    if path.suffix != ".gz":
+        return path.read_text()
+    out = []
+    with gzip.open(path, "rt") as fh:
+        try:
+            for line in fh:
+                out.append(line)
+        except (EOFError, gzip.BadGzipFile):
+            pass
+    return "".join(out)
+
 
 # metrics.jsonl: episode statistics of the training envs; NaN in an iteration in which no episode ended
 EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")

@@ -3,6 +3,7 @@ on hand-made numbers; and the Table 1 writer that uses both."""
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from cdan_jax import paper
 from cdan_jax.run.results import ZERO_SHOT_NOTE, write_results
+from cdan_jax.runfiles import metrics_path, read_metrics_text
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
 NAMES = ("line", "corner1", "corner2")
@@ -128,3 +130,24 @@ def test_results_md_exact(tmp_path):
     assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT
     write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg.replace(normalize_context=False))
     assert ZERO_SHOT_NOTE not in (tmp_path / "results.md").read_text()
+
+
+def test_metrics_file_plain_or_gzipped(tmp_path):
+    """A committed run keeps metrics.jsonl gzipped: the readers get the same text, the plain file
+    first where both exist, and a gzip stream cut short gives the lines before the cut."""
+    text = "".join(json.dumps({"iteration": i, "x": i * 0.5}) + "\n" for i in range(2000))
+    plain, gz = tmp_path / "plain", tmp_path / "gz"
+    plain.mkdir(), gz.mkdir()
+    (plain / "metrics.jsonl").write_text(text)
+    (gz / "metrics.jsonl.gz").write_bytes(gzip.compress(text.encode()))
+    assert read_metrics_text(plain) == read_metrics_text(gz) == text
+    assert metrics_path(gz).name == "metrics.jsonl.gz"
+    assert read_metrics_text(tmp_path) is None and metrics_path(tmp_path) is None
+    (gz / "metrics.jsonl").write_text("plain wins\n")
+    assert read_metrics_text(gz) == "plain wins\n"
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    blob = gzip.compress(text.encode())
+    (cut / "metrics.jsonl.gz").write_bytes(blob[: len(blob) // 2])
+    got = read_metrics_text(cut)
+    assert 0 < len(got) < len(text) and text.startswith(got)

@@ -8,6 +8,9 @@ what the evaluation after it sees); every numeric metric of metrics.jsonl is sum
 
 from __future__ import annotations
 
+import sys, pathlib  # noqa: E401
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
+
 import argparse
 import json
 import warnings
@@ -16,17 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
+from cdan_jax.runfiles import read_metrics_text
+
 
 def read_metrics(run_dir: Path) -> list[dict]:
-    """metrics.jsonl's rows up to the first line a kill cut short ([] without the file)."""
+    """metrics.jsonl's (or metrics.jsonl.gz's) rows up to the first line a kill cut short ([] without
+    the file)."""
     rows = []
-    mf = run_dir / "metrics.jsonl"
-    if mf.is_file():
-        for line in mf.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                break  # a line cut by a kill
+    for line in (read_metrics_text(run_dir) or "").splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break  # a line cut by a kill
     return rows
 
 

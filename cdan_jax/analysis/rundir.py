@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from cdan_jax import paper
+from cdan_jax import paper, runfiles
 from cdan_jax.env import mazes as mazes_lib
 
 __all__ = ["ReportError", "RunData", "load_run", "Table1Data", "load_table1", "looks_like_table1",
@@ -118,9 +118,9 @@ def _resolve_mazes(names: Sequence[str], config: dict, run_dir: Path) -> list[ma
     return out
 
 
-def _read_metrics(path: Path, notes: list[str]) -> list[dict]:
+def _read_metrics(text: str, notes: list[str]) -> list[dict]:
     rows, bad = [], 0
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         if not line.strip():
             continue
         try:
@@ -174,8 +174,9 @@ def load_run(run_dir) -> RunData:
                               f"the last stage {n_mazes}")
     mazes = _resolve_mazes(names, config, run_dir)
     metrics = []
-    if (run_dir / "metrics.jsonl").is_file():
-        metrics = _read_metrics(run_dir / "metrics.jsonl", notes)
+    text = runfiles.read_metrics_text(run_dir)  # metrics.jsonl, or its .gz in a committed run
+    if text is not None:
+        metrics = _read_metrics(text, notes)
     else:
         notes.append("no metrics.jsonl: the training curves are empty")
     results = results_md = None

@@ -72,6 +72,9 @@ def test_compare_pairs_by_seed(rows):
     assert d["final/maze2"]["mean"] == pytest.approx(3.0)
     # t(0.975, 1) * std([2, 4], ddof=1) / sqrt(2) = 12.706 * 1.4142 / 1.4142
     assert d["final/maze2"]["ci95"] == pytest.approx(12.7062, rel=1e-4)
+    # paired t = mean / (std / sqrt(2)) = 3 / 1 on 1 degree of freedom (Cauchy): p = 1 - 2 atan(3) / pi
+    assert d["final/maze2"]["p"] == pytest.approx(1 - 2 * math.atan(3.0) / math.pi, rel=1e-6)
+    assert math.isnan(d["final/line"]["p"])  # no spread: no test
     assert d["zero_shot/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
     assert d["final/line"]["per_seed"] == pytest.approx([0.0, 0.0])
     # line after stage 1: seed 100 0.12 - 0.10, seed 101 0.24 - 0.20, in %

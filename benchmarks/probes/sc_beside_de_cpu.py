@@ -24,9 +24,9 @@ head's network with ``state_head=critic``):
     beside it), ``|d_none_vs_start|`` = |d - checkpoint| (PPO's step and the aux momentum steps);
   * ``cos(d_sc, d_de)``;
   * ``|d_key|`` = |a - a'|: how far another key moves the same iteration.
-The same split (a, b, c) is repeated under ``--keys`` key shifts, each with its ``sc/rate``: SC
-acts only where a replayed window's stored return beats the new rollout's, which one key may not
-give. Then one more call (``iterations_per_call`` iterations) from a, b and a' each, to see how
+The same split (a, b, c) is repeated under ``--keys`` key shifts, each with its ``sc/rate`` and
+``cos(d_sc, d_de)`` (over the owner and per layer): SC acts only where a replayed window's stored
+return beats the new rollout's, which one key may not give. Then one more call (``iterations_per_call`` iterations) from a, b and a' each, to see how
 the SC term's difference grows against the key's (|a - b| against |a - a'| over all parameters).
 """
 
@@ -116,8 +116,15 @@ def main(argv=None) -> dict:
     for shift in range(a.keys):
         ra, rb, rc = (run(k, key_shift=shift) for k in ("a_de_sc", "b_de", "c_sc"))
         pa, pb, pc = (r[0].params[owner] for r in (ra, rb, rc))
+        ks, kd = diff(pa, pb), diff(pa, pc)
+        ns, nd = norm(ks), norm(kd)
         per_key.append({"key_shift": shift, "sc_rate": float(np.nanmean(ra[1]["sc/rate"])),
-                        "d_sc": norm(diff(pa, pb)), "d_de": norm(diff(pa, pc)), "d_iter": norm(diff(pb, start))})
+                        "d_sc": ns, "d_de": nd, "d_iter": norm(diff(pb, start)),
+                        # does SC's part push with DE's or against it (all of the owner's parameters)?
+                        "cos_sc_de": float(optax.tree_utils.tree_vdot(ks, kd)) / max(ns * nd, 1e-30),
+                        "cos_sc_de_per_layer": [float(jnp.vdot(x.ravel(), y.ravel()))
+                                                / max(norm(x) * norm(y), 1e-30)
+                                                for x, y in zip(jax.tree.leaves(ks), jax.tree.leaves(kd))]})
 
     # one call (iterations_per_call iterations) more from a and b, and from a' for the key's spread
     full = tr.stage_data(stage_index, 1)
@@ -143,7 +150,8 @@ def main(argv=None) -> dict:
     print("per variant:", json.dumps(metrics))
     for r in per_key:
         print(f"  key shift {r['key_shift']}: sc/rate {r['sc_rate']:.3f}  |d_sc| {r['d_sc']:.3g}  "
-              f"|d_de| {r['d_de']:.3g}  |d_iter| {r['d_iter']:.3g}")
+              f"|d_de| {r['d_de']:.3g}  |d_iter| {r['d_iter']:.3g}  cos(sc, de) {r['cos_sc_de']:+.2f}  "
+              f"per layer {' '.join(f'{c:+.2f}' for c in r['cos_sc_de_per_layer'])}")
     print("after", later["iterations"], "iterations, all parameters:", json.dumps(later))
     if a.out:
         a.out.write_text(json.dumps(out, indent=2) + "\n")

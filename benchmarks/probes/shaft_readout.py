@@ -88,7 +88,18 @@ def _paired(a: dict, b: dict, pick) -> dict:
     vb = dict(zip(b["seeds"], pick(b)))
     d = np.array([va[s] - vb[s] for s in common])
     return {"seeds": common, "per_seed": np.round(d, 3).tolist(),
-            "mean": float(d.mean()) if d.size else float("nan"), "ci95": ci95_half_width(d)}
+            "mean": float(d.mean()) if d.size else float("nan"), "ci95": ci95_half_width(d), "p": paired_p(d)}
+
+
+def paired_p(d) -> float:
+    """Two-sided p of the paired t-test that the per-seed differences `d` have mean 0 (NaN under two
+    seeds or with no spread)."""
+    d = np.asarray(d, np.float64)
+    if d.size < 2 or not d.std(ddof=1) > 0:
+        return float("nan")
+    from scipy import stats
+
+    return float(stats.ttest_1samp(d, 0.0).pvalue)
 
 
 def compare(rows: dict) -> dict:
@@ -124,7 +135,7 @@ def format_readout(rows: dict, diffs: dict) -> str:
     for name, d in diffs.items():
         lines.append(f"-- {name}, paired by seed:")
         for k, v in d.items():
-            lines.append(f"  {k}: {v['mean']:+.2f} ± {v['ci95']:.2f} (per seed {v['per_seed']})")
+            lines.append(f"  {k}: {v['mean']:+.2f} ± {v['ci95']:.2f}, p {v['p']:.3f} (per seed {v['per_seed']})")
     return "\n".join(lines)
 
 

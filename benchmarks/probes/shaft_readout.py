@@ -6,7 +6,8 @@ maze's training progress at the start of its own stage, per row, with paired dif
 
 A row may span several run directories (seeds run in separate calls); their seeds are concatenated
 and must not repeat. Differences are `row - first row`, paired by seed, over the seeds both rows have,
-with the 95% Student-t half-width (`cdan_jax.run.results.ci95_half_width`).
+with the 95% Student-t half-width (`cdan_jax.run.results.ci95_half_width`) and the two-sided p of the
+paired t-test (`paired_p`; one of many read-outs, so a small p here is a lead, not a finding).
 
 Read-outs, all in % NSD except the progress ones:
 - `nsd_per_seed[seed][stage][maze]`: the evaluation after each stage (results.json).

@@ -82,6 +82,18 @@ def test_compare_pairs_by_seed(rows):
     assert d["own_stage/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
 
 
+def test_all_pairs_pairs_every_row_with_every_earlier_one(rows, tmp_path):
+    prog = {(1, "line"): [0.0, 0.1], (2, "maze1"): [0.4, 0.6], (3, "maze2"): [0.1, 0.3]}
+    third = read_row([_run_dir(tmp_path / "d", [100, 101], [_nsd(0.05)[0], _nsd(0.2)[0]], prog)], k=2)
+    three = {**rows, "third": third}
+    assert list(compare(three)) == ["new - ref", "third - ref"]
+    every = compare(three, all_pairs=True)
+    assert list(every) == ["new - ref", "third - ref", "third - new"]
+    assert json.dumps(every["new - ref"]) == json.dumps(compare(rows)["new - ref"])  # NaN p: compare as text
+    # final maze2 (0.5 + offset): third - new = (0.05 - 0.02, 0.2 - 0.14) in %
+    assert every["third - new"]["final/maze2"]["per_seed"] == pytest.approx([3.0, 6.0])
+
+
 def test_repeated_seeds_are_refused(tmp_path):
     a = _run_dir(tmp_path / "a", [100], _nsd(0.0), {(1, "line"): [0.1], (2, "maze1"): [0.1], (3, "maze2"): [0.1]})
     with pytest.raises(ValueError, match="seeds repeat"):

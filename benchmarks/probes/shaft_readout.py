@@ -103,14 +103,15 @@ def paired_p(d) -> float:
     return float(stats.ttest_1samp(d, 0.0).pvalue)
 
 
-def compare(rows: dict) -> dict:
-    """Each later row against the first, paired by seed: the final average, each maze's final NSD,
-    each maze's zero-shot NSD and its NSD after its own stage."""
+def compare(rows: dict, all_pairs: bool = False) -> dict:
+    """Each later row against the first (``all_pairs``: against every earlier row), paired by seed:
+    the final average, each maze's final NSD, each maze's zero-shot NSD and its NSD after its own
+    stage. Keys are ``"later - earlier"``."""
     names = list(rows)
-    ref = rows[names[0]]
+    pairs = [(n, m) for j, n in enumerate(names) for m in (names[:j] if all_pairs else names[:1]) if n != m]
     out = {}
-    for name in names[1:]:
-        r = rows[name]
+    for name, ref_name in pairs:
+        r, ref = rows[name], rows[ref_name]
         d = {"final_average": _paired(r, ref, lambda x: x["final_average"])}
         for j, maze in enumerate(ref["mazes"]):
             d[f"final/{maze}"] = _paired(r, ref, lambda x, j=j: [s[-1][j] for s in x["nsd_per_seed"]])
@@ -118,7 +119,7 @@ def compare(rows: dict) -> dict:
             for maze in ref[key]:
                 if maze in r[key]:
                     d[f"{key}/{maze}"] = _paired(r, ref, lambda x, k=key, m=maze: x[k][m])
-        out[f"{name} - {names[0]}"] = d
+        out[f"{name} - {ref_name}"] = d
     return out
 
 
@@ -145,12 +146,13 @@ def main(argv=None):
     ap.add_argument("rows", nargs="+", help="NAME=RUN_DIR[,RUN_DIR...]; the first row is the reference")
     ap.add_argument("--start-iterations", type=int, default=5, help="iterations averaged at a stage's start and end")
     ap.add_argument("--out", type=Path, default=None, help="write the read-out as JSON here")
+    ap.add_argument("--all-pairs", action="store_true", help="every row against every earlier row, not only the first")
     a = ap.parse_args(argv)
     rows = {}
     for spec in a.rows:
         name, dirs = spec.split("=", 1)
         rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations)
-    diffs = compare(rows)
+    diffs = compare(rows, a.all_pairs)
     print(format_readout(rows, diffs))
     if a.out:
         a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "rows": rows, "differences": diffs},

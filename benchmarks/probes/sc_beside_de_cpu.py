@@ -26,8 +26,9 @@ head's network with ``state_head=critic``):
   * ``|d_key|`` = |a - a'|: how far another key moves the same iteration.
 The same split (a, b, c) is repeated under ``--keys`` key shifts, each with its ``sc/rate`` and
 ``cos(d_sc, d_de)`` (over the owner and per layer): SC acts only where a replayed window's stored
-return beats the new rollout's, which one key may not give. Then one more call (``iterations_per_call`` iterations) from a, b and a' each, to see how
-the SC term's difference grows against the key's (|a - b| against |a - a'| over all parameters).
+return beats the new rollout's, which one key may not give. Then one more call
+(``iterations_per_call`` iterations) from a, b and a' each, to see how the SC term's difference
+grows against the key's (|a - b| against |a - a'| over all parameters).
 """
 
 from __future__ import annotations

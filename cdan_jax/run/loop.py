@@ -154,7 +154,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                 log(f"resumed {run_dir} from checkpoint {step}: stage {progress['stage'] + 1}/{trainer.num_stages} "
                     f"iteration {progress['stage_iteration']}/{config.iterations_per_stage}")
         if main_process:
-            dropped = _truncate_metrics(run_dir / "metrics.jsonl", progress["iteration"])
+            dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
     if state is None:
@@ -175,7 +175,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     iters, K = config.iterations_per_stage, config.iterations_per_call
     total_iters = iters * trainer.num_stages
     eval_key = jax.random.PRNGKey(10_000 + config.seeds[0])
-    metrics_file = open(run_dir / "metrics.jsonl" if main_process else os.devnull, "a")
+    metrics_file = open(run_dir / runfiles.METRICS_FILE if main_process else os.devnull, "a")
     train_seconds, train_iters = 0.0, 0  # compiled calls only: the compile is left out of steps/s and ETA
     done_here = 0
     last_nsd = evals[-1]["nsd"].mean() * 100 if evals else None

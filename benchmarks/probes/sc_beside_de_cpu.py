@@ -97,6 +97,11 @@ def main(argv=None) -> dict:
     p = {k: v[0].params[owner] for k, v in res.items()}
     start = host.params[owner]
     diff, norm = optax.tree_utils.tree_sub, lambda t: float(optax.tree_utils.tree_norm(t))  # noqa: E731
+
+    def cos(x, y) -> float:
+        """Cosine between two parameter trees (or two arrays); 0 where either is zero."""
+        return float(optax.tree_utils.tree_vdot(x, y)) / max(norm(x) * norm(y), 1e-30)
+
     d_sc, d_de, d_iter = diff(p["a_de_sc"], p["b_de"]), diff(p["a_de_sc"], p["c_sc"]), diff(p["b_de"], start)
     d_key, d_none = diff(p["a_de_sc"], p["a_other_key"]), diff(p["d_none"], start)
     layers = []
@@ -104,7 +109,7 @@ def main(argv=None) -> dict:
                                           jax.tree.leaves(d_iter), jax.tree.leaves(d_key), jax.tree.leaves(d_none)):
         ns, nd = norm(s), norm(de_)
         layers.append({"layer": jax.tree_util.keystr(path), "d_iter": norm(it), "d_sc": ns,
-                       "d_de": nd, "cos_sc_de": float(jnp.vdot(s.ravel(), de_.ravel()) / max(ns * nd, 1e-30)),
+                       "d_de": nd, "cos_sc_de": cos(s, de_),
                        "d_key": norm(ky), "d_none_vs_start": norm(no)})
     metrics = {k: {m: float(np.nanmean(v[1][m])) for m in ("disc/aux_grad_norm", "disc/sc_hidden_l2", "sc/rate",
                                                             "ppo/approx_kl") if m in v[1]} for k, v in res.items()}
@@ -118,14 +123,11 @@ def main(argv=None) -> dict:
         ra, rb, rc = (run(k, key_shift=shift) for k in ("a_de_sc", "b_de", "c_sc"))
         pa, pb, pc = (r[0].params[owner] for r in (ra, rb, rc))
         ks, kd = diff(pa, pb), diff(pa, pc)
-        ns, nd = norm(ks), norm(kd)
         per_key.append({"key_shift": shift, "sc_rate": float(np.nanmean(ra[1]["sc/rate"])),
-                        "d_sc": ns, "d_de": nd, "d_iter": norm(diff(pb, start)),
+                        "d_sc": norm(ks), "d_de": norm(kd), "d_iter": norm(diff(pb, start)),
                         # does SC's part push with DE's or against it (all of the owner's parameters)?
-                        "cos_sc_de": float(optax.tree_utils.tree_vdot(ks, kd)) / max(ns * nd, 1e-30),
-                        "cos_sc_de_per_layer": [float(jnp.vdot(x.ravel(), y.ravel()))
-                                                / max(norm(x) * norm(y), 1e-30)
-                                                for x, y in zip(jax.tree.leaves(ks), jax.tree.leaves(kd))]})
+                        "cos_sc_de": cos(ks, kd),
+                        "cos_sc_de_per_layer": [cos(x, y) for x, y in zip(jax.tree.leaves(ks), jax.tree.leaves(kd))]})
 
     # one call (iterations_per_call iterations) more from a and b, and from a' for the key's spread
     full = tr.stage_data(stage_index, 1)

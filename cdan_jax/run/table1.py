@@ -3,11 +3,13 @@
     python -m cdan_jax.run.table1 --preset smoke --seeds 0,1 --out runs/table1-smoke
     python -m cdan_jax.run.table1 --preset paper-gpu --seeds 0,1,2,3 --out runs/table1
     python -m cdan_jax.run.table1 --preset paper-gpu --stage-steps 10000000 ...   # a larger budget
+    python -m cdan_jax.run.table1 --merge-seeds runs/de_s0 runs/de_s1 runs/de_s2 --out runs/table1
 
 Each model is one `train.py`-equivalent run (seeds vmapped in one program) in
-``OUT/<algo>/``; ``OUT/table1.md`` and ``OUT/table1.json`` gather SD per maze
-(Table 1's 2 m units), % NSD and reward with the spread over seeds, the paper's
-rows beside them, and each model's NSD[stage, maze] matrix.
+``OUT/<algo>/``, or seeds trained one run each and joined by ``--merge-seeds``;
+``OUT/table1.md`` and ``OUT/table1.json`` gather SD per maze (Table 1's 2 m units), % NSD and
+reward with the spread over seeds, the paper's rows beside them, and each model's NSD[stage, maze]
+matrix.
 
 Presets: train.py's (`cdan_jax.config.PRESETS`), among them ``paper-gpu``: the paper's budget
 (1e6 env steps per stage, the authors' per-stage count) with GPU parallelism (1024 envs per seed;
@@ -136,7 +138,20 @@ def main(argv=None) -> int:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--collect", action="store_true",
                    help="only rebuild table1.md/json from the models' results.json already in --out")
+    p.add_argument("--merge-seeds", nargs="+", default=None, metavar="RUN_DIR",
+                   help="join finished runs of one model that differ only in their seeds into "
+                        "OUT/<algo>/ (cdan_jax.run.merge), then rebuild the table as --collect does")
     args = p.parse_args(argv)
+    if args.merge_seeds:
+        from cdan_jax.run.merge import merge_seed_runs
+
+        try:
+            algo = json.loads((Path(args.merge_seeds[0]) / "config.json").read_text())["algo"]
+            merge_seed_runs(args.merge_seeds, Path(args.out) / algo.replace("+", "_"))
+        except (ConfigError, OSError, KeyError, json.JSONDecodeError) as e:
+            print(f"error: --merge-seeds: {e}", file=sys.stderr)
+            return 2
+        args.collect = True
     if args.collect:
         out = Path(args.out)
         found = {a: json.loads((out / a.replace("+", "_") / "results.json").read_text())

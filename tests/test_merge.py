@@ -1,0 +1,98 @@
+"""cdan_jax.run.merge: runs of one model that differ only in their seeds, joined into one run dir."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdan_jax.analysis import rundir
+from cdan_jax.config import ConfigError, apply_preset
+from cdan_jax.run import table1
+from cdan_jax.run.merge import merge_seed_runs
+from cdan_jax.run.results import write_results
+
+MAZES = ("line", "corner1")
+STAGES, EPISODES, T = 2, 3, 4
+KEYS = ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length", "nsd_sampled")
+
+
+def stage_eval(seeds, stage: int) -> dict[str, np.ndarray]:
+    """Every array of one stage's eval file, each entry naming its seed, stage and maze (and episode)."""
+    s = np.asarray(seeds, np.float32)[:, None]
+    m = np.arange(len(MAZES), dtype=np.float32)[None, :]
+    ev = {k: s * 100 + stage * 10 + m + 0.001 * i for i, k in enumerate(KEYS)}  # [S, mazes]
+    traj = (s[:, :, None, None, None] * 1000 + stage * 100 + m[:, :, None, None, None]
+            + np.zeros((len(seeds), len(MAZES), EPISODES, T, 2), np.float32))
+    return {**ev, "trajectories": traj, "final_xy": traj[..., -1, :],
+            "lengths": np.full((len(seeds), len(MAZES), EPISODES), 10 + stage, np.int32), "mazes": np.array(MAZES)}
+
+
+def fake_run(d: Path, seeds, algo="de", stages=STAGES, **changes) -> Path:
+    d.mkdir(parents=True)
+    cfg = dataclasses.replace(apply_preset("smoke"), algo=algo, seeds=tuple(seeds), run_dir=str(d), **changes)
+    (d / "config.json").write_text(cfg.to_json() + "\n")
+    (d / "eval").mkdir()
+    evals = []
+    for i in range(1, stages + 1):
+        arrays = stage_eval(seeds, i)
+        np.savez_compressed(d / "eval" / f"stage_{i}.npz", **arrays)
+        evals.append({k: arrays[k] for k in KEYS})
+    write_results(d, MAZES, evals, cfg)
+    return d
+
+
+def test_merged_run_equals_one_run_of_all_seeds(tmp_path):
+    a = fake_run(tmp_path / "s0", [0])
+    b = fake_run(tmp_path / "s12", [1, 2])
+    whole = fake_run(tmp_path / "whole", [0, 1, 2])  # what one vmapped run of the three seeds writes
+    res = merge_seed_runs([a, b], tmp_path / "merged")
+    want = json.loads((whole / "results.json").read_text())
+    assert res == want == json.loads((tmp_path / "merged" / "results.json").read_text())
+    assert res["seeds"] == [0, 1, 2] and res["average_nsd_percent_ci95"] is not None
+    for i in range(1, STAGES + 1):  # every array, seed axis in the order given
+        with np.load(tmp_path / "merged" / "eval" / f"stage_{i}.npz") as z, \
+                np.load(whole / "eval" / f"stage_{i}.npz") as w:
+            assert sorted(z.files) == sorted(w.files)
+            for k in w.files:
+                np.testing.assert_array_equal(z[k], w[k])
+    cfg = json.loads((tmp_path / "merged" / "config.json").read_text())
+    assert cfg["seeds"] == [0, 1, 2] and cfg["run_dir"] == str(tmp_path / "merged")
+    src = json.loads((tmp_path / "merged" / "merged_from.json").read_text())
+    assert [s["seeds"] for s in src] == [[0], [1, 2]] and all(len(s["config_sha256"]) == 64 for s in src)
+    run = rundir.load_run(tmp_path / "merged")  # the report reads it as a run directory
+    assert run.seeds == [0, 1, 2] and "no metrics.jsonl: the training curves are empty" in run.notes
+
+
+def test_merge_refuses_what_is_not_one_model(tmp_path):
+    a = fake_run(tmp_path / "a", [0])
+    with pytest.raises(ConfigError, match="learning_rate"):
+        merge_seed_runs([a, fake_run(tmp_path / "b", [1], learning_rate=1e-3)], tmp_path / "m1")
+    with pytest.raises(ConfigError, match="algo"):
+        merge_seed_runs([a, fake_run(tmp_path / "c", [1], algo="sc")], tmp_path / "m2")
+    with pytest.raises(ConfigError, match="share a seed"):
+        merge_seed_runs([a, fake_run(tmp_path / "d", [0, 3])], tmp_path / "m3")
+    with pytest.raises(ConfigError, match="different numbers of stages"):
+        merge_seed_runs([a, fake_run(tmp_path / "e", [4], stages=1)], tmp_path / "m4")
+    ok = fake_run(tmp_path / "f", [5])
+    merge_seed_runs([a, ok], tmp_path / "m5")
+    with pytest.raises(ConfigError, match="not empty"):
+        merge_seed_runs([a, ok], tmp_path / "m5")
+
+
+def test_table1_merge_seeds_cli_builds_the_table(tmp_path, capsys):
+    out = tmp_path / "t1"
+    base = fake_run(out / "baseline", [0, 1, 2], algo="baseline")
+    runs = [fake_run(tmp_path / f"de_s{s}", [s]) for s in (0, 1, 2)]
+    assert table1.main(["--merge-seeds", *map(str, runs), "--out", str(out)]) == 0
+    t = json.loads((out / "table1.json").read_text())
+    assert list(t["models"]) == ["baseline", "de"]
+    want = json.loads((base / "results.json").read_text())["average_nsd_percent_per_seed"]
+    # the fake de seed s has the baseline's NSD on seed s (same arrays): every paired difference is 0
+    assert t["models"]["de"]["nsd_percent_per_seed"] == want
+    assert t["paired_vs_baseline"]["de"]["difference_per_seed"] == [0.0, 0.0, 0.0]
+    assert table1.main(["--merge-seeds", str(runs[0]), "--out", str(tmp_path / "x")]) == 2
+    assert "two or more" in capsys.readouterr().err

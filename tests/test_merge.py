@@ -96,3 +96,12 @@ def test_table1_merge_seeds_cli_builds_the_table(tmp_path, capsys):
     assert t["paired_vs_baseline"]["de"]["difference_per_seed"] == [0.0, 0.0, 0.0]
     assert table1.main(["--merge-seeds", str(runs[0]), "--out", str(tmp_path / "x")]) == 2
     assert "two or more" in capsys.readouterr().err
+
+
+def test_cpu_stall_hint_names_the_workaround_only_where_the_stall_was_seen():
+    from cdan_jax.run.loop import cpu_stall_hint
+
+    hint = cpu_stall_hint("cpu", 3)
+    assert "--merge-seeds" in hint and "3 vmapped seeds" in hint
+    assert cpu_stall_hint("cpu", 2) is None and cpu_stall_hint("cpu", 1) is None
+    assert cpu_stall_hint("gpu", 3) is None and cpu_stall_hint("tpu", 8) is None

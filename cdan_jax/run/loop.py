@@ -111,6 +111,16 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
     return dropped
 
 
+def cpu_stall_hint(backend: str, n_seeds: int) -> str | None:
+    """The line printed after the compile where XLA:CPU has stalled before: 3 or more vmapped seeds
+    on the CPU backend (README, "XLA:CPU stalls"); None elsewhere."""
+    if backend != "cpu" or n_seeds < 3:
+        return None
+    return (f"note: with {n_seeds} vmapped seeds XLA:CPU has stalled for good on the first iteration here "
+            "(0% CPU; README, 'XLA:CPU stalls'). If no progress line comes within a few minutes, stop it "
+            "and train one seed per run, then join them with: python -m cdan_jax.run.table1 --merge-seeds")
+
+
 def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, overwrite: bool = False,
                  log: Callable[[str], None] = print, stop_after_iterations: int | None = None) -> dict | None:
     """Trains the curriculum; returns the results dict (None if stopped early on purpose).
@@ -204,6 +214,9 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         except Exception:
                             step_fn = trainer.run_chunk
                         log(f"compiled in {time.time() - t0:.1f} s")
+                        hint = cpu_stall_hint(jax.default_backend(), S)
+                        if hint:
+                            log(hint)
                     t0 = time.time()
                     try:
                         state, m = step_fn(state, data)

@@ -1,10 +1,10 @@
 """One model's run directory from several runs that differ only in their seeds.
 
 A Table 1 model is normally one run with its seeds vmapped in one program. Where that cannot run
-(XLA:CPU's runtime stalled for good on the first iteration of `de` with 3 vmapped seeds at the
-`paper-cpu` preset, README, "Known problems"), or where seeds were trained one at a time, this
-joins the finished runs into one directory that Table 1 (`table1 --collect`) and the report read
-like a vmapped run's:
+(XLA:CPU stalled for good on the first iteration of 3 vmapped seeds at the `paper-cpu` preset:
+README, "XLA:CPU stalls"), or where seeds were trained one at a time, this joins the finished
+runs into one directory that Table 1 (`table1 --collect`) and the report read like a vmapped
+run's:
 
   OUT/config.json         the common config, ``seeds`` the runs' seeds in the order given
   OUT/eval/stage_<i>.npz   each stage's evaluation arrays concatenated on their leading [S] axis

@@ -96,6 +96,10 @@ def test_table1_merge_seeds_cli_builds_the_table(tmp_path, capsys):
     assert t["paired_vs_baseline"]["de"]["difference_per_seed"] == [0.0, 0.0, 0.0]
     assert table1.main(["--merge-seeds", str(runs[0]), "--out", str(tmp_path / "x")]) == 2
     assert "two or more" in capsys.readouterr().err
+    (runs[1] / "eval" / "stage_2.npz").write_bytes(b"cut short")  # a killed run's half-written file
+    assert table1.main(["--merge-seeds", *map(str, runs), "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot read {runs[1] / 'eval' / 'stage_2.npz'}" in err and len(err.strip().splitlines()) == 1
 
 
 def test_cpu_stall_hint_names_the_workaround_only_where_the_stall_was_seen():

@@ -68,8 +68,8 @@ def run_one(row: str, value: str, seeds: str, limit: float, algo: str = "baselin
     env = {**os.environ, "XLA_FLAGS": " ".join(flags), "JAX_PLATFORMS": "cpu"}
     t0 = time.time()
     try:
-        p = subprocess.run([sys.executable, "-c", CHILD, value, seeds, algo, preset, "1" if raw else "0"], env=env, capture_output=True,
-                           text=True, timeout=limit)
+        p = subprocess.run([sys.executable, "-c", CHILD, value, seeds, algo, preset, "1" if raw else "0"],
+                           env=env, capture_output=True, text=True, timeout=limit)
         out, rc = p.stdout, p.returncode
     except subprocess.TimeoutExpired as e:
         out, rc = (e.stdout.decode() if isinstance(e.stdout, bytes) else e.stdout or ""), None
@@ -83,7 +83,8 @@ def run_one(row: str, value: str, seeds: str, limit: float, algo: str = "baselin
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--value", default="256,256,256,256", help="--value-hidden-sizes of the run ('preset': the preset's)")
+    p.add_argument("--value", default="256,256,256,256",
+                   help="--value-hidden-sizes of the run ('preset': the preset's)")
     p.add_argument("--seeds", default="100,101", help="vmapped seeds")
     p.add_argument("--algo", default="baseline", help="the mode (baseline, de, sc, de+sc)")
     p.add_argument("--preset", default="smoke", help="the preset")

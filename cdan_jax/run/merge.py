@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cdan_jax.analysis import rundir
 from cdan_jax.config import ConfigError, TrainConfig
 from cdan_jax.run.results import write_results
 
@@ -38,14 +39,12 @@ RESULT_KEYS = ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_l
 
 
 def _stage_files(run_dir: Path) -> list[Path]:
-    from cdan_jax.analysis.rundir import stage_files
-
-    return [p for _, p in stage_files(run_dir / "eval")]
+    return [p for _, p in rundir.stage_files(run_dir / "eval")]
 
 
 def _load(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: np.asarray(z[k]) for k in z.files}
+    """Every array of an eval file; the report's reader, so a truncated file is the same one-line error."""
+    return rundir._load_npz(path, ())
 
 
 def _concat(parts: list[dict[str, np.ndarray]], where: str) -> dict[str, np.ndarray]:

@@ -148,7 +148,7 @@ def main(argv=None) -> int:
         try:
             algo = json.loads((Path(args.merge_seeds[0]) / "config.json").read_text())["algo"]
             merge_seed_runs(args.merge_seeds, Path(args.out) / algo.replace("+", "_"))
-        except (ConfigError, OSError, KeyError, json.JSONDecodeError) as e:
+        except (ValueError, OSError, KeyError) as e:  # ConfigError, ReportError, JSONDecodeError are ValueErrors
             print(f"error: --merge-seeds: {e}", file=sys.stderr)
             return 2
         args.collect = True

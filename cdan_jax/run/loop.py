@@ -32,7 +32,7 @@ from cdan_jax.config import TrainConfig
 from cdan_jax.paper import BASELINE_NSD_PERCENT
 from cdan_jax.run.checkpoints import Checkpoints, first_line
 from cdan_jax.run.directory import prepare_run_dir
-from cdan_jax.run.results import write_results
+from cdan_jax.run.results import STAGE_RESULT_KEYS, write_results
 from cdan_jax.runfiles import EPISODE_KEYS, MAZE_METRIC_PREFIX, STEPS_PER_SECOND
 
 
@@ -275,8 +275,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     log(f"compiling the evaluation ({config.eval_episodes} episodes per maze) and evaluating...")
                     eval_compiled = True
                 ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
-                ev_d = {k: np.asarray(getattr(ev, k)) for k in
-                        ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")}
+                ev_d = {k: np.asarray(getattr(ev, k)) for k in STAGE_RESULT_KEYS}
                 if config.eval_sampled:  # the authors evaluate with sampled actions: report both
                     evs = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, 100 + stage), sampled=True))
                     ev_d.update(nsd_sampled=np.asarray(evs.nsd), success_rate_sampled=np.asarray(evs.success_rate))

@@ -27,15 +27,12 @@ import numpy as np
 
 from cdan_jax.analysis import rundir
 from cdan_jax.config import ConfigError, TrainConfig
-from cdan_jax.run.results import write_results
+from cdan_jax.run.results import SAMPLED_RESULT_KEYS, STAGE_RESULT_KEYS, write_results
 
 # the config fields allowed to differ between the runs of one merged model
 PER_RUN_FIELDS = ("seeds", "run_dir")
 # per-stage arrays that are not per seed
 SHARED_ARRAYS = ("mazes",)
-# what write_results reads from each stage's evaluation
-RESULT_KEYS = ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length", "nsd_sampled",
-               "success_rate_sampled")
 
 
 def _stage_files(run_dir: Path) -> list[Path]:
@@ -100,13 +97,13 @@ def merge_seed_runs(run_dirs, out_dir) -> dict:
     for i, stage in enumerate(zip(*files), start=1):
         arrays = _concat([_load(p) for p in stage], f"stage {i}")
         np.savez_compressed(out / "eval" / f"stage_{i}.npz", **arrays)
-        evals.append({k: arrays[k] for k in RESULT_KEYS if k in arrays})
+        evals.append({k: arrays[k] for k in STAGE_RESULT_KEYS + SAMPLED_RESULT_KEYS if k in arrays})
+    names = [str(n) for n in arrays["mazes"].tolist()]  # the last stage's, as the trainer's results use
     if all((d / "eval" / "diversity.npz").is_file() for d in dirs):
         arrays = _concat([_load(d / "eval" / "diversity.npz") for d in dirs], "diversity.npz")
         np.savez_compressed(out / "eval" / "diversity.npz", **arrays)
     merged = cfgs[0].replace(seeds=seeds, run_dir=str(out))
     (out / "config.json").write_text(merged.to_json() + "\n")
-    names = [str(n) for n in _load(files[0][-1])["mazes"].tolist()]
     res = write_results(out, names, evals, merged)
     (out / "merged_from.json").write_text(json.dumps([
         {"run_dir": str(d), "seeds": list(c.seeds),

@@ -23,6 +23,12 @@ ZERO_SHOT_NOTE = ("The context was normalised with the observation (--normalize-
                   "zero-shot NSD is that of one fixed action (README, 'The context and the observation statistics').")
 
 
+# a stage's evaluation as the trainer keeps it (progress, eval/stage_<i>.npz) and write_results reads it:
+# per-seed per-maze arrays [S, n_mazes]; the sampled-action pair only with --eval-sampled
+STAGE_RESULT_KEYS = ("sd_m", "sd_units", "nsd", "success_rate", "mean_return", "mean_length")
+SAMPLED_RESULT_KEYS = ("nsd_sampled", "success_rate_sampled")
+
+
 def continual_metrics(nsd_matrix: np.ndarray) -> dict:
     """From NSD[stage, maze] (fractions, stage = after training stage i):
     final per-maze NSD, average NSD, forgetting per maze (best NSD before the last stage minus

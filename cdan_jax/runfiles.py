@@ -11,13 +11,14 @@ Stages count from 1, as everywhere a user sees them.
 from __future__ import annotations
 
 import gzip
+import json
 import math
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-__all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "EPISODE_KEYS", "MAZE_METRIC_PREFIX",
+__all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS", "MAZE_METRIC_PREFIX",
            "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "nsd_matrix_markdown",
            "sd_row_markdown", "named_percents"]
 
@@ -51,6 +52,26 @@ def read_metrics_text(run_dir: Path) -> str | None:
         except (EOFError, gzip.BadGzipFile):
             pass
     return "".join(out)
+
+
+def parse_metrics_rows(text: str) -> tuple[list[dict], int]:
+    """(rows, skipped) of a metrics file's text: one dict per readable line, and how many non-blank
+    lines were not a JSON object (a kill's half-written last line, say). The one parser of every
+    reader (the report, the probe read-outs)."""
+    rows, bad = [], 0
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)  # json accepts NaN / Infinity, which the loop writes
+        except json.JSONDecodeError:
+            bad += 1
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+        else:
+            bad += 1
+    return rows, bad
 
 
 # metrics.jsonl: episode statistics of the training envs; NaN in an iteration in which no episode ended

@@ -11,7 +11,7 @@ import numpy as np
 
 from cdan_jax import paper
 from cdan_jax.run.results import ZERO_SHOT_NOTE, write_results
-from cdan_jax.runfiles import metrics_path, read_metrics_text
+from cdan_jax.runfiles import metrics_path, parse_metrics_rows, read_metrics_text
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
 NAMES = ("line", "corner1", "corner2")
@@ -151,3 +151,14 @@ def test_metrics_file_plain_or_gzipped(tmp_path):
     (cut / "metrics.jsonl.gz").write_bytes(blob[: len(blob) // 2])
     got = read_metrics_text(cut)
     assert 0 < len(got) < len(text) and text.startswith(got)
+
+
+def test_parse_metrics_rows_skips_and_counts_unreadable_lines():
+    """The one metrics parser: NaN / Infinity read back as floats, blank lines ignored, a cut line
+    and a non-object line counted as skipped, the rows after them kept."""
+    text = ('{"iteration": 1, "x": NaN}\n\n{"iteration": 2, "x": Infinity}\n[1, 2]\n'
+            '{"iteration": 3, "x": -0.25}\n{"iteration": 4, "x"')
+    rows, skipped = parse_metrics_rows(text)
+    assert [r["iteration"] for r in rows] == [1, 2, 3] and skipped == 2
+    assert math.isnan(rows[0]["x"]) and rows[1]["x"] == math.inf and rows[2]["x"] == -0.25
+    assert parse_metrics_rows("") == ([], 0)

@@ -19,19 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cdan_jax.runfiles import read_metrics_text
+from cdan_jax.runfiles import parse_metrics_rows, read_metrics_text
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
-    """metrics.jsonl's (or metrics.jsonl.gz's) rows up to the first line a kill cut short ([] without
-    the file)."""
-    rows = []
-    for line in (read_metrics_text(run_dir) or "").splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a line cut by a kill
-    return rows
+    """metrics.jsonl's (or metrics.jsonl.gz's) readable rows ([] without the file); a line a kill
+    cut short is skipped, as the report skips it."""
+    return parse_metrics_rows(read_metrics_text(run_dir) or "")[0]
 
 
 def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:

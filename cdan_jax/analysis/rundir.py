@@ -79,7 +79,7 @@ def _read_json(path: Path, hint: str = "") -> dict:
         raise ReportError(f"{path} is not valid JSON ({e}){hint}") from None
 
 
-def _load_npz(path: Path, required: Sequence[str]) -> dict:
+def load_npz(path: Path, required: Sequence[str]) -> dict:
     """Every array of an npz file; a ReportError when unreadable or lacking one of ``required``."""
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -119,17 +119,7 @@ def _resolve_mazes(names: Sequence[str], config: dict, run_dir: Path) -> list[ma
 
 
 def _read_metrics(text: str, notes: list[str]) -> list[dict]:
-    rows, bad = [], 0
-    for line in text.splitlines():
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)  # json accepts NaN / Infinity
-        except json.JSONDecodeError:
-            bad += 1  # e.g. the half-written last line of a killed run
-            continue
-        if isinstance(row, dict):
-            rows.append(row)
+    rows, bad = runfiles.parse_metrics_rows(text)
     if bad:
         notes.append(f"metrics.jsonl: skipped {bad} unreadable line(s)")
     return rows
@@ -159,7 +149,7 @@ def load_run(run_dir) -> RunData:
     if not files:
         raise ReportError(f"{run_dir} has no eval/stage_*.npz (run not finished a stage?)")
     notes: list[str] = []
-    stages = [(i, _load_npz(p, EVAL_KEYS)) for i, p in files]
+    stages = [(i, load_npz(p, EVAL_KEYS)) for i, p in files]
     last = stages[-1][1]
     n_mazes = last["nsd"].shape[-1]
     if "mazes" in last:
@@ -191,7 +181,7 @@ def load_run(run_dir) -> RunData:
     diversity = None
     if (run_dir / "eval" / "diversity.npz").is_file():
         try:
-            diversity = _load_npz(run_dir / "eval" / "diversity.npz", ("trajectories",))
+            diversity = load_npz(run_dir / "eval" / "diversity.npz", ("trajectories",))
         except ReportError as e:
             notes.append(f"{e}; the diversity plot uses the maze evaluations")
     done = [i for i, _ in stages]
@@ -282,7 +272,7 @@ def load_table1(directory) -> Table1Data:
             files = stage_files(sub / "eval")
             if files:
                 try:
-                    sd = _load_npz(files[-1][1], ("sd_units",))["sd_units"]
+                    sd = load_npz(files[-1][1], ("sd_units",))["sd_units"]
                     if sd.ndim == 2 and sd.shape[1] == len(names):
                         m["sd_units_per_seed"] = np.asarray(sd, float)
                 except ReportError as e:

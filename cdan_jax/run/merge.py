@@ -41,7 +41,7 @@ def _stage_files(run_dir: Path) -> list[Path]:
 
 def _load(path: Path) -> dict[str, np.ndarray]:
     """Every array of an eval file; the report's reader, so a truncated file is the same one-line error."""
-    return rundir._load_npz(path, ())
+    return rundir.load_npz(path, ())
 
 
 def _concat(parts: list[dict[str, np.ndarray]], where: str) -> dict[str, np.ndarray]:

@@ -270,6 +270,11 @@ class TrainConfig:
                                          "diversity plot (0 = skip)")
     iterations_per_call: int = _field(10, "iterations per compiled call (the host syncs once per call)")
     checkpoint_every: int = _field(50, "checkpoint every N iterations (and at every stage end)")
+    # XLA:CPU has stalled for good (0% CPU) on 3 vmapped seeds (README, "XLA:CPU stalls"): without a
+    # limit such a run waits forever and a queue of runs behind it never starts
+    stall_timeout_s: float = _field(1800.0, "end the process (exit code 75, checkpoints kept) when no training "
+                                            "call, evaluation or checkpoint has finished for this many seconds "
+                                            "after the compile (0 = never)")
     devices: int = _field(0, "local devices (GPUs) to spread the envs over; 0 = all of them")
     run_dir: str = _field("", "run directory", shown_default="a fresh dated one under runs/")
     preset: str = _field("", "the preset the run started from (PRESETS)")
@@ -468,6 +473,7 @@ RANGES: dict[str, tuple[str, str]] = {
     "sc_imitation_steps": ("[1, inf)", ""),
     "iterations_per_call": ("[1, inf)", ""),
     "checkpoint_every": ("[1, inf)", ""),
+    "stall_timeout_s": ("[0, inf)", "0 = never"),
     "devices": ("[0, inf)", "0 = all local devices"),
 }
 

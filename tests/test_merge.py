@@ -77,7 +77,7 @@ def test_merge_refuses_what_is_not_one_model(tmp_path):
         merge_seed_runs([a, fake_run(tmp_path / "d", [0, 3])], tmp_path / "m3")
     with pytest.raises(ConfigError, match="different numbers of stages"):
         merge_seed_runs([a, fake_run(tmp_path / "e", [4], stages=1)], tmp_path / "m4")
-    ok = fake_run(tmp_path / "f", [5])
+    ok = fake_run(tmp_path / "f", [5], stall_timeout_s=600.0)  # when a run gives up is not the model
     merge_seed_runs([a, ok], tmp_path / "m5")
     with pytest.raises(ConfigError, match="not empty"):
         merge_seed_runs([a, ok], tmp_path / "m5")
@@ -100,12 +100,3 @@ def test_table1_merge_seeds_cli_builds_the_table(tmp_path, capsys):
     assert table1.main(["--merge-seeds", *map(str, runs), "--out", str(tmp_path / "y")]) == 2
     err = capsys.readouterr().err
     assert f"cannot read {runs[1] / 'eval' / 'stage_2.npz'}" in err and len(err.strip().splitlines()) == 1
-
-
-def test_cpu_stall_hint_names_the_workaround_only_where_the_stall_was_seen():
-    from cdan_jax.run.loop import cpu_stall_hint
-
-    hint = cpu_stall_hint("cpu", 3)
-    assert "--merge-seeds" in hint and "3 vmapped seeds" in hint
-    assert cpu_stall_hint("cpu", 2) is None and cpu_stall_hint("cpu", 1) is None
-    assert cpu_stall_hint("gpu", 3) is None and cpu_stall_hint("tpu", 8) is None

@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -111,14 +113,74 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
     return dropped
 
 
-def cpu_stall_hint(backend: str, n_seeds: int) -> str | None:
+# EX_TEMPFAIL: a stalled run ended by the watchdog; the checkpoints stand, `--resume` goes on
+STALL_EXIT_CODE = 75
+
+
+class StallWatchdog:
+    """Ends the process when ``beat()`` has not been called for ``timeout_s`` seconds.
+
+    A stall of XLA's executor (README, "XLA:CPU stalls") blocks the main thread inside a compiled
+    call, where neither Ctrl-C's handler nor a Python timeout can run; a daemon thread can still
+    write the message and exit. ``on_stall(message)`` is called once; the default writes it to
+    stderr and calls ``os._exit(STALL_EXIT_CODE)``, with no cleanup (the main thread is stuck).
+    ``timeout_s <= 0`` watches nothing.
+    """
+
+    def __init__(self, timeout_s: float, what: Callable[[], str], on_stall: Callable[[str], None] | None = None,
+                 poll_s: float | None = None):
+        self.timeout_s = float(timeout_s)
+        self._what = what  # where the run is, for the message
+        self._on_stall = on_stall or self._exit
+        self._poll_s = poll_s if poll_s is not None else min(10.0, max(self.timeout_s / 20, 0.01))
+        self._last = time.monotonic()
+        self._done = threading.Event()
+        self._thread = None
+        if self.timeout_s > 0:
+            self._thread = threading.Thread(target=self._watch, name="stall-watchdog", daemon=True)
+            self._thread.start()
+
+    def beat(self):
+        self._last = time.monotonic()
+
+    def close(self):
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _watch(self):
+        while not self._done.wait(self._poll_s):
+            idle = time.monotonic() - self._last
+            if idle >= self.timeout_s:
+                self._on_stall(f"no progress for {idle:.0f} s (--stall-timeout-s {self.timeout_s:g}) at "
+                               f"{self._what()}: ending the run (exit code {STALL_EXIT_CODE}). The checkpoints "
+                               "stand: `python train.py --resume RUN_DIR` goes on from the newest; on a CPU with "
+                               "3+ vmapped seeds see README, 'XLA:CPU stalls'")
+                return
+
+    @staticmethod
+    def _exit(message: str):
+        sys.stderr.write(message + "\n")
+        sys.stderr.flush()
+        os._exit(STALL_EXIT_CODE)
+
+
+def cpu_stall_hint(backend: str, n_seeds: int, stall_timeout_s: float = 0.0) -> str | None:
     """The line printed after the compile where XLA:CPU has stalled before: 3 or more vmapped seeds
     on the CPU backend (README, "XLA:CPU stalls"); None elsewhere."""
     if backend != "cpu" or n_seeds < 3:
         return None
+    end = (f"the run ends by itself after {stall_timeout_s:g} s without progress (--stall-timeout-s)"
+           if stall_timeout_s > 0 else "stop it")
     return (f"note: with {n_seeds} vmapped seeds XLA:CPU has stalled for good on the first iteration here "
-            "(0% CPU; README, 'XLA:CPU stalls'). If no progress line comes within a few minutes, stop it "
-            "and train one seed per run, then join them with: python -m cdan_jax.run.table1 --merge-seeds")
+            f"(0% CPU; README, 'XLA:CPU stalls'). If no progress line comes, {end}; then train one seed per "
+            "run and join them with: python -m cdan_jax.run.table1 --merge-seeds")
 
 
 def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, overwrite: bool = False,
@@ -192,6 +254,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     step_fn = None
     eval_compiled = False
     stop = _StopOnSigint(log)
+    watchdog = None  # started after the first compile, which may take minutes on a CPU
 
     def interrupted(where: str):
         ckpt.save(state, progress)
@@ -214,9 +277,13 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         except Exception:
                             step_fn = trainer.run_chunk
                         log(f"compiled in {time.time() - t0:.1f} s")
-                        hint = cpu_stall_hint(jax.default_backend(), S)
+                        hint = cpu_stall_hint(jax.default_backend(), S, config.stall_timeout_s)
                         if hint:
                             log(hint)
+                        watchdog = StallWatchdog(
+                            config.stall_timeout_s,
+                            lambda: f"stage {progress['stage'] + 1} iteration {progress['stage_iteration']} "
+                                    f"of {run_dir}")
                     t0 = time.time()
                     try:
                         state, m = step_fn(state, data)
@@ -226,6 +293,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         state, m = step_fn(state, data)
                     m = _mask_episode_metrics(jax.device_get(m))
                     dt = time.time() - t0
+                    if watchdog is not None:
+                        watchdog.beat()
                     sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
                     for j in range(active):
                         g = progress["iteration"] + j + 1
@@ -268,6 +337,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         raise interrupted(f"at stage {stage + 1} iteration {it}/{iters}")
                     if periodic or stopping:
                         ckpt.save(state, progress)
+                        if watchdog is not None:
+                            watchdog.beat()
                     if stopping:
                         return None
                 # ---- stage end: evaluate every maze, checkpoint
@@ -286,6 +357,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                         lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
                 evals.append(ev_d)
                 last_nsd = ev_d["nsd"].mean() * 100
+                if watchdog is not None:
+                    watchdog.beat()
                 log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze "
                     + runfiles.named_percents(names, ev_d["nsd"].mean(0)) + f"; average {last_nsd:.1f}%"
                     + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else ""))
@@ -298,6 +371,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     raise TrainingInterrupted(f"interrupted after stage {stage + 1}: checkpoint saved; resume with: "
                                               f"python train.py --resume {run_dir}")
     finally:
+        if watchdog is not None:
+            watchdog.close()
         metrics_file.close()
         if tb is not None:
             tb.close()

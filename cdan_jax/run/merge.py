@@ -29,8 +29,9 @@ from cdan_jax.analysis import rundir
 from cdan_jax.config import ConfigError, TrainConfig
 from cdan_jax.run.results import SAMPLED_RESULT_KEYS, STAGE_RESULT_KEYS, write_results
 
-# the config fields allowed to differ between the runs of one merged model
-PER_RUN_FIELDS = ("seeds", "run_dir")
+# the config fields allowed to differ between the runs of one merged model (stall_timeout_s only says
+# when a run gives up, never what it computes)
+PER_RUN_FIELDS = ("seeds", "run_dir", "stall_timeout_s")
 # per-stage arrays that are not per seed
 SHARED_ARRAYS = ("mazes",)
 
@@ -64,8 +65,8 @@ def _concat(parts: list[dict[str, np.ndarray]], where: str) -> dict[str, np.ndar
 def merge_seed_runs(run_dirs, out_dir) -> dict:
     """Joins finished runs of one model into ``out_dir``; returns its results.json dict.
 
-    Refuses (ConfigError, one line) runs whose configs differ in anything but ``seeds`` and
-    ``run_dir``, that share a seed, that finished different numbers of stages, or an ``out_dir``
+    Refuses (ConfigError, one line) runs whose configs differ in anything but PER_RUN_FIELDS (``seeds``,
+    ``run_dir``, ``stall_timeout_s``), that share a seed, that finished different numbers of stages, or an ``out_dir``
     that already holds a run.
     """
     dirs = [Path(d) for d in run_dirs]

@@ -18,9 +18,9 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS", "MAZE_METRIC_PREFIX",
-           "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "nsd_matrix_markdown",
-           "sd_row_markdown", "named_percents"]
+__all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS",
+           "MAZE_METRIC_PREFIX", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
+           "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
 
 # One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
 # it gzipped (METRICS_FILE + ".gz", a tenth of the size: the working tree a GPU call sends is capped),

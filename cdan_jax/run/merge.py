@@ -65,9 +65,9 @@ def _concat(parts: list[dict[str, np.ndarray]], where: str) -> dict[str, np.ndar
 def merge_seed_runs(run_dirs, out_dir) -> dict:
     """Joins finished runs of one model into ``out_dir``; returns its results.json dict.
 
-    Refuses (ConfigError, one line) runs whose configs differ in anything but PER_RUN_FIELDS (``seeds``,
-    ``run_dir``, ``stall_timeout_s``), that share a seed, that finished different numbers of stages, or an ``out_dir``
-    that already holds a run.
+    Refuses (ConfigError, one line) runs whose configs differ in anything but PER_RUN_FIELDS
+    (``seeds``, ``run_dir``, ``stall_timeout_s``), that share a seed, that finished different
+    numbers of stages, or an ``out_dir`` that already holds a run.
     """
     dirs = [Path(d) for d in run_dirs]
     out = Path(out_dir)

@@ -254,7 +254,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     step_fn = None
     eval_compiled = False
     stop = _StopOnSigint(log)
-    watchdog = None  # started after the first compile, which may take minutes on a CPU
+    watchdog = StallWatchdog(0, str)  # watches nothing until the first compile, which may take minutes on a CPU
 
     def interrupted(where: str):
         ckpt.save(state, progress)
@@ -293,8 +293,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         state, m = step_fn(state, data)
                     m = _mask_episode_metrics(jax.device_get(m))
                     dt = time.time() - t0
-                    if watchdog is not None:
-                        watchdog.beat()
+                    watchdog.beat()
                     sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
                     for j in range(active):
                         g = progress["iteration"] + j + 1
@@ -337,8 +336,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         raise interrupted(f"at stage {stage + 1} iteration {it}/{iters}")
                     if periodic or stopping:
                         ckpt.save(state, progress)
-                        if watchdog is not None:
-                            watchdog.beat()
+                        watchdog.beat()
                     if stopping:
                         return None
                 # ---- stage end: evaluate every maze, checkpoint
@@ -357,8 +355,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                                         lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
                 evals.append(ev_d)
                 last_nsd = ev_d["nsd"].mean() * 100
-                if watchdog is not None:
-                    watchdog.beat()
+                watchdog.beat()
                 log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze "
                     + runfiles.named_percents(names, ev_d["nsd"].mean(0)) + f"; average {last_nsd:.1f}%"
                     + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else ""))
@@ -371,8 +368,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     raise TrainingInterrupted(f"interrupted after stage {stage + 1}: checkpoint saved; resume with: "
                                               f"python train.py --resume {run_dir}")
     finally:
-        if watchdog is not None:
-            watchdog.close()
+        watchdog.close()
         metrics_file.close()
         if tb is not None:
             tb.close()

@@ -34,7 +34,7 @@ from cdan_jax.config import TrainConfig
 from cdan_jax.paper import BASELINE_NSD_PERCENT
 from cdan_jax.run.checkpoints import Checkpoints, first_line
 from cdan_jax.run.directory import prepare_run_dir
-from cdan_jax.run.results import STAGE_RESULT_KEYS, write_results
+from cdan_jax.run.results import SAMPLED_RESULT_KEYS, STAGE_RESULT_KEYS, write_results
 from cdan_jax.runfiles import EPISODE_KEYS, MAZE_METRIC_PREFIX, STEPS_PER_SECOND
 
 
@@ -347,7 +347,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                 ev_d = {k: np.asarray(getattr(ev, k)) for k in STAGE_RESULT_KEYS}
                 if config.eval_sampled:  # the authors evaluate with sampled actions: report both
                     evs = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, 100 + stage), sampled=True))
-                    ev_d.update(nsd_sampled=np.asarray(evs.nsd), success_rate_sampled=np.asarray(evs.success_rate))
+                    ev_d.update({k: np.asarray(getattr(evs, k.removesuffix("_sampled"))) for k in SAMPLED_RESULT_KEYS})
                 if main_process:
                     (run_dir / "eval").mkdir(exist_ok=True)
                     np.savez_compressed(run_dir / "eval" / f"stage_{stage + 1}.npz",

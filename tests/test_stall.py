@@ -10,7 +10,7 @@ import time
 import pytest
 
 from cdan_jax.config import ConfigError, TrainConfig
-from cdan_jax.run.loop import STALL_EXIT_CODE, StallWatchdog, cpu_stall_hint
+from cdan_jax.run.loop import STALL_EXIT_CODE, StallWatchdog, cpu_stall_hint, stall_where
 
 
 def test_watchdog_fires_once_after_the_timeout_without_beats():
@@ -62,3 +62,10 @@ def test_cpu_stall_hint_names_the_workaround_only_where_the_stall_was_seen():
     assert "after 900 s without progress" in cpu_stall_hint("cpu", 4, 900.0)
     assert cpu_stall_hint("cpu", 2) is None and cpu_stall_hint("cpu", 1) is None
     assert cpu_stall_hint("gpu", 3) is None and cpu_stall_hint("tpu", 8) is None
+
+
+def test_stall_where_names_the_stage_or_the_diversity_evaluation():
+    assert stall_where({"stage": 1, "stage_iteration": 7}, 3, "runs/x") == "stage 2 iteration 7 of runs/x"
+    # after the last stage, the loop's progress says stage 3 of 3 done: the diversity evaluation runs
+    assert stall_where({"stage": 3, "stage_iteration": 0}, 3, "runs/x") == \
+        "the diversity evaluation after stage 3 of runs/x"

@@ -171,6 +171,14 @@ class StallWatchdog:
         os._exit(STALL_EXIT_CODE)
 
 
+def stall_where(progress: dict, num_stages: int, run_dir) -> str:
+    """Where the run is, for the watchdog's message: a stage's iteration, or the diversity
+    evaluation that follows the last stage."""
+    if progress["stage"] >= num_stages:
+        return f"the diversity evaluation after stage {num_stages} of {run_dir}"
+    return f"stage {progress['stage'] + 1} iteration {progress['stage_iteration']} of {run_dir}"
+
+
 def cpu_stall_hint(backend: str, n_seeds: int, stall_timeout_s: float = 0.0) -> str | None:
     """The line printed after the compile where XLA:CPU has stalled before: 3 or more vmapped seeds
     on the CPU backend (README, "XLA:CPU stalls"); None elsewhere."""
@@ -280,10 +288,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         hint = cpu_stall_hint(jax.default_backend(), S, config.stall_timeout_s)
                         if hint:
                             log(hint)
-                        watchdog = StallWatchdog(
-                            config.stall_timeout_s,
-                            lambda: f"stage {progress['stage'] + 1} iteration {progress['stage_iteration']} "
-                                    f"of {run_dir}")
+                        watchdog = StallWatchdog(config.stall_timeout_s,
+                                                 lambda: stall_where(progress, trainer.num_stages, run_dir))
                     t0 = time.time()
                     try:
                         state, m = step_fn(state, data)
@@ -367,18 +373,23 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                 if stop.requested and progress["stage"] < trainer.num_stages:
                     raise TrainingInterrupted(f"interrupted after stage {stage + 1}: checkpoint saved; resume with: "
                                               f"python train.py --resume {run_dir}")
+        if config.diversity_episodes > 0 and not (run_dir / "eval" / "diversity.npz").exists():
+            # the paper's diversity plot: every context in one open room. Watched too (a resume that
+            # starts here has compiled nothing yet); a stall ends the run, and `--resume` redoes this alone
+            if watchdog.timeout_s <= 0:
+                watchdog = StallWatchdog(config.stall_timeout_s,
+                                         lambda: stall_where(progress, trainer.num_stages, run_dir))
+            watchdog.beat()
+            dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
+            if main_process:
+                np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
+                                    labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
     finally:
         watchdog.close()
         metrics_file.close()
         if tb is not None:
             tb.close()
         ckpt.close()
-    if config.diversity_episodes > 0 and not (run_dir / "eval" / "diversity.npz").exists():
-        # the paper's diversity plot: every context in one open room
-        dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
-        if main_process:
-            np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
-                                labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
     if not main_process:
         return None
     res = json.loads((run_dir / "results.json").read_text())

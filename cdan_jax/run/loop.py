@@ -264,9 +264,12 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     stop = _StopOnSigint(log)
     watchdog = StallWatchdog(0, str)  # watches nothing until the first compile, which may take minutes on a CPU
 
-    def interrupted(where: str):
+    def where() -> str:  # reads `progress` when called: the loop rebinds it at each stage end
+        return stall_where(progress, trainer.num_stages, run_dir)
+
+    def interrupted(at: str):
         ckpt.save(state, progress)
-        return TrainingInterrupted(f"interrupted {where}: checkpoint saved; resume with: "
+        return TrainingInterrupted(f"interrupted {at}: checkpoint saved; resume with: "
                                    f"python train.py --resume {run_dir}")
 
     try:
@@ -288,8 +291,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                         hint = cpu_stall_hint(jax.default_backend(), S, config.stall_timeout_s)
                         if hint:
                             log(hint)
-                        watchdog = StallWatchdog(config.stall_timeout_s,
-                                                 lambda: stall_where(progress, trainer.num_stages, run_dir))
+                        watchdog = StallWatchdog(config.stall_timeout_s, where)
                     t0 = time.time()
                     try:
                         state, m = step_fn(state, data)
@@ -377,8 +379,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             # the paper's diversity plot: every context in one open room. Watched too (a resume that
             # starts here has compiled nothing yet); a stall ends the run, and `--resume` redoes this alone
             if watchdog.timeout_s <= 0:
-                watchdog = StallWatchdog(config.stall_timeout_s,
-                                         lambda: stall_where(progress, trainer.num_stages, run_dir))
+                watchdog = StallWatchdog(config.stall_timeout_s, where)
             watchdog.beat()
             dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
             if main_process:

@@ -8,6 +8,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from cdan_jax import paper
 from cdan_jax.run.results import ZERO_SHOT_NOTE, write_results
@@ -124,7 +125,9 @@ def test_results_md_exact(tmp_path):
     assert "| de (SD, 2 m units) | 2.00 | 1.00 | 50.00 ± 0.00 | 3.00 |" in md
     i = md.index("| after stage | line | corner1 | avg |")
     assert md[i + 2:i + 4] == ["| 1 (line) | 50.0 | 12.5 | 31.2 |", "| 2 (corner1) | 25.0 | 75.0 | 50.0 |"]
-    assert "Forgetting (best NSD before the end minus final, %): line 25.0" in md
+    assert "Forgetting (best NSD before the end minus final, %, of the seed-mean matrix): line 25.0" in md
+    assert "Average forgetting per seed (each seed's own matrix, %): 25.00; mean 25.00." in md
+    assert res["forgetting_percent_per_seed"] == [25.0] and res["forgetting_percent_ci95"] is None
     assert "Zero-shot transfer (NSD on maze i just before stage i, %): corner1 12.5" in md
     assert ZERO_SHOT_NOTE in md  # the default normalises the context: say what zero-shot means then
     assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT
@@ -162,3 +165,43 @@ def test_parse_metrics_rows_skips_and_counts_unreadable_lines():
     assert [r["iteration"] for r in rows] == [1, 2, 3] and skipped == 2
     assert math.isnan(rows[0]["x"]) and rows[1]["x"] == math.inf and rows[2]["x"] == -0.25
     assert parse_metrics_rows("") == ([], 0)
+
+
+def test_forgetting_per_seed_against_mean_matrix(tmp_path):
+    """Hand-derived, two seeds x 3 stages x 2 mazes (fractions). Seed 0 peaks on maze 0 after
+    stage 1 (0.8, final 0.4), seed 1 after stage 2 (0.9, final 0.5); maze 1's best before the end
+    is stage 2's (0.6 / 0.2, finals 0.5 / 0.4). Per seed: ((0.8-0.4) + (0.6-0.5)) / 2 = 25% and
+    ((0.9-0.5) + (0.2-0.4)) / 2 = 10%. The seed-mean matrix peaks on maze 0 at stage 2
+    (mean(0.6, 0.9) = 0.75 > mean(0.8, 0.3)), so its forgetting is ((0.75-0.45) + (0.4-0.45)) / 2
+    = 12.5%, below the per-seed mean of 17.5%: the two are different quantities."""
+    from cdan_jax.run.results import continual_metrics, forgetting_percent_per_seed
+    from cdan_jax.run.table1 import paired_against_baseline, seed_forgetting, write_table
+
+    m = np.array([[[0.8, 0.1], [0.6, 0.6], [0.4, 0.5]],
+                  [[0.3, 0.1], [0.9, 0.2], [0.5, 0.4]]])
+    np.testing.assert_allclose(forgetting_percent_per_seed(m), [25.0, 10.0])
+    np.testing.assert_allclose(100 * np.nanmean(continual_metrics(m.mean(0))["forgetting"]), 12.5)
+    assert forgetting_percent_per_seed(m[:, :1]) is None  # one stage: nothing to forget yet
+    with pytest.raises(ValueError, match="seeds, stages, mazes"):
+        forgetting_percent_per_seed(m[0])
+
+    names = ("line", "corner1")
+    def res(mat, seeds=(0, 1)):
+        r = _results(names, np.asarray(mat).mean(0).tolist(), [1.0, 2.0])
+        return {**r, "seeds": list(seeds), "nsd_matrix_per_seed": np.asarray(mat).tolist(),
+                "average_nsd_percent_per_seed": [50.0, 50.0]}
+    worse = m.copy(); worse[:, 2, 0] -= 0.1  # maze 0 ends 0.1 lower on both seeds: +5 points each
+    results = {"baseline": res(m), "sc": res(worse), "de": {**res(m), "nsd_matrix_per_seed": None}}
+    assert seed_forgetting(results["baseline"]) == pytest.approx([25.0, 10.0])
+    pf = paired_against_baseline(results, per_seed=seed_forgetting)
+    assert set(pf) == {"sc"} and pf["sc"]["difference_per_seed"] == pytest.approx([5.0, 5.0])
+    assert pf["sc"]["difference_ci95"] == pytest.approx(0.0) and pf["sc"]["excludes_zero"]
+    write_table(tmp_path, results)
+    md = (tmp_path / "table1.md").read_text().splitlines()
+    # 17.5 ± t(0.975, 1) * std([25, 10]) / sqrt(2) = 12.706205 * 10.606602 / 1.414214 = 95.30
+    assert any(r.startswith("| baseline (ours) |") and "| 17.50 ± 95.30 |" in r for r in md)
+    assert any(r.startswith("| de (ours) |") and r.endswith("| - | - | 1.50 |") for r in md)
+    assert "| sc | 0, 1 | +5.00, +5.00 | +5.00 ± 0.00 | yes |" in md
+    t = json.loads((tmp_path / "table1.json").read_text())
+    assert t["models"]["sc"]["forgetting_percent"] == pytest.approx(22.5)
+    assert set(t["forgetting_paired_vs_baseline"]) == {"sc"}

@@ -47,6 +47,22 @@ def continual_metrics(nsd_matrix: np.ndarray) -> dict:
             "zero_shot": zero_shot}
 
 
+def forgetting_percent_per_seed(nsd_per_seed) -> np.ndarray | None:
+    """Average forgetting (%) of each seed's own NSD[stage, maze] matrix: [S] from [S, stages,
+    mazes] (fractions); None while no maze has a stage after its own.
+
+    This is the forgetting to put an interval on. ``average_forgetting_percent`` in results.json
+    is the forgetting of the seed-mean matrix instead, and is smaller wherever seeds peak at
+    different stages (the best stage of the mean is not each seed's best)."""
+    m = np.asarray(nsd_per_seed, np.float64)
+    if m.ndim != 3:
+        raise ValueError(f"nsd_per_seed: expected [seeds, stages, mazes], got shape {m.shape}")
+    per_maze = np.stack([continual_metrics(a)["forgetting"] for a in m])  # [S, mazes]
+    if np.all(np.isnan(per_maze)):
+        return None
+    return 100 * np.nanmean(per_maze, axis=1)
+
+
 def _f(x):
     return None if x is None or (isinstance(x, float) and np.isnan(x)) else float(x)
 
@@ -81,12 +97,19 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "average_nsd_percent_per_seed": (100 * per_seed_avg).tolist(),
         "average_nsd_percent_std": float(100 * per_seed_avg.std()),
         "average_nsd_percent_ci95": _f(ci95_half_width(100 * per_seed_avg)),
+        # forgetting of the seed-mean matrix (kept for the committed results); the per-seed figures
+        # below are the ones with an interval, and the ones Table 1 shows
         "average_forgetting_percent": _f(100 * np.nanmean(cm["forgetting"])) if np.any(~np.isnan(cm["forgetting"])) else None,
         "mean_return": float(last["mean_return"].mean()),
         "forgetting": {n: _f(v) for n, v in zip(maze_names, cm["forgetting"])},
         "zero_shot_transfer": {n: _f(v) for n, v in zip(maze_names, cm["zero_shot"])},
         "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
     }
+    fps = forgetting_percent_per_seed(nsd.transpose(1, 0, 2))
+    if fps is not None:
+        res["forgetting_percent_per_seed"] = fps.tolist()
+        res["forgetting_percent_seed_mean"] = float(fps.mean())
+        res["forgetting_percent_ci95"] = _f(ci95_half_width(fps))
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
         res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
@@ -109,9 +132,13 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     ci = res["average_nsd_percent_ci95"]
     lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
               + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
-    lines += ["", "Forgetting (best NSD before the end minus final, %): "
-              + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True),
-              "Zero-shot transfer (NSD on maze i just before stage i, %): "
+    lines += ["", "Forgetting (best NSD before the end minus final, %, of the seed-mean matrix): "
+              + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True)]
+    if fps is not None:
+        fci = res["forgetting_percent_ci95"]
+        lines += [f"Average forgetting per seed (each seed's own matrix, %): {', '.join(f'{x:.2f}' for x in fps)}; "
+                  f"mean {fps.mean():.2f}" + (f" ± {fci:.2f} (95% interval)" if fci is not None else "") + "."]
+    lines += ["Zero-shot transfer (NSD on maze i just before stage i, %): "
               + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
     if config.normalize_observations and config.normalize_context:
         lines += [ZERO_SHOT_NOTE, ""]

@@ -30,7 +30,7 @@ import numpy as np
 from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
-from cdan_jax.run.results import ci95_half_width
+from cdan_jax.run.results import ci95_half_width, forgetting_percent_per_seed
 
 
 def resolve(preset: str, **overrides):
@@ -38,29 +38,53 @@ def resolve(preset: str, **overrides):
     return apply_preset(preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
 
 
-def paired_against_baseline(results: dict[str, dict]) -> dict[str, dict]:
-    """Each model's per-seed average % NSD minus the baseline's on the same seed: the per-seed
+def seed_forgetting(res: dict) -> list[float] | None:
+    """A model's average forgetting (%) per seed, from its results.json's ``nsd_matrix_per_seed``
+    (results.forgetting_percent_per_seed); None where that is missing or nothing can be forgotten
+    yet. Computed here rather than read, so tables of results written before the field existed
+    show it too."""
+    m = res.get("nsd_matrix_per_seed")
+    if m is None:
+        return None
+    f = forgetting_percent_per_seed(m)
+    return None if f is None else f.tolist()
+
+
+def paired_against_baseline(results: dict[str, dict], per_seed=None) -> dict[str, dict]:
+    """Each model's per-seed value minus the baseline's on the same seed: the per-seed
     differences, their mean and the half-width of its 95% Student-t interval (None for one seed).
+    The value is the average % NSD unless ``per_seed(res) -> list | None`` says otherwise
+    (``seed_forgetting`` for forgetting); a model it gives None for is left out.
 
     Only models trained on the baseline's seeds (same list, same order) are compared. Pairing by
     seed removes what a seed does to every model alike (its initial states and maze draws), so
     the paired interval is the test of "beats the baseline", not the overlap of two intervals.
     """
+    per_seed = per_seed or (lambda res: res["average_nsd_percent_per_seed"])
     base = results.get("baseline")
-    if base is None or not base.get("seeds"):
+    if base is None or not base.get("seeds") or per_seed(base) is None:
         return {}
-    b = np.asarray(base["average_nsd_percent_per_seed"], np.float64)
+    b = np.asarray(per_seed(base), np.float64)
     paired = {}
     for algo, res in results.items():
-        if algo == "baseline" or list(res.get("seeds") or []) != list(base["seeds"]):
+        if algo == "baseline" or list(res.get("seeds") or []) != list(base["seeds"]) or per_seed(res) is None:
             continue
-        d = np.asarray(res["average_nsd_percent_per_seed"], np.float64) - b
+        d = np.asarray(per_seed(res), np.float64) - b
         hw = ci95_half_width(d)
         hw = None if np.isnan(hw) else hw
         paired[algo] = {"seeds": list(res["seeds"]), "difference_per_seed": d.tolist(),
                         "difference_mean": float(d.mean()), "difference_ci95": hw,
                         "excludes_zero": None if hw is None else bool(abs(d.mean()) > hw)}
     return paired
+
+
+def _paired_row(algo: str, p: dict) -> str:
+    """One row of a paired table: model, seeds, the differences, mean ± interval, excludes 0."""
+    ci = p["difference_ci95"]
+    return runfiles.md_row([
+        algo, ", ".join(map(str, p["seeds"])), ", ".join(f"{x:+.2f}" for x in p["difference_per_seed"]),
+        f"{p['difference_mean']:+.2f}" + ("" if ci is None else f" ± {ci:.2f}"),
+        "-" if p["excludes_zero"] is None else ("yes" if p["excludes_zero"] else "no")])
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
@@ -70,7 +94,9 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
              "Shortened distance (SD) per maze in 2 m units, % NSD and mean episode return; "
              "ours: mean over seeds, ± the 95% Student-t interval of the per-seed average NSD "
              "(the std where there is one seed only: then no interval); % NSD with sampled actions "
-             "(the authors' evaluation) and average forgetting beside it. Paper rows from Table 1.", "",
+             "(the authors' evaluation) and average forgetting beside it: the mean over seeds of each "
+             "seed's forgetting (best NSD on a maze before the last stage minus its final NSD, averaged "
+             "over mazes) ± its 95% interval. Paper rows from Table 1.", "",
              *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "forgetting", "reward"])]
     dist = None
     try:
@@ -88,13 +114,18 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         ci = res.get("average_nsd_percent_ci95")
         spread = f"± {ci:.2f}" if ci is not None else f"(std {res['average_nsd_percent_std']:.2f})"
         samp = res.get("average_nsd_sampled_percent")
-        fg = res.get("average_forgetting_percent")
+        fps = seed_forgetting(res)
+        fg, fci = (None, None) if fps is None else (float(np.mean(fps)), ci95_half_width(fps))
+        fci = None if fci is None or np.isnan(fci) else fci
+        fg_cell = runfiles.fmt(fg, 2) + ("" if fci is None else f" ± {fci:.2f}")
         lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
-                                            runfiles.fmt(samp, 2), runfiles.fmt(fg, 2), f"{res['mean_return']:.2f}"))
+                                            runfiles.fmt(samp, 2), fg_cell, f"{res['mean_return']:.2f}"))
         table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
                        "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
                        "nsd_percent_std": res["average_nsd_percent_std"], "nsd_percent_ci95": ci,
-                       "nsd_sampled_percent": samp, "average_forgetting_percent": fg,
+                       "nsd_sampled_percent": samp, "forgetting_percent_per_seed": fps,
+                       "forgetting_percent": fg, "forgetting_percent_ci95": fci,
+                       "average_forgetting_percent_of_mean_matrix": res.get("average_forgetting_percent"),
                        "reward": res["mean_return"], "nsd_matrix": res["nsd_matrix"]}
     if tuple(names) == TABLE1_MAZES:  # the paper's numbers are for Table 1's seven mazes in this order
         for algo in results:
@@ -108,17 +139,20 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                   "the same seed; mean ± the 95% Student-t interval of the differences:", "",
                   *runfiles.md_header(["model", "seeds", "difference per seed", "mean difference",
                                        "interval excludes 0"])]
-        for algo, p in paired.items():
-            ci = p["difference_ci95"]
-            lines.append(runfiles.md_row([
-                algo, ", ".join(map(str, p["seeds"])), ", ".join(f"{x:+.2f}" for x in p["difference_per_seed"]),
-                f"{p['difference_mean']:+.2f}" + ("" if ci is None else f" ± {ci:.2f}"),
-                "-" if p["excludes_zero"] is None else ("yes" if p["excludes_zero"] else "no")]))
+        lines += [_paired_row(algo, p) for algo, p in paired.items()]
+    paired_fg = paired_against_baseline(results, per_seed=seed_forgetting)
+    if paired_fg:
+        lines += ["", "Forgetting paired against the baseline: each model's per-seed average forgetting "
+                  "minus the baseline's on the same seed (points; positive: forgets more):", "",
+                  *runfiles.md_header(["model", "seeds", "difference per seed", "mean difference",
+                                       "interval excludes 0"])]
+        lines += [_paired_row(algo, p) for algo, p in paired_fg.items()]
     for algo, res in results.items():
         lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
-    payload = {"mazes": names, "models": table, "paired_vs_baseline": paired, "paper": table1_json()}
+    payload = {"mazes": names, "models": table, "paired_vs_baseline": paired,
+               "forgetting_paired_vs_baseline": paired_fg, "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload
 

@@ -50,24 +50,24 @@ def seed_forgetting(res: dict) -> list[float] | None:
     return None if f is None else f.tolist()
 
 
-def paired_against_baseline(results: dict[str, dict], per_seed=None) -> dict[str, dict]:
-    """Each model's per-seed value minus the baseline's on the same seed: the per-seed
-    differences, their mean and the half-width of its 95% Student-t interval (None for one seed).
-    The value is the average % NSD unless ``per_seed(res) -> list | None`` says otherwise
-    (``seed_forgetting`` for forgetting); a model it gives None for is left out.
+def paired_against_baseline(results: dict[str, dict], per_seed=None, reference: str = "baseline") -> dict[str, dict]:
+    """Each model's per-seed value minus the reference model's (the baseline unless said) on the
+    same seed: the per-seed differences, their mean and the half-width of its 95% Student-t
+    interval (None for one seed). The value is the average % NSD unless ``per_seed(res) -> list |
+    None`` says otherwise (``seed_forgetting`` for forgetting); a model it gives None for is left out.
 
-    Only models trained on the baseline's seeds (same list, same order) are compared. Pairing by
+    Only models trained on the reference's seeds (same list, same order) are compared. Pairing by
     seed removes what a seed does to every model alike (its initial states and maze draws), so
     the paired interval is the test of "beats the baseline", not the overlap of two intervals.
     """
     per_seed = per_seed or (lambda res: res["average_nsd_percent_per_seed"])
-    base = results.get("baseline")
+    base = results.get(reference)
     if base is None or not base.get("seeds") or per_seed(base) is None:
         return {}
     b = np.asarray(per_seed(base), np.float64)
     paired = {}
     for algo, res in results.items():
-        if algo == "baseline" or list(res.get("seeds") or []) != list(base["seeds"]) or per_seed(res) is None:
+        if algo == reference or list(res.get("seeds") or []) != list(base["seeds"]) or per_seed(res) is None:
             continue
         d = np.asarray(per_seed(res), np.float64) - b
         hw = ci95_half_width(d)
@@ -140,6 +140,15 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                   *runfiles.md_header(["model", "seeds", "difference per seed", "mean difference",
                                        "interval excludes 0"])]
         lines += [_paired_row(algo, p) for algo, p in paired.items()]
+    order = list(results)  # each other pair once: the later model minus the earlier
+    pairs = {f"{algo} - {ref}": p for i, ref in enumerate(order) if ref != "baseline"
+             for algo, p in paired_against_baseline(results, reference=ref).items() if order.index(algo) > i}
+    if pairs:
+        lines += ["", f"Every other pair of models, % NSD paired by seed the same way ({len(pairs)} more "
+                  "comparisons; no correction for their number, so one in twenty clears 0 by chance):", "",
+                  *runfiles.md_header(["pair", "seeds", "difference per seed", "mean difference",
+                                       "interval excludes 0"])]
+        lines += [_paired_row(name.replace(" - ", " − "), p) for name, p in pairs.items()]
     paired_fg = paired_against_baseline(results, per_seed=seed_forgetting)
     if paired_fg:
         lines += ["", "Forgetting paired against the baseline: each model's per-seed average forgetting "
@@ -151,7 +160,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
-    payload = {"mazes": names, "models": table, "paired_vs_baseline": paired,
+    payload = {"mazes": names, "models": table, "paired_vs_baseline": paired, "paired_other_pairs": pairs,
                "forgetting_paired_vs_baseline": paired_fg, "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload

@@ -80,10 +80,10 @@ def test_table1_md_exact(tmp_path):
     assert json.loads((tmp_path / "table1.json").read_text())["paper"]["sc"]["nsd_percent"] == 66.41
 
 
-def test_table1_paired_against_baseline_exact(tmp_path):
+def test_table1_paired_by_seed_exact(tmp_path):
     """Hand-derived: differences [3, 4, 1] have mean 8/3 and std sqrt(7/3); t(0.975, 2) = 4.302653,
     so the half-width is 4.302653 * 1.527525 / sqrt(3) = 3.7946 and 0 is inside. [5, 6, 7]: 6 ± 2.4841."""
-    from cdan_jax.run.table1 import paired_against_baseline, write_table
+    from cdan_jax.run.table1 import paired_by_seed, write_table
 
     def res(per_seed, seeds=(0, 1, 2)):
         r = _results(NAMES, [[0.5] * 3], [1.0, 2.0, 3.0])
@@ -91,7 +91,7 @@ def test_table1_paired_against_baseline_exact(tmp_path):
 
     results = {"baseline": res([60.0, 62.0, 64.0]), "de": res([63.0, 66.0, 65.0]),
                "de+sc": res([65.0, 68.0, 71.0]), "sc": res([61.0, 70.0, 50.0], seeds=(3, 4, 5))}
-    paired = paired_against_baseline(results)
+    paired = paired_by_seed(results)
     assert set(paired) == {"de", "de+sc"}  # sc ran on other seeds: no pairing
     assert paired["de"]["difference_per_seed"] == [3.0, 4.0, 1.0]
     assert math.isclose(paired["de"]["difference_mean"], 8 / 3)
@@ -99,8 +99,8 @@ def test_table1_paired_against_baseline_exact(tmp_path):
     assert paired["de"]["excludes_zero"] is False
     assert math.isclose(paired["de+sc"]["difference_ci95"], 2.4841, abs_tol=1e-4) and paired["de+sc"]["excludes_zero"]
     one = {"baseline": res([60.0], seeds=(0,)), "de": res([61.0], seeds=(0,))}
-    assert paired_against_baseline(one)["de"]["difference_ci95"] is None
-    assert paired_against_baseline({"de": res([61.0])}) == {}
+    assert paired_by_seed(one)["de"]["difference_ci95"] is None
+    assert paired_by_seed({"de": res([61.0])}) == {}
 
     payload = write_table(tmp_path, results)
     md = (tmp_path / "table1.md").read_text().splitlines()
@@ -179,7 +179,7 @@ def test_forgetting_per_seed_against_mean_matrix(tmp_path):
     (mean(0.6, 0.9) = 0.75 > mean(0.8, 0.3)), so its forgetting is ((0.75-0.45) + (0.4-0.45)) / 2
     = 12.5%, below the per-seed mean of 17.5%: the two are different quantities."""
     from cdan_jax.run.results import continual_metrics, forgetting_percent_per_seed
-    from cdan_jax.run.table1 import paired_against_baseline, seed_forgetting, write_table
+    from cdan_jax.run.table1 import paired_by_seed, seed_forgetting, write_table
 
     m = np.array([[[0.8, 0.1], [0.6, 0.6], [0.4, 0.5]],
                   [[0.3, 0.1], [0.9, 0.2], [0.5, 0.4]]])
@@ -197,7 +197,7 @@ def test_forgetting_per_seed_against_mean_matrix(tmp_path):
     worse = m.copy(); worse[:, 2, 0] -= 0.1  # maze 0 ends 0.1 lower on both seeds: +5 points each
     results = {"baseline": res(m), "sc": res(worse), "de": {**res(m), "nsd_matrix_per_seed": None}}
     assert seed_forgetting(results["baseline"]) == pytest.approx([25.0, 10.0])
-    pf = paired_against_baseline(results, per_seed=seed_forgetting)
+    pf = paired_by_seed(results, per_seed=seed_forgetting)
     assert set(pf) == {"sc"} and pf["sc"]["difference_per_seed"] == pytest.approx([5.0, 5.0])
     assert pf["sc"]["difference_ci95"] == pytest.approx(0.0) and pf["sc"]["excludes_zero"]
     write_table(tmp_path, results)

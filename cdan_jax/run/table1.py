@@ -50,7 +50,7 @@ def seed_forgetting(res: dict) -> list[float] | None:
     return None if f is None else f.tolist()
 
 
-def paired_against_baseline(results: dict[str, dict], per_seed=None, reference: str = "baseline") -> dict[str, dict]:
+def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "baseline") -> dict[str, dict]:
     """Each model's per-seed value minus the reference model's (the baseline unless said) on the
     same seed: the per-seed differences, their mean and the half-width of its 95% Student-t
     interval (None for one seed). The value is the average % NSD unless ``per_seed(res) -> list |
@@ -78,13 +78,18 @@ def paired_against_baseline(results: dict[str, dict], per_seed=None, reference: 
     return paired
 
 
-def _paired_row(algo: str, p: dict) -> str:
-    """One row of a paired table: model, seeds, the differences, mean ± interval, excludes 0."""
-    ci = p["difference_ci95"]
-    return runfiles.md_row([
-        algo, ", ".join(map(str, p["seeds"])), ", ".join(f"{x:+.2f}" for x in p["difference_per_seed"]),
-        f"{p['difference_mean']:+.2f}" + ("" if ci is None else f" ± {ci:.2f}"),
-        "-" if p["excludes_zero"] is None else ("yes" if p["excludes_zero"] else "no")])
+def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> list[str]:
+    """Markdown lines of one paired table (``paired_by_seed``'s dict, keyed by the row's label):
+    the intro, then per row the seeds, the differences, mean ± interval and whether it excludes 0."""
+    lines = ["", intro, "", *runfiles.md_header([first_column, "seeds", "difference per seed", "mean difference",
+                                                 "interval excludes 0"])]
+    for label, p in paired.items():
+        ci = p["difference_ci95"]
+        lines.append(runfiles.md_row([
+            label, ", ".join(map(str, p["seeds"])), ", ".join(f"{x:+.2f}" for x in p["difference_per_seed"]),
+            f"{p['difference_mean']:+.2f}" + ("" if ci is None else f" ± {ci:.2f}"),
+            "-" if p["excludes_zero"] is None else ("yes" if p["excludes_zero"] else "no")]))
+    return lines
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
@@ -115,8 +120,8 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         spread = f"± {ci:.2f}" if ci is not None else f"(std {res['average_nsd_percent_std']:.2f})"
         samp = res.get("average_nsd_sampled_percent")
         fps = seed_forgetting(res)
-        fg, fci = (None, None) if fps is None else (float(np.mean(fps)), ci95_half_width(fps))
-        fci = None if fci is None or np.isnan(fci) else fci
+        fg = None if fps is None else float(np.mean(fps))
+        fci = None if fps is None or len(fps) < 2 else ci95_half_width(fps)
         fg_cell = runfiles.fmt(fg, 2) + ("" if fci is None else f" ± {fci:.2f}")
         lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
                                             runfiles.fmt(samp, 2), fg_cell, f"{res['mean_return']:.2f}"))
@@ -133,29 +138,23 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                 row = TABLE1[algo]
                 lines.append(runfiles.sd_row_markdown(f"{algo} (paper)", row.sd_units, f"{row.nsd_percent:.2f}",
                                                     "-", "-", f"{row.reward:.2f}"))
-    paired = paired_against_baseline(results)
+    paired = paired_by_seed(results)
     if paired:
-        lines += ["", "Paired against the baseline: each model's per-seed average % NSD minus the baseline's on "
-                  "the same seed; mean ± the 95% Student-t interval of the differences:", "",
-                  *runfiles.md_header(["model", "seeds", "difference per seed", "mean difference",
-                                       "interval excludes 0"])]
-        lines += [_paired_row(algo, p) for algo, p in paired.items()]
+        lines += paired_section("Paired against the baseline: each model's per-seed average % NSD minus the "
+                                "baseline's on the same seed; mean ± the 95% Student-t interval of the differences:",
+                                "model", paired)
     order = list(results)  # each other pair once: the later model minus the earlier
     pairs = {f"{algo} - {ref}": p for i, ref in enumerate(order) if ref != "baseline"
-             for algo, p in paired_against_baseline(results, reference=ref).items() if order.index(algo) > i}
+             for algo, p in paired_by_seed(results, reference=ref).items() if order.index(algo) > i}
     if pairs:
-        lines += ["", f"Every other pair of models, % NSD paired by seed the same way ({len(pairs)} more "
-                  "comparisons; no correction for their number, so one in twenty clears 0 by chance):", "",
-                  *runfiles.md_header(["pair", "seeds", "difference per seed", "mean difference",
-                                       "interval excludes 0"])]
-        lines += [_paired_row(name.replace(" - ", " − "), p) for name, p in pairs.items()]
-    paired_fg = paired_against_baseline(results, per_seed=seed_forgetting)
+        lines += paired_section(f"Every other pair of models, % NSD paired by seed the same way ({len(pairs)} more "
+                                "comparisons, with no correction for their number: each clears 0 by chance one "
+                                "time in twenty):", "pair", {k.replace(" - ", " − "): p for k, p in pairs.items()})
+    paired_fg = paired_by_seed(results, per_seed=seed_forgetting)
     if paired_fg:
-        lines += ["", "Forgetting paired against the baseline: each model's per-seed average forgetting "
-                  "minus the baseline's on the same seed (points; positive: forgets more):", "",
-                  *runfiles.md_header(["model", "seeds", "difference per seed", "mean difference",
-                                       "interval excludes 0"])]
-        lines += [_paired_row(algo, p) for algo, p in paired_fg.items()]
+        lines += paired_section("Forgetting paired against the baseline: each model's per-seed average forgetting "
+                                "minus the baseline's on the same seed (points; positive: forgets more):",
+                                "model", paired_fg)
     for algo, res in results.items():
         lines += ["", f"NSD[stage, maze] of {algo} (%, rows: after training stage i):", "",
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]

@@ -62,14 +62,17 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
     """
     per_seed = per_seed or (lambda res: res["average_nsd_percent_per_seed"])
     base = results.get(reference)
-    if base is None or not base.get("seeds") or per_seed(base) is None:
+    if base is None or not base.get("seeds"):
         return {}
-    b = np.asarray(per_seed(base), np.float64)
+    values = {algo: per_seed(res) for algo, res in results.items()}  # once each: seed_forgetting is not free
+    if values[reference] is None:
+        return {}
+    b = np.asarray(values[reference], np.float64)
     paired = {}
     for algo, res in results.items():
-        if algo == reference or list(res.get("seeds") or []) != list(base["seeds"]) or per_seed(res) is None:
+        if algo == reference or list(res.get("seeds") or []) != list(base["seeds"]) or values[algo] is None:
             continue
-        d = np.asarray(per_seed(res), np.float64) - b
+        d = np.asarray(values[algo], np.float64) - b
         hw = ci95_half_width(d)
         hw = None if np.isnan(hw) else hw
         paired[algo] = {"seeds": list(res["seeds"]), "difference_per_seed": d.tolist(),

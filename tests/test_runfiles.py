@@ -209,3 +209,13 @@ def test_forgetting_per_seed_against_mean_matrix(tmp_path):
     t = json.loads((tmp_path / "table1.json").read_text())
     assert t["models"]["sc"]["forgetting_percent"] == pytest.approx(22.5)
     assert set(t["forgetting_paired_vs_baseline"]) == {"sc"}
+
+
+def test_ci95_or_none_hand_derived():
+    """The one interval helper of results.json and table1: t(0.975, 2) * std([1, 2, 6]) / sqrt(3)
+    = 4.302653 * 2.645751 / 1.732051 = 6.5725; None (not NaN) for one seed, for JSON and the cells."""
+    from cdan_jax.run.results import ci95_half_width, ci95_or_none
+
+    assert ci95_or_none([1.0, 2.0, 6.0]) == pytest.approx(6.5725, abs=1e-4)
+    assert ci95_or_none([3.0]) is None
+    assert math.isnan(ci95_half_width([3.0]))

@@ -77,6 +77,11 @@ def ci95_half_width(values) -> float:
     return float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
 
 
+def ci95_or_none(values) -> float | None:
+    """``ci95_half_width`` as JSON and the tables want it: None where there is no interval (one seed)."""
+    return _f(ci95_half_width(values))
+
+
 def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainConfig) -> dict:
     """results.json / .csv / .md from the per-stage evaluations (each a dict of [S, n_mazes] arrays)."""
     nsd = np.stack([e["nsd"] for e in evals])  # [stages, S, mazes]
@@ -96,7 +101,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "average_nsd_percent": 100 * cm["average_nsd"],
         "average_nsd_percent_per_seed": (100 * per_seed_avg).tolist(),
         "average_nsd_percent_std": float(100 * per_seed_avg.std()),
-        "average_nsd_percent_ci95": _f(ci95_half_width(100 * per_seed_avg)),
+        "average_nsd_percent_ci95": ci95_or_none(100 * per_seed_avg),
         # forgetting of the seed-mean matrix (kept for the committed results); the per-seed figures
         # below are the ones with an interval, and the ones Table 1 shows
         "average_forgetting_percent": _f(100 * np.nanmean(cm["forgetting"])) if np.any(~np.isnan(cm["forgetting"])) else None,
@@ -109,12 +114,12 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     if fps is not None:
         res["forgetting_percent_per_seed"] = fps.tolist()
         res["forgetting_percent_seed_mean"] = float(fps.mean())
-        res["forgetting_percent_ci95"] = _f(ci95_half_width(fps))
+        res["forgetting_percent_ci95"] = ci95_or_none(fps)
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
         res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
         res["average_nsd_sampled_percent_per_seed"] = (100 * sampled_seed_avg).tolist()
-        res["average_nsd_sampled_percent_ci95"] = _f(ci95_half_width(100 * sampled_seed_avg))
+        res["average_nsd_sampled_percent_ci95"] = ci95_or_none(100 * sampled_seed_avg)
         res["nsd_sampled_matrix"] = np.stack([e["nsd_sampled"] for e in evals]).mean(axis=1).tolist()
     (run_dir / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     with open(run_dir / "results.csv", "w", newline="") as fh:

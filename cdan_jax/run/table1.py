@@ -30,7 +30,7 @@ import numpy as np
 from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
-from cdan_jax.run.results import ci95_half_width, forgetting_percent_per_seed
+from cdan_jax.run.results import ci95_or_none, forgetting_percent_per_seed
 
 
 def resolve(preset: str, **overrides):
@@ -73,8 +73,7 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
         if algo == reference or list(res.get("seeds") or []) != list(base["seeds"]) or values[algo] is None:
             continue
         d = np.asarray(values[algo], np.float64) - b
-        hw = ci95_half_width(d)
-        hw = None if np.isnan(hw) else hw
+        hw = ci95_or_none(d)
         paired[algo] = {"seeds": list(res["seeds"]), "difference_per_seed": d.tolist(),
                         "difference_mean": float(d.mean()), "difference_ci95": hw,
                         "excludes_zero": None if hw is None else bool(abs(d.mean()) > hw)}
@@ -124,7 +123,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         samp = res.get("average_nsd_sampled_percent")
         fps = seed_forgetting(res)
         fg = None if fps is None else float(np.mean(fps))
-        fci = None if fps is None or len(fps) < 2 else ci95_half_width(fps)
+        fci = None if fps is None else ci95_or_none(fps)
         fg_cell = runfiles.fmt(fg, 2) + ("" if fci is None else f" ± {fci:.2f}")
         lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
                                             runfiles.fmt(samp, 2), fg_cell, f"{res['mean_return']:.2f}"))

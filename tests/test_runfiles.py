@@ -132,6 +132,8 @@ def test_results_md_exact(tmp_path):
     assert "Forgetting (best NSD before the end minus final, %, of the seed-mean matrix): line 25.0" in md
     assert "Average forgetting per seed (each seed's own matrix, %): 25.00; mean 25.00." in md
     assert res["forgetting_percent_per_seed"] == [25.0] and res["forgetting_percent_ci95"] is None
+    assert "Forgetting per maze, mean of each seed's own (%): line 25.0." in md  # one seed: no interval
+    assert res["forgetting_per_maze_ci95"] == {"line": None}
     assert "Zero-shot transfer (NSD on maze i just before stage i, %): corner1 12.5" in md
     assert ZERO_SHOT_NOTE in md  # the default normalises the context: say what zero-shot means then
     assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT
@@ -219,3 +221,28 @@ def test_ci95_or_none_hand_derived():
     assert ci95_or_none([1.0, 2.0, 6.0]) == pytest.approx(6.5725, abs=1e-4)
     assert ci95_or_none([3.0]) is None
     assert math.isnan(ci95_half_width([3.0]))
+
+
+def test_results_forgetting_per_maze_per_seed(tmp_path):
+    """Two seeds x 3 stages x 2 mazes, hand-derived (the matrices of the test above). line: seed 0
+    max(0.8, 0.6) - 0.4, seed 1 max(0.3, 0.9) - 0.5: 40, 40 points. corner1 (its best before the
+    end is stage 2's): 0.6 - 0.5 and 0.2 - 0.4: +10, -20; mean -5 ± t(0.975, 1) * 21.2132 / 1.4142
+    = 12.706205 * 15 = 190.59."""
+    import dataclasses
+
+    from cdan_jax.config import apply_preset
+
+    cfg = dataclasses.replace(apply_preset("smoke"), algo="baseline", seeds=(0, 1))
+    names = ("line", "corner1")
+    m = np.array([[[0.8, 0.1], [0.6, 0.6], [0.4, 0.5]],
+                  [[0.3, 0.1], [0.9, 0.2], [0.5, 0.4]]])
+    ev = lambda st: {"nsd": m[:, st], "sd_m": np.ones((2, 2)), "sd_units": np.ones((2, 2)),
+                     "success_rate": np.zeros((2, 2)), "mean_return": np.ones((2, 2)), "mean_length": np.ones((2, 2))}
+    res = write_results(tmp_path, names, [ev(0), ev(1), ev(2)], cfg)
+    assert res["forgetting_per_maze_per_seed"] == {"line": pytest.approx([40.0, 40.0]),
+                                                   "corner1": pytest.approx([10.0, -20.0])}
+    assert res["forgetting_per_maze_seed_mean"] == {"line": pytest.approx(40.0), "corner1": pytest.approx(-5.0)}
+    assert res["forgetting_per_maze_ci95"]["line"] == pytest.approx(0.0)
+    assert res["forgetting_per_maze_ci95"]["corner1"] == pytest.approx(190.59, abs=0.01)
+    md = (tmp_path / "results.md").read_text().splitlines()
+    assert "Forgetting per maze, mean of each seed's own ± 95% interval (%): line 40.0 ± 0.0, corner1 -5.0 ± 190.6." in md

@@ -54,13 +54,19 @@ def forgetting_percent_per_seed(nsd_per_seed) -> np.ndarray | None:
     This is the forgetting to put an interval on. ``average_forgetting_percent`` in results.json
     is the forgetting of the seed-mean matrix instead, and is smaller wherever seeds peak at
     different stages (the best stage of the mean is not each seed's best)."""
-    m = np.asarray(nsd_per_seed, np.float64)
-    if m.ndim != 3:
-        raise ValueError(f"nsd_per_seed: expected [seeds, stages, mazes], got shape {m.shape}")
-    per_maze = np.stack([continual_metrics(a)["forgetting"] for a in m])  # [S, mazes]
+    per_maze = forgetting_per_maze_per_seed(nsd_per_seed)
     if np.all(np.isnan(per_maze)):
         return None
     return 100 * np.nanmean(per_maze, axis=1)
+
+
+def forgetting_per_maze_per_seed(nsd_per_seed) -> np.ndarray:
+    """Each seed's forgetting per maze (fractions): [S, mazes] from [S, stages, mazes]; NaN for a
+    maze with no stage after its own (the last maze, or a run cut short)."""
+    m = np.asarray(nsd_per_seed, np.float64)
+    if m.ndim != 3:
+        raise ValueError(f"nsd_per_seed: expected [seeds, stages, mazes], got shape {m.shape}")
+    return np.stack([continual_metrics(a)["forgetting"] for a in m])
 
 
 def _f(x):
@@ -115,6 +121,11 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         res["forgetting_percent_per_seed"] = fps.tolist()
         res["forgetting_percent_seed_mean"] = float(fps.mean())
         res["forgetting_percent_ci95"] = ci95_or_none(fps)
+        fpm = 100 * forgetting_per_maze_per_seed(nsd.transpose(1, 0, 2))  # [S, mazes]
+        defined = ~np.all(np.isnan(fpm), axis=0)
+        res["forgetting_per_maze_per_seed"] = {n: fpm[:, i].tolist() for i, n in enumerate(maze_names) if defined[i]}
+        res["forgetting_per_maze_seed_mean"] = {n: float(fpm[:, i].mean()) for i, n in enumerate(maze_names) if defined[i]}
+        res["forgetting_per_maze_ci95"] = {n: ci95_or_none(fpm[:, i]) for i, n in enumerate(maze_names) if defined[i]}
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
         res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
@@ -143,6 +154,10 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         fci = res["forgetting_percent_ci95"]
         lines += [f"Average forgetting per seed (each seed's own matrix, %): {', '.join(f'{x:.2f}' for x in fps)}; "
                   f"mean {fps.mean():.2f}" + (f" ± {fci:.2f} (95% interval)" if fci is not None else "") + "."]
+        lines += ["Forgetting per maze, mean of each seed's own" + (" ± 95% interval" if fci is not None else "") + " (%): "
+                  + ", ".join(f"{n} {res['forgetting_per_maze_seed_mean'][n]:.1f}"
+                              + ("" if res["forgetting_per_maze_ci95"][n] is None else f" ± {res['forgetting_per_maze_ci95'][n]:.1f}")
+                              for n in res["forgetting_per_maze_seed_mean"]) + "."]
     lines += ["Zero-shot transfer (NSD on maze i just before stage i, %): "
               + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
     if config.normalize_observations and config.normalize_context:

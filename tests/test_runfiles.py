@@ -208,6 +208,7 @@ def test_forgetting_per_seed_against_mean_matrix(tmp_path):
     assert any(r.startswith("| baseline (ours) |") and "| 17.50 ± 95.30 |" in r for r in md)
     assert any(r.startswith("| de (ours) |") and r.endswith("| - | - | 1.50 |") for r in md)
     assert "| sc | 0, 1 | +5.00, +5.00 | +5.00 ± 0.00 | yes |" in md
+    assert any("(1 more comparison, with no correction for the others: it clears 0" in r for r in md)  # de − sc
     t = json.loads((tmp_path / "table1.json").read_text())
     assert t["models"]["sc"]["forgetting_percent"] == pytest.approx(22.5)
     assert set(t["forgetting_paired_vs_baseline"]) == {"sc"}

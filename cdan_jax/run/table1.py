@@ -149,9 +149,10 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     pairs = {f"{algo} - {ref}": p for i, ref in enumerate(order) if ref != "baseline"
              for algo, p in paired_by_seed(results, reference=ref).items() if order.index(algo) > i}
     if pairs:
-        lines += paired_section(f"Every other pair of models, % NSD paired by seed the same way ({len(pairs)} more "
-                                "comparisons, with no correction for their number: each clears 0 by chance one "
-                                "time in twenty):", "pair", {k.replace(" - ", " − "): p for k, p in pairs.items()})
+        more = f"{len(pairs)} more comparison" + ("s, with no correction for their number: each" if len(pairs) > 1
+                                                  else ", with no correction for the others: it")
+        lines += paired_section(f"Every other pair of models, % NSD paired by seed the same way ({more} clears 0 by "
+                                "chance one time in twenty):", "pair", {k.replace(" - ", " − "): p for k, p in pairs.items()})
     paired_fg = paired_by_seed(results, per_seed=seed_forgetting)
     if paired_fg:
         lines += paired_section("Forgetting paired against the baseline: each model's per-seed average forgetting "

@@ -199,7 +199,7 @@ class TrainConfig:
     # the torso's x-y varies little on the first mazes (line is a corridor along x): a later maze's
     # other axis enters at many standard units, as the one-hot does; x-y * xy_scale is O(1) raw
     normalize_position: bool = _field(True, "with --normalize-observations: normalise the torso's x-y too "
-                                            "(true/false); false passes x-y * --xy-scale raw")
+                                            "(true/false); false passes x-y * xy_scale raw")
     hidden_sizes: tuple[int, ...] = _field((64, 64), "policy/value MLP widths, comma-separated")
     value_hidden_sizes: tuple[int, ...] = _field((), "value MLP widths, comma-separated, if not those of "
                                                      "--hidden-sizes (empty: the same; brax's ant: 5 x 256)")

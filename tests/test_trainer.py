@@ -212,6 +212,13 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
     for k in ("disc/disc_loss", "disc/sc_hidden_l2", "disc/aux_grad_norm", "sc/rate", "ppo/state_l1", "ppo/policy_loss"):
         assert np.isfinite(last[k]).all(), k
     assert float(last["sc/buffer_size"][0, -1]) == 16  # 4 inserts of 4 windows fill capacity 16
+    # every env reward term is logged as reward/<term>, and the terms sum to the reward per step
+    terms = [f"reward/{t}" for t in ("progress", "time", "ctrl", "contact", "goal", "healthy")]
+    for m in metrics:
+        assert all(np.isfinite(m[k]).all() for k in terms), {k: m[k] for k in terms}
+        np.testing.assert_allclose(sum(m[k] for k in terms), m["env/reward_per_step"], rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(m["reward/progress"], m["env/progress_per_step"])
+        assert (m["reward/healthy"] > 0).all() and (m["reward/ctrl"] < 0).all()  # the defaults' signs
     # per-maze curves: only line in stage 1; in stage 2 corner1 appears as episodes end and reset
     # into it (a seed whose 8 envs have not reset yet has none there: NaN)
     assert np.isfinite(metrics[0]["maze/line/progress_per_step"]).all()

@@ -74,6 +74,14 @@ def fingerprint(name: str, curriculum: Path) -> dict:
             "compiles": int(tr.run_chunk._cache_size())}
 
 
+def _same(x, y) -> bool:
+    """Bit-equal fingerprints, a NaN equal to a NaN (a metric with no sample is NaN in both)."""
+    if x is None or y is None:
+        return x is y
+    a, b = np.asarray(x, float), np.asarray(y, float)
+    return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+
+
 def compare(new: dict, old: dict) -> int:
     bad = 0
     for variant in sorted(set(new) | set(old)):
@@ -88,7 +96,7 @@ def compare(new: dict, old: dict) -> int:
                     added.append(k)
                     continue
                 n_leaves += 1
-                if a.get(k) != b.get(k):
+                if not _same(a.get(k), b.get(k)):
                     bad += 1
                     print(f"DIFF {variant} {part} {k}: new={a.get(k)} old={b.get(k)}")
         print(f"{variant}: {n_leaves} leaves compared" + (f"; new metrics: {', '.join(added)}" if added else ""))

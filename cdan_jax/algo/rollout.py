@@ -11,6 +11,8 @@ import jax.numpy as jnp
 from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
 from cdan_jax.runfiles import MAZE_METRIC_PREFIX
 
+REWARD_PREFIX = "reward/"  # the env's reward terms in its metrics, logged under the same names
+
 
 @flax.struct.dataclass
 class Transition:
@@ -36,6 +38,9 @@ class Transition:
     progress: jax.Array  # [L, N] progress reward
     state_pred: Optional[jax.Array] = None  # [L, N, S] the state head's prediction (None: no head)
     maze: Optional[jax.Array] = None  # [L, N] int32, the maze each env was in when it acted
+    # {term: [L, N]} the env's reward terms (``reward/<term>`` of its metrics); they sum to ``reward``.
+    # Logged only (`episode_metrics`), never stored in the memory (`make_windows` picks its fields)
+    reward_terms: Optional[dict] = None
 
     def envs(self, index) -> "Transition":
         """The envs ``index`` (a slice or an index array) of a time-major rollout."""
@@ -67,7 +72,8 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
             final_obs=nxt.info["final_obs"],
             success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
             overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics["reward/progress"],
-            state_pred=state_pred, maze=state.info["maze_index"])
+            state_pred=state_pred, maze=state.info["maze_index"],
+            reward_terms={k: v for k, v in nxt.metrics.items() if k.startswith(REWARD_PREFIX)})
         return nxt, tr
 
     return jax.lax.scan(step, env_state, jax.random.split(key, length))
@@ -76,7 +82,9 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
 def episode_metrics(tr: Transition, episode_return: jax.Array):
     """Episode statistics of a time-major rollout -> (running return [N] after it, metrics).
 
-    ``episode_return`` [N] is each env's undiscounted return so far in its current episode.
+    ``episode_return`` [N] is each env's undiscounted return so far in its current episode. Each
+    reward term is logged as its mean per step, ``reward/<term>`` (the terms sum to
+    ``env/reward_per_step``).
     """
 
     def ep_step(acc, x):
@@ -86,7 +94,8 @@ def episode_metrics(tr: Transition, episode_return: jax.Array):
 
     ep_return, finished = jax.lax.scan(ep_step, episode_return, (tr.reward, tr.done))
     n_done = jnp.sum(tr.done)
-    return ep_return, {
+    terms = {k: jnp.mean(v) for k, v in (tr.reward_terms or {}).items()}
+    return ep_return, terms | {
         "episode/return": jnp.sum(finished) / jnp.maximum(n_done, 1.0),
         "episode/count": n_done,
         "episode/success": jnp.sum(tr.success) / jnp.maximum(n_done, 1.0),

@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 from conftest import B, MAZE_NAMES, TEST_CONFIG
 
-from cdan_jax.env.cam import PROPRIO_SIZE, XY_SIZE, ContinualAntMaze, register
+from cdan_jax.env.cam import PROPRIO_SIZE, REWARD_PREFIX, REWARD_TERMS, XY_SIZE, ContinualAntMaze, register
 
-REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")
 LINE, CORNER1, SQUARE1 = (MAZE_NAMES.index(n) for n in ("line", "corner1", "square1"))
 XY = slice(PROPRIO_SIZE, PROPRIO_SIZE + XY_SIZE)  # torso xy (scaled) in the observation
 
@@ -45,6 +44,7 @@ def test_progress_reward_sign_and_terms(cam):
     dy = np_(s1.pipeline_state.qpos[4:6, 1] - s0.pipeline_state.qpos[4:6, 1])
     assert (np.abs(dy) > 1e-3).all() and (np.abs(prog[4:6]) < 2e-3).all(), (dy, prog[4:6])
     # the reward is exactly the sum of its logged terms, each term as documented
+    assert {k for k in m if k.startswith(REWARD_PREFIX)} == {REWARD_PREFIX + k for k in REWARD_TERMS}
     np.testing.assert_allclose(np_(s1.reward), sum(m[f"reward/{k}"] for k in REWARD_TERMS), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(m["reward/time"], -cfg.time_penalty)
     np.testing.assert_allclose(m["reward/ctrl"], -cfg.ctrl_cost * (action ** 2).sum(-1), rtol=1e-6)

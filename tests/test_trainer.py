@@ -29,6 +29,7 @@ from cdan_jax.algo import self_correction as sc_lib
 from cdan_jax.algo.self_correction import Replay, update_memory
 from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
+from cdan_jax.env.cam import REWARD_PREFIX, REWARD_TERMS
 from cdan_jax.env.mazes import MAZES_DIR
 from cdan_jax.run.results import continual_metrics
 
@@ -213,7 +214,7 @@ def test_one_compilation_for_every_stage_and_cdan_metrics(sc_run):
         assert np.isfinite(last[k]).all(), k
     assert float(last["sc/buffer_size"][0, -1]) == 16  # 4 inserts of 4 windows fill capacity 16
     # every env reward term is logged as reward/<term>, and the terms sum to the reward per step
-    terms = [f"reward/{t}" for t in ("progress", "time", "ctrl", "contact", "goal", "healthy")]
+    terms = [f"{REWARD_PREFIX}{t}" for t in REWARD_TERMS]
     for m in metrics:
         assert all(np.isfinite(m[k]).all() for k in terms), {k: m[k] for k in terms}
         np.testing.assert_allclose(sum(m[k] for k in terms), m["env/reward_per_step"], rtol=1e-5, atol=1e-6)

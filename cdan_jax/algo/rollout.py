@@ -9,9 +9,8 @@ import jax
 import jax.numpy as jnp
 
 from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
+from cdan_jax.env.cam import REWARD_PREFIX
 from cdan_jax.runfiles import MAZE_METRIC_PREFIX
-
-REWARD_PREFIX = "reward/"  # the env's reward terms in its metrics, logged under the same names
 
 
 @flax.struct.dataclass
@@ -71,7 +70,7 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
             reward=nxt.reward, done=nxt.done, truncation=nxt.info["truncation"],
             final_obs=nxt.info["final_obs"],
             success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
-            overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics["reward/progress"],
+            overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics[f"{REWARD_PREFIX}progress"],
             state_pred=state_pred, maze=state.info["maze_index"],
             reward_terms={k: v for k, v in nxt.metrics.items() if k.startswith(REWARD_PREFIX)})
         return nxt, tr

@@ -44,6 +44,8 @@ from cdan_jax.config import EnvConfig  # the env's settings live with the traine
 from cdan_jax.env.collide import analytic_sphere_box
 from cdan_jax.env.scene import PARK_Z, Scene, build_scene
 
+REWARD_PREFIX = "reward/"  # each reward term is in the step's metrics as reward/<term>
+REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")  # they sum to the reward
 PROPRIO_SIZE = 27  # qpos[2:] (13) + qvel (14): the standard Ant numbers MJX provides
 XY_SIZE = 2
 
@@ -350,7 +352,7 @@ class ContinualAntMaze(Env):
         info = dict(state.info)
         info.update(steps=steps, distance=distance, truncation=truncated.astype(jnp.float32),
                     final_obs=obs)
-        metrics = {f"reward/{k}": v for k, v in terms.items()}
+        metrics = {f"{REWARD_PREFIX}{k}": v for k, v in terms.items()}
         metrics.update(
             distance=distance,
             success=success.astype(jnp.float32),
@@ -451,7 +453,7 @@ class ContinualAntMaze(Env):
 
     def _zero_metrics(self) -> dict[str, jax.Array]:
         z = jnp.zeros(())
-        keys = [f"reward/{k}" for k in ("progress", "time", "ctrl", "contact", "goal", "healthy")]
+        keys = [f"{REWARD_PREFIX}{k}" for k in REWARD_TERMS]
         keys += ["distance", "success", "fell", "nan", "truncated", "x", "y", "wall/slot_overflow"]
         return {k: z for k in keys}
 

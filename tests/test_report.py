@@ -24,7 +24,8 @@ from cdan_jax.analysis import figures, report, rundir, video
 from cdan_jax.config import apply_preset
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.run.results import write_results
-from cdan_jax.runfiles import MAZE_METRIC_PREFIX, STEPS_PER_SECOND, nsd_matrix_markdown
+from cdan_jax.runfiles import (MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX, REWARD_TERMS, STEPS_PER_SECOND,
+                               nsd_matrix_markdown)
 
 REPO = Path(__file__).resolve().parents[1]
 MAZES = ("line", "corner1")
@@ -41,11 +42,17 @@ def maze_progress_of(iteration: int, maze: int) -> float:
     return 0.01 * iteration + maze
 
 
+def reward_term_of(iteration: int, term: int) -> float:
+    """The fake ``reward/<REWARD_TERMS[term]>`` at ``iteration``."""
+    return (term + 1) * 0.1 - 0.001 * iteration
+
+
 def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int = 5,
-              steps_per_second: bool = True, maze_metrics: bool = True) -> Path:
+              steps_per_second: bool = True, maze_metrics: bool = True, reward_terms: bool = True) -> Path:
     """A fake run directory with `stages` finished stages; without ``steps_per_second`` (or
-    ``maze_metrics``) its metrics.jsonl is that of a run written before steps/s (or the per-maze
-    curves) were logged there. A maze's curves are NaN before its stage, as the trainer logs them."""
+    ``maze_metrics``, ``reward_terms``) its metrics.jsonl is that of a run written before steps/s (or
+    the per-maze curves, the reward terms) were logged there. A maze's curves are NaN before its
+    stage, as the trainer logs them."""
     d.mkdir(parents=True)
     cur = d.parent / f"{d.name}.curriculum"
     cur.write_text("; test curriculum\n" + "".join(f"{mazes_lib.MAZES_DIR / n}.maze\n" for n in MAZES))
@@ -75,6 +82,10 @@ def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int
                         row[f"{MAZE_METRIC_PREFIX}{name}/progress_per_step"] = (
                             maze_progress_of(it, m) if m <= stage else float("nan"))
                         row[f"{MAZE_METRIC_PREFIX}{name}/success"] = 0.1 * m if m <= stage else float("nan")
+                if reward_terms:
+                    for j, term in enumerate(REWARD_TERMS):
+                        row[f"{REWARD_PREFIX}{term}"] = reward_term_of(it, j)
+                    row[REWARD_PER_STEP] = sum(reward_term_of(it, j) for j in range(len(REWARD_TERMS)))
                 fh.write(json.dumps(row) + "\n")  # NaN is written as NaN
     (d / "eval").mkdir()
     start = np.array([m.cell_center(m.start) for m in mazes])  # [n, 2]
@@ -110,6 +121,7 @@ def expected_figures(n_stages: int = 2) -> dict[str, tuple[int, int]]:
             "diversity.png": px(figures.DIVERSITY_FIGSIZE),
             "curves.png": px(figures.CURVES_FIGSIZE),
             "maze_curves.png": px(figures.MAZE_CURVES_FIGSIZE),
+            "reward_curves.png": px(figures.REWARD_CURVES_FIGSIZE),
             "nsd_matrix.png": px(figures.nsd_figsize(n_stages, n))}
     for i in range(n_stages):
         figs[f"trajectories_stage_{i + 1}.png"] = px(figures.traj_figsize(min(i, n - 1) + 1))
@@ -121,7 +133,7 @@ def test_figure_sizes_are_whole_pixels():
     assert px(figures.traj_figsize(7)) == (1400, 775)  # 4 columns, 2 rows
     assert px(figures.nsd_figsize(2, 2)) == (625, 250)
     for size in (figures.traj_figsize(5), figures.nsd_figsize(7, 7), figures.CURVES_FIGSIZE,
-                 figures.MAZE_CURVES_FIGSIZE):
+                 figures.MAZE_CURVES_FIGSIZE, figures.REWARD_CURVES_FIGSIZE):
         assert all(float(v * figures.DPI).is_integer() for v in size)
 
 
@@ -203,6 +215,32 @@ def test_maze_curves_draw_each_maze_from_its_stage_on(tmp_path, monkeypatch):
         expect = [maze_progress_of(it, m) if (it - 1) // 5 >= m else np.nan for it in range(1, 11)]
         np.testing.assert_allclose(y, expect)  # corner1 a gap (NaN) through stage 1
     assert len([ln for ln in ax.lines if ln.get_linestyle() == "--"]) == 1  # one stage boundary
+
+
+def test_reward_curves_draw_each_term_and_their_sum(tmp_path, monkeypatch):
+    d = write_run(tmp_path / "rewards", algo="baseline")
+    figs = _capture_figures(monkeypatch)
+    report.make_report(d)
+    axes = [a for a in figs["reward_curves.png"].axes if a.get_title()]
+    keys = [f"{REWARD_PREFIX}{t}" for t in REWARD_TERMS] + [REWARD_PER_STEP]
+    assert [a.get_title().rsplit("(", 1)[1].rstrip(")") for a in axes] == keys  # REWARD_TERMS' order, sum last
+    per_iteration = apply_preset("smoke").steps_per_iteration
+    for j, ax in enumerate(axes):
+        raw = [ln for ln in ax.lines if ln.get_linestyle() == "-"]  # 10 points: no moving mean
+        assert len(raw) == 1
+        np.testing.assert_array_equal(raw[0].get_xdata(), [it * per_iteration for it in range(1, 11)])
+        expect = [reward_term_of(it, j) if j < len(REWARD_TERMS) else
+                  sum(reward_term_of(it, k) for k in range(len(REWARD_TERMS))) for it in range(1, 11)]
+        np.testing.assert_allclose(np.asarray(raw[0].get_ydata(), float), expect)
+        assert len([ln for ln in ax.lines if ln.get_linestyle() == "--"]) == 1  # one stage boundary
+
+
+def test_a_run_without_reward_terms_says_so(tmp_path):
+    d = write_run(tmp_path / "norewards", reward_terms=False)
+    md = report.make_report(d).read_text()
+    assert not (d / "reward_curves.png").exists()
+    assert "the run predates the reward terms" in md
+    assert (d / "maze_curves.png").is_file()
 
 
 def test_a_run_without_maze_curves_says_so(tmp_path):

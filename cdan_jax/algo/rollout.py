@@ -9,8 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
-from cdan_jax.env.cam import REWARD_PREFIX
-from cdan_jax.runfiles import MAZE_METRIC_PREFIX
+from cdan_jax.runfiles import MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX
 
 
 @flax.struct.dataclass
@@ -101,7 +100,7 @@ def episode_metrics(tr: Transition, episode_return: jax.Array):
         "episode/fell": jnp.sum(tr.fell) / jnp.maximum(n_done, 1.0),
         "env/nan_steps": jnp.sum(tr.nan),
         "env/slot_overflow": jnp.mean(tr.overflow),
-        "env/reward_per_step": jnp.mean(tr.reward),
+        REWARD_PER_STEP: jnp.mean(tr.reward),
         "env/progress_per_step": jnp.mean(tr.progress),
     }
 

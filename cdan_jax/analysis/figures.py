@@ -4,6 +4,7 @@
   diversity.png     `plot_diversity`
   curves.png        `plot_curves`: metrics.jsonl against env steps, stage boundaries dashed
   maze_curves.png   `plot_maze_curves`: the per-maze training curves (maze/<name>/...), one line per maze
+  reward_curves.png `plot_reward_curves`: each env reward term (reward/<term>) per env step, and their sum
   nsd_matrix.png    `plot_nsd_matrix`
   table1.png        `plot_table1`
 
@@ -22,11 +23,12 @@ from cdan_jax.analysis.rundir import CELL_SIZE, RunData, Table1Data
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.env.distance import start_goal_distance
 from cdan_jax.paper import UNIT_M
-from cdan_jax.runfiles import EPISODE_KEYS, MAZE_METRIC_PREFIX, STEPS_PER_SECOND
+from cdan_jax.runfiles import (EPISODE_KEYS, MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX, REWARD_TERMS,
+                               STEPS_PER_SECOND)
 
 __all__ = ["DPI", "CURVES_FIGSIZE", "DIVERSITY_FIGSIZE", "TABLE1_FIGSIZE", "traj_figsize", "nsd_figsize",
            "MAZE_CURVES_FIGSIZE", "draw_maze", "plot_trajectories", "plot_diversity", "plot_curves",
-           "plot_maze_curves", "stage_boundaries",
+           "plot_maze_curves", "REWARD_CURVES_FIGSIZE", "plot_reward_curves", "stage_boundaries",
            "plot_nsd_matrix", "plot_table1"]
 
 DPI = 100
@@ -36,6 +38,7 @@ PANEL_IN = 3.5
 TITLE_IN = 0.75
 CURVES_FIGSIZE = (15.0, 8.0)
 MAZE_CURVES_FIGSIZE = (15.0, 4.5)
+REWARD_CURVES_FIGSIZE = (16.0, 7.5)
 DIVERSITY_FIGSIZE = (7.0, 7.0)
 TABLE1_FIGSIZE = (16.0, 6.0)
 CURVE_PANELS = (  # (metrics key(s), title, y-axis label); the first key present is drawn
@@ -345,6 +348,44 @@ def plot_maze_curves(run: RunData, out: Path) -> Path | None:
                  "stage boundaries)", fontsize=11)
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.12, top=0.85, wspace=0.18)
     return _save(fig, out / "maze_curves.png")
+
+
+def plot_reward_curves(run: RunData, out: Path) -> Path | None:
+    """reward_curves.png: the reward per env step split into the env's terms (``reward/<term>``,
+    mean over the iteration's batch and the seeds), one panel per term in REWARD_TERMS' order, then
+    their sum (``env/reward_per_step``). Each panel has its own y scale: the healthy bonus is ~1 per
+    step, progress a few hundredths. None for a run directory written before the terms were logged."""
+    rows = run.metrics
+    if not any(k.startswith(REWARD_PREFIX) for r in rows for k in r):
+        return None
+    panels = [(f"{REWARD_PREFIX}{t}", f"{t}") for t in REWARD_TERMS]
+    panels.append((REWARD_PER_STEP, "sum of the terms (the reward)"))
+    fig = _figure(REWARD_CURVES_FIGSIZE)
+    axes = fig.subplots(2, math.ceil(len(panels) / 2)).ravel()
+    bounds = stage_boundaries(rows)
+    for ax, (key, title) in zip(axes, panels):
+        ax.set_title(f"{title} ({key})", fontsize=9)
+        x, y = _series(rows, key)
+        if not np.isfinite(y).any():
+            ax.text(0.5, 0.5, "not in metrics.jsonl", ha="center", va="center", transform=ax.transAxes,
+                    fontsize=10, color="0.4")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
+        window = max(1, x.size // 50)
+        colour = "black" if key == REWARD_PER_STEP else "tab:green"
+        # as in plot_curves: the moving mean only where it differs from the per-iteration line
+        ax.plot(x, y, "-", color=colour, linewidth=0.8, alpha=0.45 if window > 1 else 1.0,
+                marker="." if x.size < 30 else None, label=key)
+        if window > 1:
+            ax.plot(x, _smooth(y, window), "-", color=colour, linewidth=1.8, label=f"moving mean over {window} points")
+        _style_curve_axes(ax, bounds, "per env step")
+    for ax in axes[len(panels):]:
+        ax.set_axis_off()
+    fig.suptitle(f"{run.algo}: the reward per env step by term, training envs (dashed lines: stage boundaries)",
+                 fontsize=11)
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.08, top=0.89, wspace=0.25, hspace=0.4)
+    return _save(fig, out / "reward_curves.png")
 
 
 # ---------------------------------------------------------------------------------- NSD matrix

@@ -21,6 +21,9 @@ with relative links:
   maze_curves.png            each maze's progress per step and episode success in training,
                              one line per maze (runs written before the per-maze metrics
                              were logged have none)
+  reward_curves.png          the training reward per env step split into the env's terms
+                             (reward/<term>) and their sum (runs written before the terms
+                             were logged have none)
   nsd_matrix.png             NSD[after stage i, maze] heat map in percent
   table1.png                 (--table1) % NSD per model with the seed spread, per-maze SD
   video_<maze>.gif           (--video) the final policy in each maze, MuJoCo offscreen
@@ -50,8 +53,8 @@ from typing import Sequence
 import numpy as np
 
 from cdan_jax import paper, runfiles
-from cdan_jax.analysis.figures import (plot_curves, plot_diversity, plot_maze_curves, plot_nsd_matrix, plot_table1,
-                                       plot_trajectories)
+from cdan_jax.analysis.figures import (plot_curves, plot_diversity, plot_maze_curves, plot_nsd_matrix,
+                                       plot_reward_curves, plot_table1, plot_trajectories)
 from cdan_jax.analysis.rundir import ReportError, RunData, Table1Data, load_run, load_table1, looks_like_table1
 from cdan_jax.analysis.video import make_videos
 
@@ -81,6 +84,7 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
     div_path, div_note = plot_diversity(run, out)
     curves_path, curve_notes = plot_curves(run, out)
     maze_curves_path = plot_maze_curves(run, out)
+    reward_curves_path = plot_reward_curves(run, out)
     nsd_path = plot_nsd_matrix(run, out)
     stage, ev = run.final
     n = len(run.maze_names)
@@ -127,6 +131,11 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
               "episodes that ended (mean over seeds); a maze is absent before its stage.", ""]
     lines += ([_img(maze_curves_path, out, "training curves per maze"), ""] if maze_curves_path else
               ["Not in metrics.jsonl (the run predates the per-maze metrics, `maze/<name>/...`).", ""])
+    lines += ["### Reward terms", "",
+              "The training envs' reward per env step split into the env's terms (`reward/<term>`, mean over "
+              "the iteration's batch and the seeds; each panel on its own scale), and their sum.", ""]
+    lines += ([_img(reward_curves_path, out, "reward terms"), ""] if reward_curves_path else
+              ["Not in metrics.jsonl (the run predates the reward terms, `reward/<term>`).", ""])
     if video:
         said: list[str] = []
         vids = make_videos(run, out, log=lambda m: (said.append(m), log(m)))

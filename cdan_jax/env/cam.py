@@ -43,9 +43,9 @@ from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.config import EnvConfig  # the env's settings live with the trainer's (one source)
 from cdan_jax.env.collide import analytic_sphere_box
 from cdan_jax.env.scene import PARK_Z, Scene, build_scene
-
-REWARD_PREFIX = "reward/"  # each reward term is in the step's metrics as reward/<term>
-REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")  # they sum to the reward
+# each reward term is in the step's metrics as reward/<term>; they sum to the reward. The names live
+# with the other metrics keys, so the report reads them without importing the env
+from cdan_jax.runfiles import REWARD_PREFIX, REWARD_TERMS
 PROPRIO_SIZE = 27  # qpos[2:] (13) + qvel (14): the standard Ant numbers MJX provides
 XY_SIZE = 2
 

@@ -41,6 +41,10 @@ def fake_run(d: Path, seeds, algo="de", stages=STAGES, **changes) -> Path:
         arrays = stage_eval(seeds, i)
         np.savez_compressed(d / "eval" / f"stage_{i}.npz", **arrays)
         evals.append({k: arrays[k] for k in KEYS})
+    # as the loop writes it: trajectories per seed, the maze names and the open room once
+    traj = stage_eval(seeds, 99)["trajectories"]
+    np.savez_compressed(d / "eval" / "diversity.npz", trajectories=traj, labels=np.array(MAZES),
+                        room=np.array(MAZES[0]))
     write_results(d, MAZES, evals, cfg)
     return d
 
@@ -53,9 +57,9 @@ def test_merged_run_equals_one_run_of_all_seeds(tmp_path):
     want = json.loads((whole / "results.json").read_text())
     assert res == want == json.loads((tmp_path / "merged" / "results.json").read_text())
     assert res["seeds"] == [0, 1, 2] and res["average_nsd_percent_ci95"] is not None
-    for i in range(1, STAGES + 1):  # every array, seed axis in the order given
-        with np.load(tmp_path / "merged" / "eval" / f"stage_{i}.npz") as z, \
-                np.load(whole / "eval" / f"stage_{i}.npz") as w:
+    for name in [f"stage_{i}.npz" for i in range(1, STAGES + 1)] + ["diversity.npz"]:
+        # every array, seed axis in the order given; the maze names (mazes, labels) kept once
+        with np.load(tmp_path / "merged" / "eval" / name) as z, np.load(whole / "eval" / name) as w:
             assert sorted(z.files) == sorted(w.files)
             for k in w.files:
                 np.testing.assert_array_equal(z[k], w[k])

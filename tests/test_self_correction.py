@@ -54,8 +54,9 @@ def test_update_memory_replaces_beaten_windows_then_inserts_fresh_ones(rule, rep
     assert float(m["sc/replaced"]) == sum(replaced)
     assert float(m["sc/rate"]) == pytest.approx(1 / 3)
     assert float(m["sc/buffer_size"]) == 6
-    assert float(m["sc/new_return"]) == pytest.approx(np.mean([103, 101, 104, 102]))
-    assert float(m["sc/stored_return"]) == pytest.approx(np.mean([3, 1, 4, 2]))
+    # the returns over the valid replays only (the last row is invalid)
+    assert float(m["sc/new_return"]) == pytest.approx(np.mean([103, 101, 104]))
+    assert float(m["sc/stored_return"]) == pytest.approx(np.mean([3, 1, 4]))
 
 
 def test_memory_replacement_is_reexported_by_the_trainer():

@@ -134,6 +134,11 @@ def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rul
     return replace
 
 
+def _valid_mean(x: jax.Array, valid: jax.Array) -> jax.Array:
+    """Mean of ``x`` [R] over the rows where ``valid`` [R]; 0 where none is."""
+    return jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
+
+
 def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buffer_lib.Window,
                   replayed_done: jax.Array, better: jax.Array, fresh: buffer_lib.Window, rule: str,
                   *, eviction: str, key: jax.Array | None = None):
@@ -157,6 +162,7 @@ def update_memory(buffer: buffer_lib.WindowBuffer, replay: Replay, replayed: buf
         "sc/rate": jnp.sum(better) / jnp.maximum(jnp.sum(replay.valid), 1),
         "sc/replaced": jnp.sum(replaced).astype(jnp.float32),
         "sc/buffer_size": buffer.size.astype(jnp.float32),
-        "sc/new_return": jnp.mean(replayed.discounted_return),
-        "sc/stored_return": jnp.mean(replay.stored.discounted_return),
+        # over the valid replays only, as sc/rate (none while the memory is empty: then 0)
+        "sc/new_return": _valid_mean(replayed.discounted_return, replay.valid),
+        "sc/stored_return": _valid_mean(replay.stored.discounted_return, replay.valid),
     }

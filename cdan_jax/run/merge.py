@@ -32,8 +32,9 @@ from cdan_jax.run.results import SAMPLED_RESULT_KEYS, STAGE_RESULT_KEYS, write_r
 # the config fields allowed to differ between the runs of one merged model (stall_timeout_s only says
 # when a run gives up, never what it computes)
 PER_RUN_FIELDS = ("seeds", "run_dir", "stall_timeout_s")
-# per-stage arrays that are not per seed
-SHARED_ARRAYS = ("mazes",)
+# the eval files' arrays that are not per seed: the maze names of eval/stage_<i>.npz (mazes) and of
+# eval/diversity.npz (labels); 0-d arrays (diversity.npz's room) are shared too
+SHARED_ARRAYS = ("mazes", "labels")
 
 
 def _stage_files(run_dir: Path) -> list[Path]:

@@ -69,7 +69,7 @@ def test_make_windows_cuts_mask_and_return_at_the_first_episode_end():
     final_obs = jnp.arange(N * L * O, dtype=jnp.float32).reshape(N, L, O)
     tr = Transition(obs=z(O), action=z(1) + 7, log_prob=z(), value=z(), reward=jnp.ones((N, L)),
                     done=jnp.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]), truncation=z(), final_obs=final_obs,
-                    success=z(), fell=z(), nan=z(), overflow=z(), progress=z(), state_pred=z(S) + 3)
+                    success=z(), fell=z(), nan=z(), overflow=z(), state_pred=z(S) + 3)
     starts = dict(qpos=jnp.ones((N, 4)), qvel=jnp.ones((N, 3)), maze_index=jnp.array([1, 0]),
                   context=jnp.ones((N, 2)), step_count=jnp.array([5, 6]), qacc_warmstart=jnp.ones((N, 3)))
     w = make_windows(starts, tr, S, gamma, jnp.array([10, 11]))

@@ -180,7 +180,8 @@ def test_maze_metrics_by_hand():
     success = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
     z = jnp.zeros((2, 3))
     tr = Transition(obs=z, action=z, log_prob=z, value=z, reward=z, done=done, truncation=z, final_obs=z,
-                    success=success, fell=z, nan=z, overflow=z, progress=progress, maze=maze)
+                    success=success, fell=z, nan=z, overflow=z, maze=maze,
+                    reward_terms={"reward/progress": progress})
     m = jax.device_get(rollout_lib.maze_metrics(tr, ["line", "corner1", "maze2"]))
     assert m["maze/line/progress_per_step"] == pytest.approx((1 + 2 + 3 + 4 + 5) / 5)
     assert m["maze/line/success"] == pytest.approx(1 / 2)  # 2 episodes ended in line, 1 by success

@@ -11,6 +11,8 @@ import jax.numpy as jnp
 from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
 from cdan_jax.runfiles import MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX
 
+PROGRESS_KEY = f"{REWARD_PREFIX}progress"
+
 
 @flax.struct.dataclass
 class Transition:
@@ -33,12 +35,17 @@ class Transition:
     fell: jax.Array  # [L, N]
     nan: jax.Array  # [L, N]
     overflow: jax.Array  # [L, N] wall-slot overflow
-    progress: jax.Array  # [L, N] progress reward
     state_pred: Optional[jax.Array] = None  # [L, N, S] the state head's prediction (None: no head)
     maze: Optional[jax.Array] = None  # [L, N] int32, the maze each env was in when it acted
     # {term: [L, N]} the env's reward terms (``reward/<term>`` of its metrics); they sum to ``reward``.
-    # Logged only (`episode_metrics`), never stored in the memory (`make_windows` picks its fields)
+    # Logged only (`episode_metrics`, `maze_metrics`), never stored in the memory (`make_windows`
+    # picks its fields)
     reward_terms: Optional[dict] = None
+
+    @property
+    def progress(self) -> jax.Array:
+        """[L, N] the progress reward term (``reward/progress``)."""
+        return self.reward_terms[PROGRESS_KEY]
 
     def envs(self, index) -> "Transition":
         """The envs ``index`` (a slice or an index array) of a time-major rollout."""
@@ -69,8 +76,7 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
             reward=nxt.reward, done=nxt.done, truncation=nxt.info["truncation"],
             final_obs=nxt.info["final_obs"],
             success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
-            overflow=nxt.metrics["wall/slot_overflow"], progress=nxt.metrics[f"{REWARD_PREFIX}progress"],
-            state_pred=state_pred, maze=state.info["maze_index"],
+            overflow=nxt.metrics["wall/slot_overflow"], state_pred=state_pred, maze=state.info["maze_index"],
             reward_terms={k: v for k, v in nxt.metrics.items() if k.startswith(REWARD_PREFIX)})
         return nxt, tr
 

@@ -313,7 +313,7 @@ class Trainer:
                       step_count=jnp.int32(0), qacc_warmstart=z(nv))
         steps = Transition(obs=z((L, O)), action=z((L, A)), final_obs=z((L, O)), state_pred=z((L, S)),
                            **{f: z(L) for f in ("log_prob", "value", "reward", "done", "truncation", "success",
-                                                "fell", "nan", "overflow", "progress")})
+                                                "fell", "nan", "overflow")})
         return sc_lib.make_windows(starts, steps, S, self.config.gamma, jnp.int32(0))
 
     def _init_one(self, seed) -> TrainState:

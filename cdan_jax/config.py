@@ -108,8 +108,9 @@ class EnvConfig:
     progress_scale: float = _field(33.0, "reward per metre of geodesic progress (authors: 66 per 2 m unit = 33)")
     time_penalty: float = _field(0.0033, "eta, per-step time penalty")
     ctrl_cost: float = _field(0.5, "weight of |a|^2")
-    contact_cost: float = _field(0.0, "weight of the clipped external contact forces (> 0 is slower: "
-                                      "it runs mjx.rne_postconstraint)")
+    # 0, not the authors' nominal 5e-4: with mujoco-py 2.x their cfrc_ext read all zeros (openai/gym#1541)
+    contact_cost: float = _field(0.0, "weight of the clipped external contact forces, sum(clip(cfrc_ext, -1, 1)^2) "
+                                      "(the authors' code: 5e-4; > 0 is slower: it runs mjx.rne_postconstraint)")
     goal_bonus: float = _field(1.0, "reward on reaching the goal cell")
     # above the authors' 0: with their reward every step costs more than it earns, so PPO learns to fall
     healthy_reward: float = _field(1.0, "reward per step while the torso height is in the healthy range "
@@ -147,7 +148,7 @@ class EnvConfig:
 # EnvConfig fields that a training run sets by a flat flag or --set name (--episode-length,
 # --set healthy_reward=0); the env's other settings are set in code (TrainConfig(env=EnvConfig(...)))
 ENV_FLAGS = ("wall_mode", "wall_collider", "episode_length", "context_random_size", "wall_rays", "progress_scale",
-             "time_penalty", "ctrl_cost", "goal_bonus", "healthy_reward")
+             "time_penalty", "ctrl_cost", "contact_cost", "goal_bonus", "healthy_reward")
 
 
 # ---------------------------------------------------------------------- the run's settings

@@ -56,6 +56,33 @@ def test_progress_reward_sign_and_terms(cam):
     np.testing.assert_allclose(np_(s1.info["distance"]), np_(s1.metrics["distance"]))
 
 
+def test_contact_term_matches_mujoco(cam):
+    """`--contact-cost w` (the authors' 5e-4): ``-w * sum(clip(cfrc_ext, -1, 1)^2)`` read from MJX's
+    rne_postconstraint, as the step computes it, against MuJoCo C's own cfrc_ext on a settled ant."""
+    import dataclasses
+    import types
+
+    import mujoco
+    from mujoco import mjx
+
+    env = cam.env
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = cam.init_qpos
+    d.qpos[:2] = cam.start_xy[0]
+    for _ in range(200):  # let the ant settle onto its feet: contacts with the floor
+        mujoco.mj_step(m, d)
+    mujoco.mj_rnePostConstraint(m, d)
+    assert d.ncon > 0
+    want = -5e-4 * np.sum(np.clip(d.cfrc_ext, -1.0, 1.0) ** 2)
+    weighted = types.SimpleNamespace(config=dataclasses.replace(env.config, contact_cost=5e-4))
+    term = jax.jit(lambda dx: ContinualAntMaze._contact_term(
+        weighted, mjx.rne_postconstraint(env.mjx_model, mjx.forward(env.mjx_model, dx))))
+    got = float(term(mjx.put_data(m, d)))
+    assert want < -1e-3 and got == pytest.approx(want, rel=1e-3)
+    assert float(ContinualAntMaze._contact_term(env, mjx.put_data(m, d))) == 0.0  # the default weight 0
+
+
 # ----------------------------------------------------------------------------- episode ends
 def test_goal_ends_episode_with_success_and_auto_resets(cam):
     """A torso inside the goal cell ends the episode: success 1, goal bonus, not truncated."""

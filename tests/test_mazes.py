@@ -185,6 +185,22 @@ def test_lookup_in_the_env_field_table_with_traced_maze_id(curriculum):
     np.testing.assert_allclose(np.asarray(got), [2.0 * u for u in TABLE1_UNITS], atol=1e-4)
 
 
+@pytest.mark.parametrize("spc", [5, 15])
+def test_start_distance_is_the_env_field_at_the_start(curriculum, spc):
+    """NSD divides by `start_distance`, and the end distance is read from the env's field: both from
+    the same field settings, so an ant that stays at its start scores NSD 0. The euclidean field's
+    start-cell value depends on the samples per cell (the grid field's does not)."""
+    import dataclasses
+
+    from cdan_jax.env.cam import EnvConfig, build_maze_tables
+
+    cfg = dataclasses.replace(EnvConfig(), distance_metric="euclidean", samples_per_cell=spc)
+    tables = build_maze_tables(curriculum, cfg)
+    at_start = jax.vmap(lookup_distance, in_axes=(0, None, 0))(
+        jnp.asarray(tables.field), jnp.float32(tables.field_spacing), jnp.asarray(tables.start_xy)[:, None, :])
+    np.testing.assert_allclose(np.asarray(tables.start_distance), np.asarray(at_start)[:, 0], rtol=1e-5)
+
+
 # ---------------------------------------------------------------------------- walls
 
 
@@ -357,3 +373,15 @@ def test_cli_show_png(tmp_path, capsys):
     img = matplotlib.image.imread(out)
     assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200
     assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_cli_show_caps_a_big_maze(tmp_path, capsys):
+    """A maze over 300 cells long: the coarsest field (3 samples per cell) and a capped image."""
+    import matplotlib.image
+
+    big = tmp_path / "long.maze"
+    big.write_text("#" * 305 + "\n#S" + "." * 301 + "G#\n" + "#" * 305 + "\n")
+    out = tmp_path / "long.png"
+    assert maze_cli.main(["show", str(big), "--out", str(out)]) == 0
+    assert "image capped at" in capsys.readouterr().out
+    assert max(matplotlib.image.imread(out).shape[:2]) <= maze_cli.SHOW_MAX_PX

@@ -16,7 +16,8 @@ Reward (paper section 4.1, ``r = d(p_t, g) - d(p_t+1, g) - eta``; the defaults
 are the authors' code, ZhuFengdaaa/gym ``maze`` envs): ``progress_scale * (d_prev - d) - time_penalty
 - ctrl_cost * |a|^2 - contact_cost * sum(clip(cfrc_ext)^2) + goal_bonus *
 success + healthy_reward * (not fallen)`` (``healthy_reward``: 1 by default, gym's and brax's
-ant bonus; 0 in the authors' reward). Each term is in ``metrics['reward/<term>']``. The
+ant bonus; 0 in the authors' reward. ``contact_cost``: 0 by default, 5e-4 in the authors' code,
+whose mujoco-py 2.x left ``cfrc_ext`` at zero, openai/gym#1541). Each term is in ``metrics['reward/<term>']``. The
 settings are `cdan_jax.config.EnvConfig`.
 
 Episode end: ``terminated`` on goal (torso inside the goal cell), fall (torso
@@ -93,7 +94,9 @@ def build_maze_tables(maze_list: Sequence[mazes_lib.Maze], cfg: EnvConfig) -> Ma
         g = m.cell_center(m.goal, cfg.cell_size)
         goal_lo.append(g - cfg.cell_size / 2)
         goal_hi.append(g + cfg.cell_size / 2)
-        start_d.append(distance_lib.start_goal_distance(m, cfg.cell_size, cfg.distance_metric))
+        # from the env's own field settings: NSD divides the distance the env reads at the end by this
+        start_d.append(distance_lib.start_goal_distance(m, cfg.cell_size, cfg.distance_metric,
+                                                        cfg.samples_per_cell))
     return MazeTables(
         names=tuple(m.name for m in maze_list),
         box_centre=centre,

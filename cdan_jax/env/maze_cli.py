@@ -61,8 +61,9 @@ def _cmd_show(args) -> int:
     if not out.parent.is_dir():
         raise MazeError(f"--out {out}: no such directory {out.parent}")
     cell = args.cell_size
-    # big mazes: fewer distance samples per cell and a capped figure, so the PNG stays openable
-    spc = 9 if max(maze.rows, maze.cols) <= 60 else 3 if max(maze.rows, maze.cols) <= 300 else 1
+    # big mazes: the fewest distance samples per cell (3, the field's minimum) and a capped figure, so
+    # the PNG stays openable
+    spc = 9 if max(maze.rows, maze.cols) <= 60 else 3
     field = distance_field(maze, cell_size=cell, samples_per_cell=spc, metric=args.metric)
     d = float(field.values[_cell_sample(maze, maze.start, spc)])
     H, W = field.values.shape

@@ -3,7 +3,7 @@ files, the Table 1 driver) and the readers (cdan_jax/analysis/): the metrics.jso
 that both sides name, and the one formatter of each text table (results.md, table1.md, report.md
 and the console's stage-end line).
 
-Table numbers come in as fractions (NSD 1.0 = reached the goal) and are shown in percent; SD is in
+Table numbers come in as fractions (NSD 1.0 = at the goal cell's centre) and are shown in percent; SD is in
 Table 1's 2 m units. A value that is missing or undefined (NaN, None) is shown as ``-``.
 Stages count from 1, as everywhere a user sees them.
 """

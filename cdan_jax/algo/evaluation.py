@@ -44,7 +44,9 @@ def shortened_distance(start_distance, end_distance):
 
 
 def normalized_shortened_distance(start_distance, end_distance):
-    """SD / d(p_0, g): the paper's per-episode NSD term, a fraction (1 = reached the goal).
+    """SD / d(p_0, g): the paper's per-episode NSD term, a fraction (1 = at the goal cell's centre;
+    a success ends on entering the goal cell, half a cell short of it, so it scores 0.85-0.94:
+    README, "NSD tops out under 100%").
 
     Negative when the episode ended farther from the goal than it started. The start
     distance must be positive (a maze's start is never its goal).

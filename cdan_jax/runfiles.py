@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS",
-           "MAZE_METRIC_PREFIX", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
+           "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
            "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
 
 # One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
@@ -79,6 +79,15 @@ EPISODE_KEYS = ("episode/return", "episode/success", "episode/fell")
 # per-maze training curves, `maze/<name>/progress_per_step` and `maze/<name>/success`: NaN for a
 # maze without steps (or ended episodes) in an iteration, averaged over the seeds that have one
 MAZE_METRIC_PREFIX = "maze/"
+
+
+def maze_curve_names(names: Sequence[str]) -> list[str]:
+    """The ``<name>`` of each curriculum entry's ``maze/<name>/...`` curves: the maze's name, or
+    ``<name>_<k>`` (k = its 1-based stage) for a maze the curriculum lists more than once."""
+    names = list(names)
+    return [f"{n}_{k + 1}" if names.count(n) > 1 else n for k, n in enumerate(names)]
+
+
 # the env's reward terms (cdan_jax.env.cam), each in the step's metrics and in metrics.jsonl (mean per
 # env step over the iteration's batch) as reward/<term>; they sum to the reward (env/reward_per_step)
 REWARD_PREFIX = "reward/"

@@ -12,7 +12,7 @@ import pytest
 
 from cdan_jax import paper
 from cdan_jax.run.results import ZERO_SHOT_NOTE, write_results
-from cdan_jax.runfiles import metrics_path, parse_metrics_rows, read_metrics_text
+from cdan_jax.runfiles import maze_curve_names, metrics_path, parse_metrics_rows, read_metrics_text
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
 NAMES = ("line", "corner1", "corner2")
@@ -247,3 +247,8 @@ def test_results_forgetting_per_maze_per_seed(tmp_path):
     assert res["forgetting_per_maze_ci95"]["corner1"] == pytest.approx(190.59, abs=0.01)
     md = (tmp_path / "results.md").read_text().splitlines()
     assert "Forgetting per maze, mean of each seed's own ± 95% interval (%): line 40.0 ± 0.0, corner1 -5.0 ± 190.6." in md
+
+
+def test_maze_curve_names_number_a_repeated_maze_by_its_stage():
+    assert maze_curve_names(["line", "corner1", "maze2"]) == ["line", "corner1", "maze2"]
+    assert maze_curve_names(["line", "corner1", "line"]) == ["line_1", "corner1", "line_3"]

@@ -34,6 +34,15 @@ def test_last_and_stage_windows_by_hand(tmp_path):
     assert behaviour(run, stage=1, last=5)[3] == pytest.approx(12.0)  # line's progress in stage 1
 
 
+def test_a_maze_listed_twice_reads_its_stage_curve(tmp_path):
+    d = tmp_path / "twice"
+    d.mkdir()
+    rows = [{"stage": stage, "maze": "line", f"maze/line_{stage}/progress_per_step": float(stage)}
+            for stage in (1, 2) for _ in range(3)]  # the curriculum line, line: curves line_1, line_2
+    (d / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    assert [behaviour(d, stage=s, last=3)[3] for s in (1, 2)] == [1.0, 2.0]
+
+
 def test_cli_prints_each_run_and_the_row_mean(tmp_path, capsys):
     a, b = _run(tmp_path, "a"), _run(tmp_path, "b")
     main([f"x={a},{b}", "--stage", "1", "--last", "1"])

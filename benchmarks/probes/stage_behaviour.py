@@ -46,6 +46,9 @@ def stage_rows(run: Path, stage: int) -> list[dict]:
 def behaviour(run: Path, stage: int, last: int) -> list[float]:
     rows = stage_rows(run, stage)
     maze = rows[0].get("maze", "")
+    # a maze the curriculum lists twice has its curves under <name>_<stage> (runfiles.maze_curve_names)
+    if not any(f"maze/{maze}/progress_per_step" in r for r in rows):
+        maze = f"{maze}_{stage}"
     out = []
     for _, key, window in COLUMNS:
         use = rows[-last:] if window == "last" else rows

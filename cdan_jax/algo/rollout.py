@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from cdan_jax.agent.networks import Networks, gaussian_log_prob, sample_action
-from cdan_jax.runfiles import MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX
+from cdan_jax.runfiles import MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX, maze_curve_names
 
 PROGRESS_KEY = f"{REWARD_PREFIX}progress"
 
@@ -120,10 +120,8 @@ def maze_metrics(tr: Transition, names) -> dict:
     The batch-wide ``env/progress_per_step`` averages the stage's mazes; these show which one
     learns, e.g. a maze that stays flat at its own stage while the others improve.
     """
-    out, names = {}, list(names)
-    for k, name in enumerate(names):
-        if names.count(name) > 1:  # a curriculum may list a maze twice: keep one curve per entry
-            name = f"{name}_{k + 1}"
+    out = {}
+    for k, name in enumerate(maze_curve_names(names)):  # a maze listed twice keeps one curve per entry
         here = (tr.maze == k).astype(jnp.float32)
         n, ended = jnp.sum(here), jnp.sum(here * tr.done)
         progress = jnp.sum(here * tr.progress) / jnp.maximum(n, 1.0)

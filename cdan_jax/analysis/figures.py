@@ -24,7 +24,7 @@ from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.env.distance import start_goal_distance
 from cdan_jax.paper import UNIT_M
 from cdan_jax.runfiles import (EPISODE_KEYS, MAZE_METRIC_PREFIX, REWARD_PER_STEP, REWARD_PREFIX, REWARD_TERMS,
-                               STEPS_PER_SECOND)
+                               STEPS_PER_SECOND, maze_curve_names)
 
 __all__ = ["DPI", "CURVES_FIGSIZE", "DIVERSITY_FIGSIZE", "TABLE1_FIGSIZE", "traj_figsize", "nsd_figsize",
            "MAZE_CURVES_FIGSIZE", "draw_maze", "plot_trajectories", "plot_diversity", "plot_curves",
@@ -331,7 +331,7 @@ def plot_maze_curves(run: RunData, out: Path) -> Path | None:
     colours = [f"C{i % 10}" for i in range(len(run.maze_names))]
     for ax, (metric, title, ylabel) in zip(axes, MAZE_CURVE_PANELS):
         ax.set_title(title, fontsize=10)
-        for name, colour in zip(run.maze_names, colours):
+        for name, colour in zip(maze_curve_names(run.maze_names), colours):
             x, y = _series(rows, f"{MAZE_METRIC_PREFIX}{name}/{metric}")
             if not np.isfinite(y).any():
                 continue

@@ -19,8 +19,9 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS",
-           "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP", "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt",
-           "nsd_matrix_markdown", "sd_row_markdown", "named_percents"]
+           "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
+           "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "nsd_matrix_markdown",
+           "sd_row_markdown", "named_percents"]
 
 # One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
 # it gzipped (METRICS_FILE + ".gz", a tenth of the size: the working tree a GPU call sends is capped),
@@ -93,6 +94,7 @@ def maze_curve_names(names: Sequence[str]) -> list[str]:
 REWARD_PREFIX = "reward/"
 REWARD_TERMS = ("progress", "time", "ctrl", "contact", "goal", "healthy")
 REWARD_PER_STEP = "env/reward_per_step"
+
 # env steps per second of wall-clock time (all seeds) over one compiled call, in the row of the call's
 # last iteration (its iterations share one timing). Run directories written before it have none.
 STEPS_PER_SECOND = "train/steps_per_second"

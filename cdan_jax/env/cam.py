@@ -17,8 +17,8 @@ are the authors' code, ZhuFengdaaa/gym ``maze`` envs): ``progress_scale * (d_pre
 - ctrl_cost * |a|^2 - contact_cost * sum(clip(cfrc_ext)^2) + goal_bonus *
 success + healthy_reward * (not fallen)`` (``healthy_reward``: 1 by default, gym's and brax's
 ant bonus; 0 in the authors' reward. ``contact_cost``: 0 by default, 5e-4 in the authors' code,
-whose mujoco-py 2.x left ``cfrc_ext`` at zero, openai/gym#1541). Each term is in ``metrics['reward/<term>']``. The
-settings are `cdan_jax.config.EnvConfig`.
+whose mujoco-py 2.x left ``cfrc_ext`` at zero, openai/gym#1541). Each term is in
+``metrics['reward/<term>']``. The settings are `cdan_jax.config.EnvConfig`.
 
 Episode end: ``terminated`` on goal (torso inside the goal cell), fall (torso
 height outside ``healthy_z_range``) or a NaN in the physics state (the step is

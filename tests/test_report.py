@@ -235,19 +235,15 @@ def test_reward_curves_draw_each_term_and_their_sum(tmp_path, monkeypatch):
         assert len([ln for ln in ax.lines if ln.get_linestyle() == "--"]) == 1  # one stage boundary
 
 
-def test_a_run_without_reward_terms_says_so(tmp_path):
-    d = write_run(tmp_path / "norewards", reward_terms=False)
+@pytest.mark.parametrize("missing, png, says", [
+    ("maze_metrics", "maze_curves.png", "the run predates the per-maze metrics"),
+    ("reward_terms", "reward_curves.png", "the run predates the reward terms")])
+def test_a_run_without_a_curve_family_says_so(tmp_path, missing, png, says):
+    """Run directories written before the per-maze curves (or the reward terms) were logged."""
+    d = write_run(tmp_path / "old", **{missing: False})
     md = report.make_report(d).read_text()
-    assert not (d / "reward_curves.png").exists()
-    assert "the run predates the reward terms" in md
-    assert (d / "maze_curves.png").is_file()
-
-
-def test_a_run_without_maze_curves_says_so(tmp_path):
-    d = write_run(tmp_path / "nomaze", maze_metrics=False)
-    md = report.make_report(d).read_text()
-    assert not (d / "maze_curves.png").exists()
-    assert "the run predates the per-maze metrics" in md
+    assert not (d / png).exists()
+    assert says in md
     assert (d / "curves.png").is_file()
 
 

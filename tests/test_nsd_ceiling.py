@@ -4,7 +4,7 @@ import numpy as np
 
 from benchmarks.probes.nsd_ceiling import eval_files, success_nsd
 from cdan_jax.env import mazes as mazes_lib
-from cdan_jax.env.cam import EnvConfig
+from cdan_jax.env.cam import EnvConfig, build_maze_tables
 
 
 def test_success_nsd_by_hand(tmp_path):
@@ -24,6 +24,6 @@ def test_success_nsd_by_hand(tmp_path):
     (merged / "merged_from.json").write_text("[]")
     files = eval_files([str(tmp_path / "*" / "eval" / "stage_*.npz")])
     assert files == [run / "eval" / "stage_1.npz"]  # a merged run's episodes are its sources'
-    got = success_nsd(files, [line, corner1], EnvConfig())
+    got = success_nsd(files, build_maze_tables([line, corner1], EnvConfig()))
     np.testing.assert_allclose(got["line"], [1.0, 1 - 1.99 / 16], atol=1e-4)
     assert got["corner1"] == []

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from cdan_jax.env import mazes as mazes_lib
-from cdan_jax.env.cam import EnvConfig, build_maze_tables
+from cdan_jax.env.cam import EnvConfig, MazeTables, build_maze_tables
 from cdan_jax.env.distance import lookup_distance
 
 REPO = Path(__file__).resolve().parents[2]
@@ -48,9 +48,9 @@ def eval_files(patterns) -> list[Path]:
     return sorted(out)
 
 
-def success_nsd(files, maze_list, cfg: EnvConfig) -> dict[str, list[float]]:
-    """{maze: [NSD of each evaluation episode that ended in the goal cell]} over ``files``."""
-    tables = build_maze_tables(maze_list, cfg)
+def success_nsd(files, tables: MazeTables) -> dict[str, list[float]]:
+    """{maze: [NSD of each evaluation episode that ended in the goal cell]} over ``files``, for the
+    mazes of ``tables`` (`build_maze_tables`: the goal cells, the fields and the start distances)."""
     index = {name: i for i, name in enumerate(tables.names)}
     got: dict[str, list[float]] = {name: [] for name in tables.names}
     for f in files:
@@ -74,10 +74,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the JSON here (default: print it)")
     args = p.parse_args(argv)
     cfg = EnvConfig()
-    maze_list = mazes_lib.load_curriculum()
-    tables = build_maze_tables(maze_list, cfg)
+    tables = build_maze_tables(mazes_lib.load_curriculum(), cfg)
     files = eval_files(args.runs)
-    got = success_nsd(files, maze_list, cfg)
+    got = success_nsd(files, tables)
     rows = {}
     for i, name in enumerate(tables.names):
         v = np.asarray(got[name])

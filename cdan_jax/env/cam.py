@@ -94,9 +94,8 @@ def build_maze_tables(maze_list: Sequence[mazes_lib.Maze], cfg: EnvConfig) -> Ma
         g = m.cell_center(m.goal, cfg.cell_size)
         goal_lo.append(g - cfg.cell_size / 2)
         goal_hi.append(g + cfg.cell_size / 2)
-        # from the env's own field settings: NSD divides the distance the env reads at the end by this
-        start_d.append(distance_lib.start_goal_distance(m, cfg.cell_size, cfg.distance_metric,
-                                                        cfg.samples_per_cell))
+        # from the env's own field: NSD divides the distance the env reads at the end by this
+        start_d.append(f.at_cell(m, m.start))
     return MazeTables(
         names=tuple(m.name for m in maze_list),
         box_centre=centre,

@@ -61,6 +61,10 @@ class DistanceField:
     def shape(self) -> tuple[int, int]:
         return tuple(self.values.shape)
 
+    def at_cell(self, maze: Maze, rc: tuple[int, int]) -> float:
+        """Metres at the sample in the centre of cell ``rc`` of ``maze``, the maze this field is of."""
+        return float(self.values[_cell_sample(maze, rc, self.values.shape[0] // maze.rows)])
+
 
 def _fine_free(maze: Maze, spc: int) -> np.ndarray:
     """bool ``[H, W]`` free mask of the fine grid, bottom-up (row i=0 is y=0)."""
@@ -279,6 +283,5 @@ def lookup_distance(values, spacing, xy) -> "jax.Array":
 def start_goal_distance(maze: Maze, cell_size: float = 4.0, metric: str = "grid",
                         samples_per_cell: int = 9) -> float:
     """Start-to-goal distance in metres, read from the field at the start cell's centre sample."""
-    spc = _check_spc(samples_per_cell)
-    field = distance_field(maze, cell_size=cell_size, samples_per_cell=spc, metric=metric)
-    return float(field.values[_cell_sample(maze, maze.start, spc)])
+    return distance_field(maze, cell_size=cell_size, samples_per_cell=samples_per_cell,
+                          metric=metric).at_cell(maze, maze.start)

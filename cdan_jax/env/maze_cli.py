@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from cdan_jax.env.distance import METRICS, _cell_sample, distance_field, start_goal_distance
+from cdan_jax.env.distance import METRICS, distance_field, start_goal_distance
 from cdan_jax.env.mazes import Maze, MazeError, load_curriculum, resolve_maze
 
 __all__ = ["SHOW_MAX_PX", "main"]
@@ -65,7 +65,7 @@ def _cmd_show(args) -> int:
     # the PNG stays openable
     spc = 9 if max(maze.rows, maze.cols) <= 60 else 3
     field = distance_field(maze, cell_size=cell, samples_per_cell=spc, metric=args.metric)
-    d = float(field.values[_cell_sample(maze, maze.start, spc)])
+    d = field.at_cell(maze, maze.start)
     H, W = field.values.shape
     width_in, height_in = 1.0 + 0.8 * maze.cols, 0.6 + 0.8 * maze.rows
     scale = min(1.0, SHOW_MAX_PX / (100 * max(width_in, height_in)))

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cdan_jax.algo.evaluation import normalized_shortened_distance
 from cdan_jax.env import mazes as mazes_lib
 from cdan_jax.env.cam import EnvConfig, MazeTables, build_maze_tables
 from cdan_jax.env.distance import lookup_distance
@@ -64,7 +65,7 @@ def success_nsd(files, tables: MazeTables) -> dict[str, list[float]]:
             inside = np.all((xy >= tables.goal_lo[i]) & (xy <= tables.goal_hi[i]), axis=-1)
             if inside.any():
                 d = np.asarray(lookup_distance(tables.field[i], tables.field_spacing, xy[inside]))
-                got[name] += (1.0 - d / tables.start_distance[i]).tolist()
+                got[name] += normalized_shortened_distance(tables.start_distance[i], d).tolist()
     return got
 
 

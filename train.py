@@ -95,8 +95,15 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
     return cfg.replace(**_overrides(args)).validate(), note
 
 
+# settings of how a run is executed, not of what it computes: --resume may change them. --devices
+# reshards the same batch (the same run up to float summation order), so a run started on one host
+# resumes on another with fewer GPUs; the watchdog's timeout changes nothing that is computed.
+RESUME_MAY_CHANGE = ("devices", "stall_timeout_s")
+
+
 def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
-    """The saved config of --resume DIR; refuses flags that would change the run."""
+    """The saved config of --resume DIR, with any RESUME_MAY_CHANGE flags given; refuses flags that
+    would change the run."""
     from cdan_jax.run.directory import check_run_dir
 
     run_dir = Path(args.resume)
@@ -108,8 +115,9 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         cfg = TrainConfig.from_dict(json.loads(path.read_text()))
     except (ValueError, TypeError) as e:
         raise ConfigError(f"--resume {run_dir}: cannot read {path} ({str(e).splitlines()[0]})") from None
+    overrides = _overrides(args)
     changed = [f"--{k.replace('_', '-')} {_show(v)} (saved: {_show(cfg.get(k))})"
-               for k, v in _overrides(args).items() if k != "run_dir" and v != cfg.get(k)]
+               for k, v in overrides.items() if k not in ("run_dir", *RESUME_MAY_CHANGE) and v != cfg.get(k)]
     if args.preset is not None and args.preset != cfg.preset:
         changed.insert(0, f"--preset {args.preset} (saved: {cfg.preset or 'none'})")
     if args.run_dir is not None and Path(args.run_dir).resolve() != run_dir.resolve():
@@ -117,7 +125,8 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     if changed:
         raise ConfigError(f"--resume continues {run_dir} with its saved settings; these flags would change it: "
                           + ", ".join(changed))
-    return dataclasses.replace(cfg, run_dir=str(run_dir)).validate(), run_dir
+    allowed = {k: v for k, v in overrides.items() if k in RESUME_MAY_CHANGE}
+    return dataclasses.replace(cfg, run_dir=str(run_dir), **allowed).validate(), run_dir
 
 
 def _show(v) -> str:

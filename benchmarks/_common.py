@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import os
 import platform
 import re
 import shlex
@@ -167,9 +168,13 @@ def timed(fn, *args, repeats: int = 3):
 
 
 def write_result(name: str, payload: dict, out_dir: str | None = None) -> Path:
+    """``<out_dir>/<name>.json``, replaced whole: written to a temp file and renamed, so a kill
+    (a benchmark's `timeout`) mid-write keeps the previous rows rather than a truncated file."""
     out = Path(out_dir) if out_dir else RESULTS_DIR
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
-    path.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+    tmp = path.with_name(f"{path.name}.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
     print(f"wrote {path}")
     return path

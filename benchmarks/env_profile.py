@@ -180,10 +180,11 @@ def main(argv=None):
             if mode == "step":
                 row.update(overflow_rate=float(acc[1]) / total, torso_in_wall_rate=float(acc[2]) / total,
                            episodes_ended=float(acc[3]))
-            base = next((r for r in rows if r.get("variant") == "plain:step" and r["num_envs"] == n), None)
-            if base is not None:
-                row["ratio_vs_plain"] = row["control_steps_per_s"] / base["control_steps_per_s"]
             rows.append(row)
+            base = next((r for r in rows if r.get("variant") == "plain:step" and r["num_envs"] == n), None)
+            for r in rows:  # the plain row itself (1.0), and rows measured before it at this size
+                if base is not None and r["num_envs"] == n and "control_steps_per_s" in r:
+                    r["ratio_vs_plain"] = r["control_steps_per_s"] / base["control_steps_per_s"]
             print(f"{row['variant']:22s} envs={n:6d} pairs={row['collision_pairs']:3d} "
                   f"{row['control_steps_per_s']:13,.0f} ctrl steps/s  x{row.get('ratio_vs_plain', float('nan')):.3f} "
                   f"of plain (compile {compile_s:.0f}s) nan={row['nan_steps']:.0f} "

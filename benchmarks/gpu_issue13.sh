@@ -9,10 +9,14 @@
 #   bash benchmarks/gpu_issue13.sh /tmp/out13 --tiny  # CPU check of every code path, tiny sizes
 #
 # Budgets (H100, full mode): peer 255 s (2 stages x 9.83M env steps each for both trainers,
-# 4096 envs), profile 150 s (12 variants at 16384 envs, in priority order), seeds 125 s
-# (1, 2, 4, 8 seeds x 4096 envs). Override with PEER_STAGE_STEPS, PROFILE_SIZES,
-# PROFILE_VARIANTS, SEED_COUNTS, T_PEER, T_PROFILE, T_SEEDS; PEER_OURS_SET='lr_decay=false ...'
-# (space-separated FIELD=VALUE) passes --ours-set to the peer benchmark.
+# 4096 envs), profile 150 s (the env_profile variants at 16384 envs, in priority order: about
+# 10 of its 15 fit), then the seeds (1, 8, 2, 4 seeds x 4096 envs: the informative pair first)
+# until DEADLINE, seconds from this script's start (default 530, for a 540-600 s call): their
+# four compiles alone take about 120 s, so they get whatever the two before them leave. Each
+# benchmark's timeout is also cut to the time left before DEADLINE. Override with
+# PEER_STAGE_STEPS, PROFILE_SIZES, PROFILE_VARIANTS, SEED_COUNTS, T_PEER, T_PROFILE, T_SEEDS,
+# DEADLINE; PEER_OURS_SET='lr_decay=false ...' (space-separated FIELD=VALUE) passes --ours-set
+# to the peer benchmark.
 set -u
 OUT=${1:?usage: bash benchmarks/gpu_issue13.sh OUT_DIR [--tiny]}
 MODE=${2:-}
@@ -35,8 +39,8 @@ else
   PEER_ARGS=(--num-envs 4096 --stage-steps "${PEER_STAGE_STEPS:-9830400}")
   for kv in ${PEER_OURS_SET:-}; do PEER_ARGS+=(--ours-set "$kv"); done
   PROFILE_ARGS=(--sizes "${PROFILE_SIZES:-16384}" --steps 50 --repeats 2)
-  SEED_ARGS=(--preset gpu --seed-counts "${SEED_COUNTS:-1,2,4,8}" --seed-envs 4096 --iterations-per-call 2 --calls 1)
-  T_PEER=${T_PEER:-255}; T_PROFILE=${T_PROFILE:-150}; T_SEEDS=${T_SEEDS:-125}
+  SEED_ARGS=(--preset gpu --seed-counts "${SEED_COUNTS:-1,8,2,4}" --seed-envs 4096 --iterations-per-call 2 --calls 1)
+  T_PEER=${T_PEER:-255}; T_PROFILE=${T_PROFILE:-150}; T_SEEDS=${T_SEEDS:-}; DEADLINE=${DEADLINE:-530}
 fi
 if [ -n "${PROFILE_VARIANTS:-}" ]; then PROFILE_ARGS+=(--variants "$PROFILE_VARIANTS"); fi
 
@@ -44,8 +48,13 @@ say "issue13 on $(hostname), python: $($PY -c 'import sys; print(sys.version.spl
 $PY -c 'import jax; print("jax", jax.__version__, jax.devices())' >> "$LOG" 2>&1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$LOG" 2>&1 || true
 
-run() {  # run NAME TIMEOUT_S CMD...
+run() {  # run NAME TIMEOUT_S CMD...  (TIMEOUT_S empty: until DEADLINE; either way cut to DEADLINE)
   local name=$1 t=$2; shift 2
+  if [ -n "${DEADLINE:-}" ]; then
+    local left=$((DEADLINE - SECONDS - 5))
+    if [ -z "$t" ] || [ "$t" -gt "$left" ]; then t=$left; fi
+    if [ "$t" -lt 15 ]; then say "skip $name: ${left}s left before DEADLINE=${DEADLINE}s"; return; fi
+  fi
   say "start $name (timeout ${t}s): $*"
   local t0=$SECONDS
   timeout --signal=TERM --kill-after=10 "$t" "$@" >> "$LOG" 2>&1

@@ -116,8 +116,10 @@ def main(argv=None):
     out = {**environment_stamp(), "partial": True, "mazes": list(MAZES), "stage_weights": STAGE_WEIGHTS,
            "stage_steps": stage_steps, "num_envs": cfg.num_envs, "tiny": args.tiny,
            "ours_settings": {k: v for k, v in cfg.to_dict().items() if k not in ("run_dir",)},
-           "brax_settings": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v))
-                             for k, v in brax_kw.items()},
+           # as brax is called below: one call per stage of stage_steps, seeded with the stage index
+           "brax_settings": {**{k: (v if isinstance(v, (int, float, str, bool)) else repr(v))
+                                for k, v in brax_kw.items() if k not in ("num_timesteps", "seed")},
+                             "num_timesteps": stage_steps, "seed": "the stage index (0, 1, ...)"},
            "rows": []}
 
     def emit(row):

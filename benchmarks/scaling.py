@@ -49,10 +49,12 @@ def main(argv=None):
         r, _ = time_trainer(cfg, args.calls)
         r.update(devices=n, num_envs=envs)
         rows.append(r)
-        one = rows[0]["env_steps_per_s"]
-        r["efficiency"] = r["env_steps_per_s"] / (n * one)
-        print(f"devices={n} envs={envs:7d} {r['env_steps_per_s']:14,.0f} steps/s efficiency {r['efficiency']:.3f}",
-              flush=True)
+        one = next((x["env_steps_per_s"] for x in rows if x["devices"] == 1), None)
+        if one is not None:  # against the one-device row, wherever --counts puts it
+            for x in rows:
+                x["efficiency"] = x["env_steps_per_s"] / (x["devices"] * one)
+        print(f"devices={n} envs={envs:7d} {r['env_steps_per_s']:14,.0f} steps/s efficiency "
+              f"{r.get('efficiency', float('nan')):.3f}", flush=True)
         write_result(args.name, {**environment_stamp(), "algo": args.algo, "envs_per_device": args.envs_per_device,
                                  "skipped_counts": skipped, "results": rows}, args.out_dir)
 

@@ -34,6 +34,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 
 from benchmarks._common import environment_stamp, write_result
@@ -87,7 +88,10 @@ def time_env_only(tr: Trainer, calls: int) -> dict:
 
 
 def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
-    """brax's PPO on brax's ant (its documented ant settings), timed after its first evaluation."""
+    """brax's PPO on brax's ant (its documented ant settings). ``env_steps_per_s_after_first_eval`` is
+    brax's own ``training/sps`` of the epochs after the first (which holds the compile): training
+    only. ``env_steps_per_s_incl_eval`` is the older figure, the steps between the first and the
+    last progress call over their wall time, which also counts the evaluation run between them."""
     if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14 still calls it
         jax.device_put_replicated = lambda x, devices: jax.device_put(
             jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x), devices[0])
@@ -98,7 +102,8 @@ def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
     times = []
 
     def progress(step, metrics):
-        times.append((step, time.perf_counter(), float(metrics.get("eval/episode_reward", float("nan")))))
+        times.append((step, time.perf_counter(), float(metrics.get("eval/episode_reward", float("nan"))),
+                      float(metrics.get("training/sps", float("nan")))))
 
     t0 = time.perf_counter()
     ppo.train(environment=env, num_timesteps=num_timesteps, num_evals=3, reward_scaling=10,
@@ -106,8 +111,11 @@ def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
               num_minibatches=32, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
               entropy_cost=1e-2, num_envs=num_envs, batch_size=2048, seed=0, progress_fn=progress)
     total = time.perf_counter() - t0
-    (s1, t1, _), (s2, t2, r2) = times[1], times[-1]
-    return {"env_steps_per_s_after_first_eval": (s2 - s1) / (t2 - t1), "total_s": total,
+    (s1, t1, _, _), (s2, t2, r2, _) = times[1], times[-1]
+    # progress calls: step 0 (the first evaluation), then one per epoch; epoch 1 holds the compile
+    later = [sps for _, _, _, sps in times[2:] if np.isfinite(sps)]
+    return {"env_steps_per_s_after_first_eval": float(np.mean(later)) if later else None,
+            "env_steps_per_s_incl_eval": (s2 - s1) / (t2 - t1), "total_s": total,
             "num_timesteps": num_timesteps, "final_eval_return": r2,
             "settings": "unroll 5, batch 2048, 32 minibatches, 4 updates/batch (brax's ant settings)"}
 
@@ -129,7 +137,14 @@ def main(argv=None):
     p.add_argument("--name", default="train_throughput")
     args = p.parse_args(argv)
     base = dataclasses.replace(apply_preset(args.preset), iterations_per_call=args.iterations_per_call)
-    rows = []
+    rows, seed_rows, brax_rows = [], [], {}
+
+    def save(partial: bool) -> None:  # every write is whole: metadata, `partial` and every row so far
+        write_result(args.name, {**environment_stamp(), "partial": partial, "preset": args.preset,
+                                 "unroll_length": base.unroll_length, "iterations_per_call": args.iterations_per_call,
+                                 "calls": args.calls, "results": rows, "brax_comparison": brax_rows,
+                                 "seed_scaling": seed_rows}, args.out_dir)
+
     for n in [int(s) for s in args.sizes.split(",") if s]:  # --sizes '' runs only the --brax rows
         env_row = None
         for algo in args.algos.split(","):
@@ -141,10 +156,13 @@ def main(argv=None):
                 print(f"env-only  envs={n:6d} {env_row['env_steps_per_s']:12,.0f} steps/s", flush=True)
             r.update(mode=algo, num_envs=n, ratio_vs_env_only=r["env_steps_per_s"] / env_row["env_steps_per_s"])
             rows.append(r)
-            write_result(args.name, {**environment_stamp(), "partial": True, "results": rows}, args.out_dir)
+            b = next((x for x in rows if x["mode"] == "baseline" and x["num_envs"] == n), None)
+            for x in rows:  # same process, same size; in every write, so a cut-off run keeps them
+                if b is not None and x["num_envs"] == n and x["mode"] not in ("baseline", "env-only"):
+                    x["ratio_vs_baseline"] = x["env_steps_per_s"] / b["env_steps_per_s"]
+            save(partial=True)
             print(f"{algo:9s} envs={n:6d} {r['env_steps_per_s']:12,.0f} steps/s  x{r['ratio_vs_env_only']:.3f} "
                   f"of env-only (compile {r['compile_s']:.0f}s)", flush=True)
-    seed_rows = []
     for n_seeds in [int(s) for s in args.seed_counts.split(",") if s]:
         cfg = dataclasses.replace(base, algo=args.seed_algo, num_envs=args.seed_envs, seeds=tuple(range(n_seeds)),
                                   stage_steps=10 * args.seed_envs * base.unroll_length)
@@ -163,16 +181,7 @@ def main(argv=None):
         else:
             print(f"seeds={n_seeds}: {r['error']}", flush=True)
         seed_rows.append(r)
-        write_result(args.name, {**environment_stamp(), "partial": True, "results": rows,
-                                 "seed_scaling": seed_rows}, args.out_dir)
-    for algo in args.algos.split(","):
-        b = [r for r in rows if r["mode"] == "baseline"]
-        if algo != "baseline" and b:
-            for r in rows:
-                if r["mode"] == algo:
-                    r["ratio_vs_baseline"] = r["env_steps_per_s"] / next(
-                        x for x in b if x["num_envs"] == r["num_envs"])["env_steps_per_s"]
-    brax_rows = {}
+        save(partial=True)
     if args.brax:
         from cdan_jax.env import mazes as mazes_lib
 
@@ -181,23 +190,20 @@ def main(argv=None):
                            stage_steps=10 * args.brax_envs * base.unroll_length)
         ours, _ = time_trainer(cfg, args.calls, maze_list=[open_room])
         brax_rows["ours_plain_ant"] = ours
-        write_result(args.name, {**environment_stamp(), "partial": True, "results": rows,
-                                 "brax_comparison": brax_rows}, args.out_dir)
+        save(partial=True)
         print(f"ours (plain ant, {args.brax_envs} envs): {ours['env_steps_per_s']:,.0f} steps/s", flush=True)
         try:
             brax_rows["brax_ppo_ant"] = run_brax_ppo(args.brax_envs, args.brax_steps)
             print(f"brax PPO (ant, {args.brax_envs} envs): "
-                  f"{brax_rows['brax_ppo_ant']['env_steps_per_s_after_first_eval']:,.0f} steps/s", flush=True)
+                  f"{brax_rows['brax_ppo_ant']['env_steps_per_s_after_first_eval'] or float('nan'):,.0f} steps/s",
+                  flush=True)
         except Exception as e:  # record, don't lose the rows above
             brax_rows["brax_ppo_ant"] = {"error": f"{type(e).__name__}: {e}"}
             print(f"brax PPO failed: {e}", flush=True)
     print("\nmode       envs     env steps/s   vs env-only")
     for r in rows:
         print(f"{r['mode']:9s} {r['num_envs']:6d} {r['env_steps_per_s']:14,.0f}   {r.get('ratio_vs_env_only', 1.0):.3f}")
-    write_result(args.name, {**environment_stamp(), "preset": args.preset, "unroll_length": base.unroll_length,
-                             "iterations_per_call": args.iterations_per_call, "calls": args.calls,
-                             "results": rows, "brax_comparison": brax_rows, "seed_scaling": seed_rows},
-                 args.out_dir)
+    save(partial=False)
 
 
 if __name__ == "__main__":

@@ -515,8 +515,10 @@ def check_ranges(config: "TrainConfig") -> None:
 
 
 def check_devices(config: "TrainConfig") -> None:
-    """--devices at most the devices present (imports jax; compiles nothing)."""
-    if config.devices <= 1:
+    """--devices at most the devices present, and --num-envs divisible by the devices in use (with
+    --devices 0, all of them): the Trainer's own checks, before the run directory is made (imports
+    jax; compiles nothing)."""
+    if config.devices == 1:
         return
     import jax
 
@@ -524,6 +526,11 @@ def check_devices(config: "TrainConfig") -> None:
     if config.devices > n:
         raise ConfigError(f"--devices {config.devices} but only {n} device{'s' if n != 1 else ''} "
                           f"({jax.default_backend()}) {'are' if n != 1 else 'is'} present")
+    used = config.devices or n
+    if config.num_envs % used:
+        how = f"--devices 0 uses all {n} present" if config.devices == 0 else f"--devices {used}"
+        raise ConfigError(f"--num-envs {config.num_envs} is not divisible by the {used} devices in use ({how}); "
+                          f"pass --devices 1, or a --num-envs that {used} divides")
 
 
 # Presets: a name -> the settings it changes from the defaults (flat names, as the flags).

@@ -13,6 +13,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import os
 from pathlib import Path
 from typing import Sequence
 
@@ -21,7 +22,28 @@ import numpy as np
 __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS",
            "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
            "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "nsd_matrix_markdown",
-           "sd_row_markdown", "named_percents"]
+           "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic"]
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """``path`` replaced whole: written to ``<name>.tmp`` and renamed over it, so a kill mid-write
+    leaves the old file (or none), never a truncated one that a resume would trust."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as fh:  # the text as given: no newline translation
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def save_npz_atomic(path: Path, **arrays) -> None:
+    """`np.savez_compressed` to ``path`` the way `write_text_atomic` writes text. The temp file is
+    written through a handle, since numpy appends ``.npz`` to a path that lacks it."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    os.replace(tmp, path)
+
 
 # One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
 # it gzipped (METRICS_FILE + ".gz", a tenth of the size: the working tree a GPU call sends is capped),

@@ -27,9 +27,13 @@ raw="--normalize-context false --normalize-position false"
 mix="--task-distribution mix"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PROBE_RUN_ROOT=${PROBE_RUN_ROOT:-/tmp/shaft_runs}
 rm -rf "$PROBE_RUN_ROOT"; mkdir -p "$out" "$PROBE_RUN_ROOT"
+# to a temp name, then renamed: a call killed mid-tar keeps the last whole tarball
 snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
-    -C "$(dirname "$PROBE_RUN_ROOT")" "$(basename "$PROBE_RUN_ROOT")" 2>/dev/null && mv "$out/runs.tmp" "$out/runs.tgz"; }
-(while sleep 20; do snap; done) & snapper=$!
+    -C "$(dirname "$PROBE_RUN_ROOT")" "$(basename "$PROBE_RUN_ROOT")" 2>/dev/null \
+    && mv "$out/runs.tmp" "$out/runs.tgz"; }
+# TERM waits for a running tar to end (bash runs the trap after it), so `kill; wait` below leaves
+# no tar of the loop running when the final snap starts
+(trap 'exit 0' TERM; while :; do sleep 20 & wait $!; snap; done) & snapper=$!
 pids=()
 for row in ${rows//,/ }; do
   case $row in
@@ -49,5 +53,5 @@ for row in ${rows//,/ }; do
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second
 done
-wait "${pids[@]}"; kill $snapper 2>/dev/null; snap
+wait "${pids[@]}"; kill $snapper 2>/dev/null; wait $snapper 2>/dev/null; snap
 grep -h -E "done:|rc=" "$out"/*/probes.log

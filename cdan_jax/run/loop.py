@@ -191,6 +191,14 @@ def cpu_stall_hint(backend: str, n_seeds: int, stall_timeout_s: float = 0.0) -> 
             "run and join them with: python -m cdan_jax.run.table1 --merge-seeds")
 
 
+def restore_evals(saved: list[dict]) -> list[dict[str, np.ndarray]]:
+    """A checkpoint's ``progress["evals"]`` (per stage, result key -> nested lists) -> the arrays
+    the live run held: float32, as every result key is. `np.asarray` alone gives float64, which
+    `write_results`' `np.stack` would carry into results.json, off an uninterrupted run's from
+    about the 8th digit."""
+    return [{k: np.asarray(v, np.float32) for k, v in e.items()} for e in saved]
+
+
 def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, overwrite: bool = False,
                  log: Callable[[str], None] = print, stop_after_iterations: int | None = None) -> dict | None:
     """Trains the curriculum; returns the results dict (None if stopped early on purpose).
@@ -214,7 +222,8 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     names = [m.name for m in trainer.maze_list]
     if main_process:
         prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
-        (run_dir / "config.json").write_text(config.to_json() + "\n")
+        # replaced whole: a kill in a resume's rewrite must not leave the directory without its config
+        runfiles.write_text_atomic(run_dir / "config.json", config.to_json() + "\n")
     ckpt = Checkpoints(run_dir / "checkpoints")
 
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
@@ -250,7 +259,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
         except Exception as e:  # tensorboardX is optional at run time
             log(f"tensorboard disabled: {e}")
 
-    evals = [{k: np.asarray(v) for k, v in e.items()} for e in progress["evals"]]
+    evals = restore_evals(progress["evals"])
     S = len(config.seeds)
     iters, K = config.iterations_per_stage, config.iterations_per_call
     total_iters = iters * trainer.num_stages
@@ -358,9 +367,9 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
                     ev_d.update({k: np.asarray(getattr(evs, k.removesuffix("_sampled"))) for k in SAMPLED_RESULT_KEYS})
                 if main_process:
                     (run_dir / "eval").mkdir(exist_ok=True)
-                    np.savez_compressed(run_dir / "eval" / f"stage_{stage + 1}.npz",
-                                        trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
-                                        lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
+                    runfiles.save_npz_atomic(run_dir / "eval" / f"stage_{stage + 1}.npz",
+                                             trajectories=np.asarray(ev.trajectories), final_xy=np.asarray(ev.final_xy),
+                                             lengths=np.asarray(ev.lengths), mazes=np.array(names), **ev_d)
                 evals.append(ev_d)
                 last_nsd = ev_d["nsd"].mean() * 100
                 watchdog.beat()
@@ -383,8 +392,9 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
             watchdog.beat()
             dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
             if main_process:
-                np.savez_compressed(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
-                                    labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
+                # atomic: a resume skips this step when the file exists, so a torn one would stay
+                runfiles.save_npz_atomic(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),
+                                         labels=np.array(names), room=np.array(names[trainer.open_room_index()]))
     finally:
         watchdog.close()
         metrics_file.close()

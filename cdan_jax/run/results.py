@@ -7,6 +7,7 @@ forgetting and zero-shot transfer, in Table 1's layout.
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -132,12 +133,14 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         res["average_nsd_sampled_percent_per_seed"] = (100 * sampled_seed_avg).tolist()
         res["average_nsd_sampled_percent_ci95"] = ci95_or_none(100 * sampled_seed_avg)
         res["nsd_sampled_matrix"] = np.stack([e["nsd_sampled"] for e in evals]).mean(axis=1).tolist()
-    (run_dir / "results.json").write_text(json.dumps(res, indent=2) + "\n")
-    with open(run_dir / "results.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["after_stage"] + list(maze_names) + ["average"])
-        for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
-            w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
+    # each file replaced whole (runfiles.write_text_atomic): a kill mid-write keeps the last stage's
+    runfiles.write_text_atomic(run_dir / "results.json", json.dumps(res, indent=2) + "\n")
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(["after_stage"] + list(maze_names) + ["average"])
+    for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
+        w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
+    runfiles.write_text_atomic(run_dir / "results.csv", fh.getvalue())
     sd_row = runfiles.sd_row_markdown(
         f"{config.algo} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
         f"{res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f}", f"{res['mean_return']:.2f}")
@@ -162,5 +165,5 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
               + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
     if config.normalize_observations and config.normalize_context:
         lines += [ZERO_SHOT_NOTE, ""]
-    (run_dir / "results.md").write_text("\n".join(lines))
+    runfiles.write_text_atomic(run_dir / "results.md", "\n".join(lines))
     return res

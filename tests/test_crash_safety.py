@@ -1,0 +1,101 @@
+"""What a kill must not break, on small inputs (no training): files replaced whole, a resumed
+run's results equal to an uninterrupted run's byte for byte, device checks before the run
+directory, and the flags a resume may change."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import train as train_cli
+from cdan_jax import runfiles
+from cdan_jax.config import ConfigError, apply_preset, check_devices
+from cdan_jax.run.loop import restore_evals
+from cdan_jax.run.results import SAMPLED_RESULT_KEYS, STAGE_RESULT_KEYS, write_results
+
+
+def test_a_failed_write_keeps_the_previous_file(tmp_path, monkeypatch):
+    path = tmp_path / "results.json"
+    runfiles.write_text_atomic(path, "old\n")
+    npz = tmp_path / "diversity.npz"
+    runfiles.save_npz_atomic(npz, a=np.arange(3))
+
+    def torn_write(fh, **arrays):  # a kill after half the bytes: here, an exception at that point
+        fh.write(b"PK\x03\x04 half a zip")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez_compressed", torn_write)
+    with pytest.raises(KeyboardInterrupt):
+        runfiles.save_npz_atomic(npz, a=np.arange(5))
+    with np.load(npz) as z:  # the old file, whole: a resume that skips existing files trusts it
+        np.testing.assert_array_equal(z["a"], np.arange(3))
+
+    monkeypatch.setattr(runfiles.os, "replace", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+        runfiles.write_text_atomic(path, "new\n")
+    assert path.read_text() == "old\n"
+    monkeypatch.undo()
+    runfiles.write_text_atomic(path, "a\r\nb\n")  # the text as given: csv's \r\n stays
+    assert path.read_bytes() == b"a\r\nb\n"
+    runfiles.save_npz_atomic(npz, b=np.ones(2))  # the name as given: numpy appends no second .npz
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".tmp") == ["diversity.npz", "results.json"]
+
+
+def test_restored_evals_give_the_uninterrupted_results_byte_for_byte(tmp_path):
+    """The checkpoint keeps the per-stage evaluations as JSON lists; restored, they must write the
+    same results.* as the live float32 arrays (2 seeds, values that float64 would round apart)."""
+    rng = np.random.default_rng(0)
+    cfg = apply_preset("smoke").replace(seeds=(0, 1))
+    names = ["line", "corner1", "corner2"]
+    keys = STAGE_RESULT_KEYS + SAMPLED_RESULT_KEYS
+    live = [{k: rng.uniform(-0.2, 1.0, (2, 3)).astype(np.float32) for k in keys} for _ in range(3)]
+    saved = json.loads(json.dumps([{k: v.tolist() for k, v in e.items()} for e in live]))  # as progress holds them
+    restored = restore_evals(saved)
+    assert all(v.dtype == np.float32 for e in restored for v in e.values())
+    (tmp_path / "live").mkdir()
+    (tmp_path / "resumed").mkdir()
+    write_results(tmp_path / "live", names, live, cfg)
+    write_results(tmp_path / "resumed", names, restored, cfg)
+    for f in ("results.json", "results.csv", "results.md"):
+        assert (tmp_path / "live" / f).read_bytes() == (tmp_path / "resumed" / f).read_bytes(), f
+    # what np.asarray alone (float64) gave: the average differs, which is what the fix is for
+    (tmp_path / "f64").mkdir()
+    write_results(tmp_path / "f64", names, [{k: np.asarray(v) for k, v in e.items()} for e in saved], cfg)
+    assert (tmp_path / "f64" / "results.json").read_bytes() != (tmp_path / "live" / "results.json").read_bytes()
+
+
+@pytest.fixture
+def two_devices(monkeypatch):
+    monkeypatch.setattr(jax, "process_count", lambda: 1)
+    monkeypatch.setattr(jax, "local_devices", lambda: [object(), object()])
+
+
+def test_envs_not_divisible_by_all_devices_is_one_line_before_the_run_dir(two_devices, tmp_path, capsys):
+    cfg = apply_preset("smoke").replace(num_envs=9, num_minibatches=3)
+    with pytest.raises(ConfigError, match=r"--num-envs 9 is not divisible by the 2 devices in use "
+                                          r"\(--devices 0 uses all 2 present\); pass --devices 1"):
+        check_devices(cfg)
+    check_devices(cfg.replace(devices=1))  # one device divides anything
+    check_devices(cfg.replace(num_envs=12))
+    run = tmp_path / "r"
+    assert train_cli.main(["--preset", "smoke", "--num-envs", "9", "--num-minibatches", "3",
+                           "--run-dir", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --num-envs 9 is not divisible by the 2 devices") and err.count("\n") == 1
+    assert not run.exists()
+
+
+def test_resume_may_change_devices_and_the_watchdog_only(tmp_path, capsys):
+    run = tmp_path / "saved"
+    run.mkdir()
+    cfg = apply_preset("smoke")
+    (run / "config.json").write_text(json.dumps(dict(cfg.to_dict(), run_dir=str(run))))
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--devices", "1", "--stall-timeout-s", "0"])
+    got, _ = train_cli.resume_config(args)
+    assert (got.devices, got.stall_timeout_s) == (1, 0.0)
+    same = lambda c: {k: v for k, v in c.to_dict().items() if k not in ("devices", "stall_timeout_s", "run_dir")}  # noqa: E731
+    assert same(got) == same(cfg)
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--devices", "1", "--num-envs", "32"])
+    with pytest.raises(ConfigError, match=r"would change it: --num-envs 32 \(saved: 16\)$"):
+        train_cli.resume_config(args)

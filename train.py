@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from cdan_jax.config import (PRESETS, ConfigError, TrainConfig, apply_preset, flag_fields, parse_value,
+from cdan_jax.config import (PRESETS, RESUME_MAY_CHANGE, ConfigError, TrainConfig, apply_preset, flag_fields, parse_value,
                              type_name)
 
 
@@ -93,12 +93,6 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
         note = f"no --preset given: using '{preset}' ({'a GPU is present' if on_gpu else 'no GPU found, CPU smoke size'})"
     cfg = apply_preset(preset)
     return cfg.replace(**_overrides(args)).validate(), note
-
-
-# settings of how a run is executed, not of what it computes: --resume may change them. --devices
-# reshards the same batch (the same run up to float summation order), so a run started on one host
-# resumes on another with fewer GPUs; the watchdog's timeout changes nothing that is computed.
-RESUME_MAY_CHANGE = ("devices", "stall_timeout_s")
 
 
 def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
@@ -181,6 +175,9 @@ def main(argv=None) -> int:
     except TrainingInterrupted as e:
         print(str(e), file=sys.stderr)
         return 130
+    except ConfigError as e:  # found once the run began: e.g. the run directory is in use
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:  # a second Ctrl-C, or one before the loop began
         hint = (f"; resume from the last checkpoint (if any) with: python train.py --resume {run_dir}"
                 if (run_dir / "config.json").is_file() else "")

@@ -514,6 +514,12 @@ def check_ranges(config: "TrainConfig") -> None:
             raise ConfigError(msg)
 
 
+# settings of how a run is executed, not of what it computes: `train.py --resume` may change them.
+# --devices reshards the same batch (the same run up to float summation order), so a run started on
+# one host resumes on another with fewer GPUs; the watchdog's timeout changes nothing computed.
+RESUME_MAY_CHANGE = ("devices", "stall_timeout_s")
+
+
 def check_devices(config: "TrainConfig") -> None:
     """--devices at most the devices present, and --num-envs divisible by the devices in use (with
     --devices 0, all of them): the Trainer's own checks, before the run directory is made (imports

@@ -99,3 +99,13 @@ def test_resume_may_change_devices_and_the_watchdog_only(tmp_path, capsys):
     args = train_cli.build_parser().parse_args(["--resume", str(run), "--devices", "1", "--num-envs", "32"])
     with pytest.raises(ConfigError, match=r"would change it: --num-envs 32 \(saved: 16\)$"):
         train_cli.resume_config(args)
+
+
+def test_a_run_directory_in_use_is_refused_in_one_line(tmp_path, capsys):
+    from cdan_jax.run.directory import LOCK_FILE, lock_run_dir
+
+    first = lock_run_dir(tmp_path)  # another process training here (flock: a second open conflicts)
+    with pytest.raises(ConfigError, match=f"is in use by another training process \\({LOCK_FILE} is held\\)"):
+        lock_run_dir(tmp_path)
+    first.close()  # what the kernel does when that process ends, killed or not
+    lock_run_dir(tmp_path).close()

@@ -51,3 +51,27 @@ def prepare_run_dir(run_dir: Path, overwrite: bool, resume: bool) -> None:
     if overwrite and not resume and run_dir.is_dir():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+
+
+LOCK_FILE = "run.lock"
+
+
+def lock_run_dir(run_dir: Path):
+    """Holds ``run_dir/run.lock`` (an exclusive `fcntl.flock`) until the returned file is closed, or
+    the process ends: the kernel drops it then, so a killed run leaves no stale lock. A second
+    process training in the same directory (two ``--resume`` of one run) is refused in one line
+    (ConfigError) rather than interleaving its checkpoints and metrics with the first's. Where
+    there is no fcntl (Windows), it locks nothing."""
+    fh = open(Path(run_dir) / LOCK_FILE, "a")
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return fh
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise ConfigError(f"{run_dir} is in use by another training process ({LOCK_FILE} is held); "
+                          "wait for it to end or stop it first") from None
+    return fh
+

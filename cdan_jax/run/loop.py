@@ -30,10 +30,10 @@ import jax
 import numpy as np
 
 from cdan_jax import runfiles
-from cdan_jax.config import TrainConfig
+from cdan_jax.config import RESUME_MAY_CHANGE, TrainConfig
 from cdan_jax.paper import BASELINE_NSD_PERCENT
 from cdan_jax.run.checkpoints import Checkpoints, first_line
-from cdan_jax.run.directory import prepare_run_dir
+from cdan_jax.run.directory import lock_run_dir, prepare_run_dir
 from cdan_jax.run.results import SAMPLED_RESULT_KEYS, STAGE_RESULT_KEYS, write_results
 from cdan_jax.runfiles import EPISODE_KEYS, MAZE_METRIC_PREFIX, STEPS_PER_SECOND
 
@@ -208,12 +208,24 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     Ctrl-C stops at the next host sync, saves a checkpoint and raises TrainingInterrupted.
     Stages are numbered from 1 wherever a user sees them (console, files, metrics).
     """
+    held: list = []  # the run directory's lock, once `_run_training` has made the directory
+    try:
+        return _run_training(config, run_dir, resume=resume, overwrite=overwrite, log=log,
+                             stop_after_iterations=stop_after_iterations, held=held)
+    finally:
+        for fh in held:  # released however the run ends, so the same process may resume it
+            fh.close()
+
+
+def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite: bool,
+                  log: Callable[[str], None], stop_after_iterations: int | None, held: list) -> dict | None:
     from cdan_jax.algo.trainer import Trainer
 
     run_dir = Path(run_dir)
-    if resume:
+    if resume:  # the saved run, but for how it executes (RESUME_MAY_CHANGE: taken from ``config``)
         saved = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-        config = dataclasses.replace(saved, run_dir=str(run_dir))
+        config = dataclasses.replace(saved, run_dir=str(run_dir),
+                                     **{k: getattr(config, k) for k in RESUME_MAY_CHANGE})
     # several hosts (train.py --distributed): every process computes, process 0 writes files
     main_process = jax.process_index() == 0
     if not main_process:
@@ -222,6 +234,7 @@ def run_training(config: TrainConfig, run_dir: Path, *, resume: bool = False, ov
     names = [m.name for m in trainer.maze_list]
     if main_process:
         prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
+        held.append(lock_run_dir(run_dir))  # before anything in it is written or cut back
         # replaced whole: a kill in a resume's rewrite must not leave the directory without its config
         runfiles.write_text_atomic(run_dir / "config.json", config.to_json() + "\n")
     ckpt = Checkpoints(run_dir / "checkpoints")

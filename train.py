@@ -111,7 +111,7 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         raise ConfigError(f"--resume {run_dir}: cannot read {path} ({str(e).splitlines()[0]})") from None
     overrides = _overrides(args)
     changed = [f"--{k.replace('_', '-')} {_show(v)} (saved: {_show(cfg.get(k))})"
-               for k, v in overrides.items() if k not in ("run_dir", *RESUME_MAY_CHANGE) and v != cfg.get(k)]
+               for k, v in overrides.items() if k not in ("run_dir", *RESUME_MAY_CHANGE) and not _same(k, v, cfg.get(k))]
     if args.preset is not None and args.preset != cfg.preset:
         changed.insert(0, f"--preset {args.preset} (saved: {cfg.preset or 'none'})")
     if args.run_dir is not None and Path(args.run_dir).resolve() != run_dir.resolve():
@@ -121,6 +121,14 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
                           + ", ".join(changed))
     allowed = {k: v for k, v in overrides.items() if k in RESUME_MAY_CHANGE}
     return dataclasses.replace(cfg, run_dir=str(run_dir), **allowed).validate(), run_dir
+
+
+def _same(field: str, given, saved) -> bool:
+    """A flag's value equals the saved one; a curriculum file by where it is, not how it is spelled
+    (a relative path from another directory, or the absolute one)."""
+    if field == "curriculum" and given and saved:
+        return Path(given).resolve() == Path(saved).resolve()
+    return given == saved
 
 
 def _show(v) -> str:

@@ -109,3 +109,19 @@ def test_a_run_directory_in_use_is_refused_in_one_line(tmp_path, capsys):
         lock_run_dir(tmp_path)
     first.close()  # what the kernel does when that process ends, killed or not
     lock_run_dir(tmp_path).close()
+
+
+def test_resume_accepts_the_saved_curriculum_however_it_is_spelled(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    root = Path(train_cli.__file__).resolve().parent
+    run = tmp_path / "saved"
+    run.mkdir()
+    cfg = apply_preset("smoke").replace(curriculum=str(root / "mazes" / "cam.curriculum"))
+    (run / "config.json").write_text(json.dumps(dict(cfg.to_dict(), run_dir=str(run))))
+    monkeypatch.chdir(root / "mazes")
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--curriculum", "cam.curriculum"])
+    assert train_cli.resume_config(args)[0].curriculum == cfg.curriculum  # the saved spelling stays
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--curriculum", "shaft.curriculum"])
+    with pytest.raises(ConfigError, match="--curriculum shaft.curriculum"):
+        train_cli.resume_config(args)

@@ -34,8 +34,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
 from benchmarks._common import environment_stamp, write_result
 from cdan_jax.algo.trainer import Trainer

@@ -74,4 +74,3 @@ def lock_run_dir(run_dir: Path):
         raise ConfigError(f"{run_dir} is in use by another training process ({LOCK_FILE} is held); "
                           "wait for it to end or stop it first") from None
     return fh
-

@@ -125,3 +125,22 @@ def test_resume_accepts_the_saved_curriculum_however_it_is_spelled(tmp_path, mon
     args = train_cli.build_parser().parse_args(["--resume", str(run), "--curriculum", "shaft.curriculum"])
     with pytest.raises(ConfigError, match="--curriculum shaft.curriculum"):
         train_cli.resume_config(args)
+
+
+def test_a_seeds_evaluation_keys_do_not_depend_on_the_run_it_is_in():
+    """Trainer.seed_keys: seed s gets the same keys alone and at any place in a vmapped run, and a
+    one-seed run keeps the key it had before (the run's key split over a seed axis of 1)."""
+    from types import SimpleNamespace
+
+    from cdan_jax.algo.trainer import Trainer
+
+    def keys(seeds, tag):
+        return np.asarray(Trainer.seed_keys(SimpleNamespace(config=SimpleNamespace(seeds=seeds)), 10_000, tag))
+
+    together = keys((2, 0, 1), 3)
+    assert together.shape == (3, 2)
+    for i, s in enumerate((2, 0, 1)):
+        np.testing.assert_array_equal(together[i], keys((s,), 3)[0])
+        old = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(10_000 + s), 3), 1)[0]
+        np.testing.assert_array_equal(keys((s,), 3)[0], np.asarray(old))
+    assert not np.array_equal(keys((0,), 3), keys((0,), 4))  # each stage (tag) its own draws

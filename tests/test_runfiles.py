@@ -69,7 +69,7 @@ def test_table1_md_exact(tmp_path):
     md = (tmp_path / "table1.md").read_text().splitlines()
     assert "| model | line | corner1 | corner2 | square1 | square2 | maze1 | maze2 | % NSD | % NSD sampled | " \
            "forgetting | reward |" in md
-    assert "| baseline (ours) | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.12 | 25.00 (std 0.00) | - | - | 1.50 |" in md
+    assert "| baseline (ours) | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.12 | 25.00 (1 seed) | - | - | 1.50 |" in md
     # the paper's row, from cdan_jax.paper: Table 1's seven mazes in its order
     assert "| baseline (paper) | 5.38 | 5.13 | 10.42 | 5.83 | 9.68 | 2.55 | 4.27 | 57.87 | - | - | 1.16 |" in md
     dist = [r for r in md if r.startswith("| distance |")]
@@ -101,6 +101,12 @@ def test_table1_paired_by_seed_exact(tmp_path):
     one = {"baseline": res([60.0], seeds=(0,)), "de": res([61.0], seeds=(0,))}
     assert paired_by_seed(one)["de"]["difference_ci95"] is None
     assert paired_by_seed({"de": res([61.0])}) == {}
+    # a merge may list its seeds in another order, or share only some: matched by seed id
+    shuffled = {"baseline": results["baseline"], "de": res([65.0, 63.0, 66.0], seeds=(2, 0, 1)),
+                "sc": res([70.0, 50.0, 99.0], seeds=(1, 2, 7))}
+    p2 = paired_by_seed(shuffled)
+    assert p2["de"]["seeds"] == [0, 1, 2] and p2["de"]["difference_per_seed"] == [3.0, 4.0, 1.0]
+    assert p2["sc"]["seeds"] == [1, 2] and p2["sc"]["difference_per_seed"] == [8.0, -14.0]
 
     payload = write_table(tmp_path, results)
     md = (tmp_path / "table1.md").read_text().splitlines()
@@ -126,10 +132,10 @@ def test_results_md_exact(tmp_path):
                       "mean_length": np.full((1, 2), 10.0)}
     res = write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg)
     md = (tmp_path / "results.md").read_text().splitlines()
-    assert "| de (SD, 2 m units) | 2.00 | 1.00 | 50.00 ± 0.00 | 3.00 |" in md
+    assert "| de (SD, 2 m units) | 2.00 | 1.00 | 50.00 (1 seed) | 3.00 |" in md
     i = md.index("| after stage | line | corner1 | avg |")
     assert md[i + 2:i + 4] == ["| 1 (line) | 50.0 | 12.5 | 31.2 |", "| 2 (corner1) | 25.0 | 75.0 | 50.0 |"]
-    assert "Forgetting (best NSD before the end minus final, %, of the seed-mean matrix): line 25.0" in md
+    assert "Forgetting (a maze's best NSD from its own stage to the one before the last, minus its final NSD, %, of the seed-mean matrix): line 25.0" in md
     assert "Average forgetting per seed (each seed's own matrix, %): 25.00; mean 25.00." in md
     assert res["forgetting_percent_per_seed"] == [25.0] and res["forgetting_percent_ci95"] is None
     assert "Forgetting per maze, mean of each seed's own (%): line 25.0." in md  # one seed: no interval

@@ -392,9 +392,19 @@ class Trainer:
 
             self._eval_programs[spec] = jax.jit(jax.vmap(make_evaluate(
                 self.env, self._eval_policy, episodes, steps, record_qpos=record_qpos), in_axes=((0, 0, None), 0, None)))
-        keys = jax.random.split(key, ts.iteration.shape[0])
+        # [S, 2]: one key per seed as given (`seed_keys`), or one key split over the seed axis
+        keys = key if key.ndim == 2 else jax.random.split(key, ts.iteration.shape[0])
         layout = jnp.int32(-1 if layout_maze is None else layout_maze)
         return self._eval_programs[spec]((*self.eval_params(ts), jnp.asarray(sampled)), keys, layout)
+
+    def seed_keys(self, base: int, tag: int) -> jax.Array:
+        """[S, 2] evaluation keys, each from its seed alone: ``split(fold_in(PRNGKey(base + seed), tag), 1)[0]``.
+        A seed's evaluation (start yaws, joint noise, sampled actions) is then the same in a one-seed
+        run and in a vmapped run of several, wherever it sits there, so models trained in different
+        runs are paired by seed in their evaluations too. For a one-seed run it is the key that
+        splitting ``fold_in(PRNGKey(base + seed), tag)`` over the seed axis gave before."""
+        return jnp.stack([jax.random.split(jax.random.fold_in(jax.random.PRNGKey(base + s), tag), 1)[0]
+                          for s in self.config.seeds])
 
     def diversity(self, ts: TrainState, key: jax.Array, episodes: int = 10, steps: int | None = None):
         """Trajectories in the open room under each maze's context -> EvalResult [S, ...]

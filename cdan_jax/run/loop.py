@@ -276,7 +276,8 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
     S = len(config.seeds)
     iters, K = config.iterations_per_stage, config.iterations_per_call
     total_iters = iters * trainer.num_stages
-    eval_key = jax.random.PRNGKey(10_000 + config.seeds[0])
+    # evaluation keys per seed (Trainer.seed_keys): base + seed, tagged by the stage (+100 sampled, 999 diversity)
+    eval_base = 10_000
     metrics_file = open(run_dir / runfiles.METRICS_FILE if main_process else os.devnull, "a")
     train_seconds, train_iters = 0.0, 0  # compiled calls only: the compile is left out of steps/s and ETA
     done_here = 0
@@ -373,10 +374,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
                 if not eval_compiled:
                     log(f"compiling the evaluation ({config.eval_episodes} episodes per maze) and evaluating...")
                     eval_compiled = True
-                ev = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, stage)))
+                ev = jax.device_get(trainer.evaluate(state, trainer.seed_keys(eval_base, stage)))
                 ev_d = {k: np.asarray(getattr(ev, k)) for k in STAGE_RESULT_KEYS}
                 if config.eval_sampled:  # the authors evaluate with sampled actions: report both
-                    evs = jax.device_get(trainer.evaluate(state, jax.random.fold_in(eval_key, 100 + stage), sampled=True))
+                    evs = jax.device_get(trainer.evaluate(state, trainer.seed_keys(eval_base, 100 + stage), sampled=True))
                     ev_d.update({k: np.asarray(getattr(evs, k.removesuffix("_sampled"))) for k in SAMPLED_RESULT_KEYS})
                 if main_process:
                     (run_dir / "eval").mkdir(exist_ok=True)
@@ -403,7 +404,7 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             if watchdog.timeout_s <= 0:
                 watchdog = StallWatchdog(config.stall_timeout_s, where)
             watchdog.beat()
-            dv = jax.device_get(trainer.diversity(state, jax.random.fold_in(eval_key, 999), config.diversity_episodes))
+            dv = jax.device_get(trainer.diversity(state, trainer.seed_keys(eval_base, 999), config.diversity_episodes))
             if main_process:
                 # atomic: a resume skips this step when the file exists, so a torn one would stay
                 runfiles.save_npz_atomic(run_dir / "eval" / "diversity.npz", trajectories=np.asarray(dv.trajectories),

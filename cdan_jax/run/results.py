@@ -143,7 +143,10 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     runfiles.write_text_atomic(run_dir / "results.csv", fh.getvalue())
     sd_row = runfiles.sd_row_markdown(
         f"{config.algo} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
-        f"{res['average_nsd_percent']:.2f} ± {res['average_nsd_percent_std']:.2f}", f"{res['mean_return']:.2f}")
+        # ± the 95% interval, as table1.md shows it (the _std keys are population stds, ddof 0: no ±)
+        f"{res['average_nsd_percent']:.2f}" + (f" ± {res['average_nsd_percent_ci95']:.2f}"
+                                               if res["average_nsd_percent_ci95"] is not None else " (1 seed)"),
+        f"{res['mean_return']:.2f}")
     lines = [f"# Results: {config.algo}, seeds {list(config.seeds)}", "", "Final shortened distance per maze (Table 1 layout):", "",
              *runfiles.md_header(["model", *maze_names, "% NSD", "reward"]), sd_row, "",
              "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
@@ -151,7 +154,8 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     ci = res["average_nsd_percent_ci95"]
     lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
               + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
-    lines += ["", "Forgetting (best NSD before the end minus final, %, of the seed-mean matrix): "
+    lines += ["", "Forgetting (a maze's best NSD from its own stage to the one before the last, minus its final "
+              "NSD, %, of the seed-mean matrix): "
               + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True)]
     if fps is not None:
         fci = res["forgetting_percent_ci95"]

@@ -56,9 +56,11 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
     interval (None for one seed). The value is the average % NSD unless ``per_seed(res) -> list |
     None`` says otherwise (``seed_forgetting`` for forgetting); a model it gives None for is left out.
 
-    Only models trained on the reference's seeds (same list, same order) are compared. Pairing by
-    seed removes what a seed does to every model alike (its initial states and maze draws), so
-    the paired interval is the test of "beats the baseline", not the overlap of two intervals.
+    Seeds are matched by their ids, over the seeds both models have, in the reference's order
+    (a merge may list them in another order; a model with none in common is left out). Pairing by
+    seed removes what a seed does to every model alike (its initial parameters and states and its
+    maze draws; its evaluation's draws too since evaluation keys are per seed, `Trainer.seed_keys`),
+    so the paired interval is the test of "beats the baseline", not the overlap of two intervals.
     """
     per_seed = per_seed or (lambda res: res["average_nsd_percent_per_seed"])
     base = results.get(reference)
@@ -67,14 +69,18 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
     values = {algo: per_seed(res) for algo, res in results.items()}  # once each: seed_forgetting is not free
     if values[reference] is None:
         return {}
-    b = np.asarray(values[reference], np.float64)
+    b = dict(zip(base["seeds"], values[reference]))
     paired = {}
     for algo, res in results.items():
-        if algo == reference or list(res.get("seeds") or []) != list(base["seeds"]) or values[algo] is None:
+        if algo == reference or values[algo] is None:
             continue
-        d = np.asarray(values[algo], np.float64) - b
+        mine = dict(zip(res.get("seeds") or [], values[algo]))
+        common = [seed for seed in base["seeds"] if seed in mine]
+        if not common:
+            continue
+        d = np.asarray([mine[seed] for seed in common], np.float64) - np.asarray([b[seed] for seed in common], np.float64)
         hw = ci95_or_none(d)
-        paired[algo] = {"seeds": list(res["seeds"]), "difference_per_seed": d.tolist(),
+        paired[algo] = {"seeds": common, "difference_per_seed": d.tolist(),
                         "difference_mean": float(d.mean()), "difference_ci95": hw,
                         "excludes_zero": None if hw is None else bool(abs(d.mean()) > hw)}
     return paired
@@ -100,10 +106,11 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     lines = ["# Table 1 (reproduction)", "",
              "Shortened distance (SD) per maze in 2 m units, % NSD and mean episode return; "
              "ours: mean over seeds, ± the 95% Student-t interval of the per-seed average NSD "
-             "(the std where there is one seed only: then no interval); % NSD with sampled actions "
+             "(no interval for one seed); % NSD with sampled actions "
              "(the authors' evaluation) and average forgetting beside it: the mean over seeds of each "
-             "seed's forgetting (best NSD on a maze before the last stage minus its final NSD, averaged "
-             "over mazes) ± its 95% interval. Paper rows from Table 1.", "",
+             "seed's forgetting (a maze's best NSD from its own stage to the one before the last, minus "
+             "its final NSD, averaged over the mazes trained before the last stage) ± its 95% interval. "
+             "Paper rows from Table 1.", "",
              *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "forgetting", "reward"])]
     dist = None
     try:
@@ -119,7 +126,11 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     for algo, res in results.items():
         sds = [res["final"][n]["sd_units"] for n in names]
         ci = res.get("average_nsd_percent_ci95")
-        spread = f"± {ci:.2f}" if ci is not None else f"(std {res['average_nsd_percent_std']:.2f})"
+        n_seeds = len(res.get("seeds") or res.get("average_nsd_percent_per_seed") or [None])
+        # one seed: no interval, and its std (ddof 0) is 0 by construction; an older results.json
+        # of several seeds without the interval key shows the std it has
+        spread = (f"± {ci:.2f}" if ci is not None else "(1 seed)" if n_seeds == 1
+                  else f"(std {res['average_nsd_percent_std']:.2f})")
         samp = res.get("average_nsd_sampled_percent")
         fps = seed_forgetting(res)
         fg = None if fps is None else float(np.mean(fps))

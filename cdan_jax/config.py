@@ -57,6 +57,26 @@ CHOICES: dict[str, tuple[str, ...]] = {
 LEGACY_DEFAULTS: dict[str, Any] = {
     "sc_imitation_scope": "all",  # self-imitation used every replayed window before the field
     "memory_eviction": "ring",  # the memory overwrote its oldest window before the field
+    # a0b8941 (the CDAN placement and variants): before it the head sat on the actor's trunk, the
+    # L1 was a sum over dimensions with its own Adam, the discriminator trained on predicted
+    # windows with window-mean logits, self-correction was the soft-label minimax replacing any
+    # beaten window, and the evaluation used the mean action only
+    "state_head": "actor",
+    "state_loss_reduction": "sum",
+    "aux_optimizer": "separate",
+    "disc_input": "pred",
+    "disc_loss": "window",
+    "sc_loss": "soft_label",
+    "sc_replace": "beaten",
+    "eval_sampled": False,
+    "init_log_std": 0.0,  # 0107f67: the policy started at std 1
+    "stall_timeout_s": 0.0,  # 79e0e89: no watchdog before it
+    "devices": 1,  # b5150b6: one device before sharding
+    "diversity_episodes": 0,  # e9a6271: no diversity rollout before it
+}
+# the same for EnvConfig's fields, in a config's env settings (flat or nested)
+LEGACY_ENV_DEFAULTS: dict[str, Any] = {
+    "healthy_reward": 0.0,  # 0107f67: no healthy bonus before it
 }
 
 
@@ -381,8 +401,8 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         """The inverse of `to_dict` (JSON lists back to tuples). A config.json written before the env
         settings were nested holds them as flat top-level keys: those move into ``env``. A field
-        added since a run was written takes ``LEGACY_DEFAULTS``' value where it has one (the
-        behaviour that run had), else its default."""
+        added since a run was written takes ``LEGACY_DEFAULTS``' value (``LEGACY_ENV_DEFAULTS``'
+        for the env's) where it has one (the behaviour that run had), else its default."""
         d = dict(d)
         for name, value in LEGACY_DEFAULTS.items():  # a run written before the field existed
             d.setdefault(name, value)
@@ -395,6 +415,8 @@ class TrainConfig:
                 raise ConfigError(f"config fields both flat and under env: {', '.join(both)}")
             env.update((k, d.pop(k)) for k in flat)
             d["env"] = env
+        if isinstance(d.get("env"), dict):
+            d["env"] = {**LEGACY_ENV_DEFAULTS, **d["env"]}
         return _dataclass_from_dict(cls, d)
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import train as train_cli
-from cdan_jax.config import (CHOICES, ENV_FLAGS, LEGACY_DEFAULTS, RANGES, ConfigError, EnvConfig, TrainConfig, apply_preset,
+from cdan_jax.config import (CHOICES, ENV_FLAGS, LEGACY_DEFAULTS, LEGACY_ENV_DEFAULTS, RANGES, ConfigError, EnvConfig, TrainConfig, apply_preset,
                              flag_fields, parse_override)
 from cdan_jax.run import table1
 
@@ -93,7 +93,7 @@ def test_old_flat_config_json_loads_into_the_nested_env():
     assert len(old_env) == 9
     assert cfg.env == EnvConfig(**old_env, auto_reset=True)
     assert cfg == apply_preset("smoke").replace(episode_length=120, wall_rays=3, healthy_reward=0.5,
-                                                **LEGACY_DEFAULTS)
+                                                **{k: v for k, v in LEGACY_DEFAULTS.items() if k not in OLD_FLAT_CONFIG})
     assert cfg.hidden_sizes == (32, 32) and cfg.seeds == (0,)
     # written back nested, it reads the same
     assert TrainConfig.from_dict(json.loads(cfg.to_json())) == cfg
@@ -157,7 +157,22 @@ def test_the_committed_run_dirs_load():
     for path in paths:
         raw = json.loads(path.read_text())
         cfg = TrainConfig.from_dict(raw)
-        assert cfg.env == EnvConfig(**{k: raw[k] for k in ENV_FLAGS if k in raw}), path
+        if "env" in raw:  # nested: written with every env field
+            assert cfg.env.healthy_reward == raw["env"]["healthy_reward"], path
+        else:
+            flat = {k: raw[k] for k in ENV_FLAGS if k in raw}
+            assert cfg.env == EnvConfig(**{**LEGACY_ENV_DEFAULTS, **flat}), path
+    # runs from before a0b8941 and 0107f67, with what their READMEs say they ran with: the head on
+    # the actor, a summed L1 with its own Adam, D on predicted windows, soft-label SC on beaten
+    # windows, mean-action evaluation only; the H100 pair also without the healthy bonus, std 1
+    root = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    for run in ("table1_paper_budget_h100/de_sc", "table1_paper_budget_cpu/sc", "de_ablation_cpu/de_seed1"):
+        cfg = TrainConfig.from_dict(json.loads((root / run / "config.json").read_text()))
+        assert (cfg.state_head, cfg.state_loss_reduction, cfg.aux_optimizer, cfg.disc_input, cfg.disc_loss,
+                cfg.sc_loss, cfg.sc_replace, cfg.eval_sampled) == (
+            "actor", "sum", "separate", "pred", "window", "soft_label", "beaten", False), run
+    h100 = TrainConfig.from_dict(json.loads((root / "table1_paper_budget_h100/baseline/config.json").read_text()))
+    assert (h100.env.healthy_reward, h100.init_log_std, h100.devices, h100.diversity_episodes) == (0.0, 0.0, 1, 0)
 
 
 @pytest.mark.parametrize("given, expected", [

@@ -107,9 +107,7 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
             kept.append(line)
         elif line.strip():
             dropped += 1
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(k + "\n" for k in kept))
-    os.replace(tmp, path)
+    runfiles.write_text_atomic(path, "".join(k + "\n" for k in kept))
     return dropped
 
 

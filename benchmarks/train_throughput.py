@@ -8,7 +8,7 @@ training env steps (num_envs x unroll_length per iteration) over wall time of
 `--calls` timed calls of `iterations_per_call` iterations each, after one
 compile call; the ratio column is against env-only at the same env count.
 
-`--brax` adds brax's own PPO trainer on brax's `ant` (mjx backend; a shim
+`--brax` adds brax's own PPO trainer on brax's `ant` (mjx backend; `cdan_jax.compat`'s shim
 restores `jax.device_put_replicated`, removed in jax 0.11) and our trainer on the
 plain ant (`--wall-mode none`, one open maze) at the same env count, epochs and
 minibatches. The two differ in env (brax's ant obs/reward vs CAM's) and in batch
@@ -92,9 +92,9 @@ def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
     brax's own ``training/sps`` of the epochs after the first (which holds the compile): training
     only. ``env_steps_per_s_incl_eval`` is the older figure, the steps between the first and the
     last progress call over their wall time, which also counts the evaluation run between them."""
-    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14 still calls it
-        jax.device_put_replicated = lambda x, devices: jax.device_put(
-            jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x), devices[0])
+    from cdan_jax.compat import ensure_device_put_replicated
+
+    ensure_device_put_replicated()  # removed from jax; brax 0.14's PPO still calls it
     from brax import envs
     from brax.training.agents.ppo import train as ppo
 

@@ -542,12 +542,13 @@ def check_ranges(config: "TrainConfig") -> None:
 RESUME_MAY_CHANGE = ("devices", "stall_timeout_s")
 
 
-def check_devices(config: "TrainConfig") -> None:
-    """--devices at most the devices present, and --num-envs divisible by the devices in use (with
-    --devices 0, all of them): the Trainer's own checks, before the run directory is made (imports
-    jax; compiles nothing)."""
+def check_devices(config: "TrainConfig") -> int:
+    """The number of devices the run uses (``--devices``, or with 0 all of them); ConfigError
+    unless it is at most the devices present and divides --num-envs. train.py asks before the
+    run directory is made, the Trainer again when it builds its mesh (imports jax; compiles
+    nothing)."""
     if config.devices == 1:
-        return
+        return 1
     import jax
 
     n = len(jax.devices() if jax.process_count() > 1 else jax.local_devices())
@@ -559,6 +560,7 @@ def check_devices(config: "TrainConfig") -> None:
         how = f"--devices 0 uses all {n} present" if config.devices == 0 else f"--devices {used}"
         raise ConfigError(f"--num-envs {config.num_envs} is not divisible by the {used} devices in use ({how}); "
                           f"pass --devices 1, or a --num-envs that {used} divides")
+    return used
 
 
 # Presets: a name -> the settings it changes from the defaults (flat names, as the flags).

@@ -31,9 +31,8 @@ rm -rf "$PROBE_RUN_ROOT"; mkdir -p "$out" "$PROBE_RUN_ROOT"
 snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
     -C "$(dirname "$PROBE_RUN_ROOT")" "$(basename "$PROBE_RUN_ROOT")" 2>/dev/null \
     && mv "$out/runs.tmp" "$out/runs.tgz"; }
-# TERM waits for a running tar to end (bash runs the trap after it), so `kill; wait` below leaves
-# no tar of the loop running when the final snap starts
-(trap 'exit 0' TERM; while :; do sleep 20 & wait $!; snap; done) & snapper=$!
+source "$(dirname "$0")/snapshots.sh"
+snapshots_start 20
 pids=()
 for row in ${rows//,/ }; do
   case $row in
@@ -48,10 +47,10 @@ for row in ${rows//,/ }; do
     mix) args="$common $mix" ;;
     mixraw) args="$common $raw $mix" ;;
     descmixraw) args="--algo de+sc $common $raw $mix" ;;
-    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw)" >&2; kill $snapper; exit 2 ;;
+    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second
 done
-wait "${pids[@]}"; kill $snapper 2>/dev/null; wait $snapper 2>/dev/null; snap
+wait "${pids[@]}"; snapshots_stop
 grep -h -E "done:|rc=" "$out"/*/probes.log

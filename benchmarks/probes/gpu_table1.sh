@@ -15,12 +15,10 @@ mkdir -p "$O" "$D"
 # to a temp name, then renamed: a call killed mid-tar keeps the last whole tarball
 snap() { tar czf "$O/t1_$F.tmp" --exclude=checkpoints -C /tmp t1 2>/dev/null \
     && mv "$O/t1_$F.tmp" "$O/t1_$F.tgz"; }
-# TERM waits for a running tar to end (bash runs the trap after it), so `kill; wait` below leaves
-# no tar of the loop running when the final snap starts
-(trap 'exit 0' TERM; while :; do sleep 20 & wait $!; snap; done) & snapper=$!
+source "$(dirname "$0")/snapshots.sh"
+snapshots_start 20
 timeout "${TT1:-580}" python -m cdan_jax.run.table1 --preset "${PRESET:-gpu}" --seeds "${SEEDS:-0,1,2}" \
     --algos "$A" --out "$D" "$@" > "$O/t1_$F.log" 2>&1
 echo "rc=$? wall=$(( $(date +%s) - t0 ))" >> "$O/t1_$F.log"
-kill $snapper 2>/dev/null; wait $snapper 2>/dev/null
-snap
+snapshots_stop
 grep -v -i warp "$O/t1_$F.log" | tail -30

@@ -244,16 +244,12 @@ class Trainer:
         """
         from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-        from cdan_jax.config import ConfigError
+        from cdan_jax.config import check_devices
 
         # one process: its local devices; several processes (after jax.distributed.initialize,
         # `train.py --distributed`): every device of every host, one global mesh
         local = jax.devices() if jax.process_count() > 1 else jax.local_devices()
-        n = self.config.devices or len(local)
-        if n > len(local):
-            raise ConfigError(f"--devices {n} but only {len(local)} devices are present")
-        if self.config.num_envs % n:
-            raise ConfigError(f"--num-envs {self.config.num_envs} is not divisible by the {n} devices in use")
+        n = check_devices(self.config)  # at most len(local), and it divides num_envs
         self.num_devices = n
         self.mesh = Mesh(np.array(local[:n]), ("env",))
         self._replicated = NamedSharding(self.mesh, P())

@@ -47,6 +47,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "sc_loss": ("hidden_l2", "soft_label"),
     "sc_replace": ("ended", "beaten"),
     "sc_imitation_scope": ("past_stages", "all"),
+    "sc_imitation_target": ("nll", "mean"),
+    "sc_imitation_gate": ("replay", "value"),
     "memory_eviction": MEMORY_EVICTIONS,
 }
 
@@ -282,6 +284,17 @@ class TrainConfig:
     # untrained policy's windows, and imitating them kept the actor from learning to walk
     sc_imitation_scope: str = _field("past_stages", "memory windows self-imitation may use: past_stages (stored "
                                                    "before this stage began: nothing in stage 1) | all")
+    # the two changes the CPU collapse of 2026-12-18 pointed at (results/cdan_probes/shaft_paper_cpu,
+    # "Self-imitation from past stages"): imitating the full Gaussian held the spread wide, and the
+    # replay gate let in more weak windows as the policy stalled
+    sc_imitation_target: str = _field("nll", "what self-imitation fits: nll (the Gaussian's log-likelihood, mean and "
+                                             "spread) | mean (the same with the spread held, stop-gradient: "
+                                             "only the mean action moves)")
+    sc_imitation_gate: str = _field("replay", "which replayed windows self-imitation takes: replay (the stored "
+                                              "return beats the new rollout's from the same start, eq. 5's "
+                                              "condition) | value (the stored window's return, bootstrapped "
+                                              "with the critic, beats the critic's value of its start: Oh et "
+                                              "al.'s R > V(s))")
     # --- evaluation, logging, checkpoints
     eval_episodes: int = _field(50, "evaluation episodes per maze at each stage end (paper 50)")
     eval_sampled: bool = _field(True, "also evaluate with sampled actions (the authors' evaluation) beside "
@@ -388,6 +401,8 @@ class TrainConfig:
             bad("--diversity-reward needs a discriminator: use --algo de, sc or de+sc")
         if self.sc_imitation != 0 and not self.uses_sc:
             bad("--sc-imitation needs self-correction's memory: use --algo sc or de+sc")
+        if self.sc_imitation == 0 and (self.sc_imitation_target, self.sc_imitation_gate) != ("nll", "replay"):
+            bad("--sc-imitation-target / --sc-imitation-gate act only with --sc-imitation > 0")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -143,6 +143,8 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     (["--curriculum", "/nonexistent/x.curriculum"], "no such file"),
     (["--seeds", "1,1"], "duplicates"),
     (["--algo", "de", "--sc-imitation", "1"], "needs self-correction's memory"),
+    (["--algo", "sc", "--sc-imitation-gate", "value"], "act only with --sc-imitation > 0"),
+    (["--algo", "sc", "--sc-imitation", "1", "--sc-imitation-target", "mode"], "--sc-imitation-target must be one of"),
 ])
 def test_config_errors_are_one_line_before_compiling(args, message, capsys, tmp_path):
     rc = train_cli.main(["--preset", "smoke", "--run-dir", str(tmp_path / "r")] + args)
@@ -385,7 +387,9 @@ def test_self_imitation_update_moves_the_actor_alone(sc_run):
 
 
 
-@pytest.mark.parametrize("algo, extra", [("de", {}), ("sc", {"sc_imitation": 0.5})])
+@pytest.mark.parametrize("algo, extra", [
+    ("de", {}), ("sc", {"sc_imitation": 0.5}),
+    ("sc", {"sc_imitation": 0.5, "sc_imitation_gate": "value", "sc_imitation_target": "mean"})])
 def test_ablation_modes_run(curriculum, algo, extra):
     tr = Trainer(tiny(curriculum, algo=algo, **extra))
     ts = tr.init()
@@ -405,6 +409,9 @@ def test_ablation_modes_run(curriculum, algo, extra):
     assert ("sc/imitation_nll" in m) == ("sc_imitation" in extra)
     if extra:
         assert np.isfinite(m["sc/imitation_nll"]).all() and np.isfinite(m["sc/imitation_grad_norm"]).all()
+        assert ((0 <= m["sc/imitation_gate_rate"]) & (m["sc/imitation_gate_rate"] <= 1)).all()
+        if extra.get("sc_imitation_gate") != "value":  # the replay gate is eq. 5's condition itself
+            np.testing.assert_allclose(m["sc/imitation_gate_rate"], m["sc/rate"])
         # 2 iterations x 4 windows stored in stage 1, then 4 more: 8 of the 12 are from before stage 2
         np.testing.assert_allclose(m["sc/past_stage_share"], 8 / 12)
 
@@ -422,3 +429,61 @@ def test_imitation_mask_scopes():
     assert not imitation_mask(better, ids, jnp.int32(0), "past_stages").any()
     with pytest.raises(ValueError, match="scope"):
         imitation_mask(better, ids, jnp.int32(0), "recent")
+
+
+def _windows(mask, step_count, discounted_return, real_states, context):
+    """A [R, L] batch of memory windows with only the fields the value gate reads."""
+    R, L, S = np.shape(real_states)
+    z = jnp.zeros
+    return buffer_lib.Window(
+        qpos=z((R, 1)), qvel=z((R, 1)), maze_index=z(R, jnp.int32), context=jnp.asarray(context, jnp.float32),
+        step_count=jnp.asarray(step_count, jnp.int32), real_states=jnp.asarray(real_states, jnp.float32),
+        pred_states=z((R, L, S)), actions=z((R, L, 1)), rewards=z((R, L)), mask=jnp.asarray(mask, jnp.float32),
+        discounted_return=jnp.asarray(discounted_return, jnp.float32), window_id=z(R, jnp.int32))
+
+
+def test_value_gate_bootstraps_all_but_terminated_windows():
+    """Self-imitation's gate "value": the n-step return R + gamma^n V(s_n) against V(s_0), with the
+    bootstrap dropped only where the episode terminated inside the window (hand values, L = 3,
+    time limit 10, gamma 0.5)."""
+    mask = [[1, 1, 1],   # went on past the window: bootstrap gamma^3
+            [1, 1, 0],   # ended at step 2 with 2 of 10 steps gone: terminated, no bootstrap
+            [1, 1, 0],   # ended at step 2 at the time limit (8 + 2): truncated, bootstrap gamma^2
+            [1, 0, 0]]   # ended at step 1 with 5 + 1 of 10: terminated
+    real = np.arange(4 * 3 * 2, dtype=np.float32).reshape(4, 3, 2)  # [R, L, S], each entry its own id
+    w = _windows(mask, [0, 0, 8, 5], [1.0, 1.0, 1.0, 2.0], real, np.eye(4, 2))
+    end_obs = sc_lib.window_end_observations(w)
+    # the state after the last masked step (index n - 1), then the context
+    np.testing.assert_array_equal(end_obs, [[4, 5, 1, 0], [8, 9, 0, 1], [14, 15, 0, 0], [18, 19, 0, 0]])
+    end_v = jnp.array([8.0, 8.0, 8.0, 8.0])
+    ret = sc_lib.bootstrapped_window_return(w, end_v, 0.5, 10)
+    np.testing.assert_allclose(ret, [1 + 0.125 * 8, 1.0, 1 + 0.25 * 8, 2.0])
+    # no time limit: an ended window always terminated
+    np.testing.assert_allclose(sc_lib.bootstrapped_window_return(w, end_v, 0.5, 0), [2.0, 1.0, 1.0, 2.0])
+    start_v = jnp.array([1.5, 0.5, 3.5, 1.0])
+    valid = jnp.array([True, True, True, False])
+    np.testing.assert_array_equal(sc_lib.value_gate(w, start_v, end_v, valid, 0.5, 10), [True, True, False, False])
+
+
+def test_self_imitation_mean_target_holds_the_spread(sc_run, curriculum):
+    """``sc_imitation_target="mean"``: the imitation gradient reaches the mean's weights and not
+    ``log_std`` (from Adam moments at zero, so a zero gradient means no step); "nll" moves both."""
+    tr, ts, _ = sc_run
+    seed0 = jax.tree.map(lambda x: x[0], ts)
+    R, L, O, A = 4, tr.config.unroll_length, tr.env.observation_size, tr.env.action_size
+    k1, k2 = jax.random.split(jax.random.PRNGKey(4))
+    r_batch = ReplayBatch(obs=None, mask=None, stored_real=None, stored_mask=jnp.ones((R, L)),
+                          better=jnp.ones(R, bool), valid=jnp.ones(R, bool),
+                          stored_obs=jax.random.normal(k1, (R, L, O)), stored_actions=3 * jax.random.normal(k2, (R, L, A)),
+                          imitate=jnp.array([True, True, False, False]), gate=jnp.array([True, True, False, True]))
+    fresh = tr.optimizer.init(seed0.params)
+    for target in ("mean", "nll"):
+        t = Trainer(tr.config.replace(sc_imitation=1.0, sc_imitation_target=target))
+        stage = t.stage_data(1)
+        params, _, m = jax.jit(t.self_imitation_update)(seed0.params, fresh, r_batch, stage)
+        assert float(m["sc/imitation_gate_rate"]) == 0.75  # 3 of 4 filled slots, before the scope
+        moved_std = not np.array_equal(params["policy"]["params"]["log_std"], seed0.params["policy"]["params"]["log_std"])
+        assert moved_std == (target == "nll"), target
+        kernels = [k for path, k in jax.tree_util.tree_leaves_with_path(params["policy"]) if "kernel" in jax.tree_util.keystr(path)]
+        olds = [k for path, k in jax.tree_util.tree_leaves_with_path(seed0.params["policy"]) if "kernel" in jax.tree_util.keystr(path)]
+        assert all(not np.allclose(a, b) for a, b in zip(kernels, olds))

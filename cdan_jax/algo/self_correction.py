@@ -116,6 +116,51 @@ def imitation_mask(better: jax.Array, stored_ids: jax.Array, first_window_id: ja
     return better & (stored_ids < first_window_id)
 
 
+def window_end_observations(stored: buffer_lib.Window) -> jax.Array:
+    """The raw observation [R, O] after each stored window's last step inside its episode.
+
+    That is the real state after the last masked action (the ended episode's final state where
+    the episode ended inside the window) with the window's context, as in `stored_observations`.
+    """
+    last = jnp.sum(stored.mask, axis=-1).astype(jnp.int32) - 1  # [R]; mask[0] is always 1
+    state = jnp.take_along_axis(stored.real_states, last[:, None, None], axis=1)[:, 0]  # [R, S]
+    return jnp.concatenate([state, stored.context], axis=-1)
+
+
+def bootstrapped_window_return(stored: buffer_lib.Window, end_value: jax.Array, gamma: float,
+                               episode_length: int) -> jax.Array:
+    """A stored window's n-step return -> [R]: its discounted return plus gamma^n V(s_n).
+
+    Args:
+      stored: the windows [R, L]; ``discounted_return`` counts the n = sum(mask) steps inside
+        the episode the window started in.
+      end_value: [R] the critic's value of `window_end_observations`, in the return's units.
+      episode_length: the env's time limit (0 = none).
+
+    The bootstrap is dropped where the episode terminated inside the window (goal, fall): the
+    mask ends before step L and the step counter had not reached the time limit there. An
+    episode that terminated on the window's very last step cannot be told from one that went on,
+    and is bootstrapped.
+    """
+    n = jnp.sum(stored.mask, axis=-1)  # [R]
+    ended = n < stored.mask.shape[-1]
+    truncated = (stored.step_count + n >= episode_length) if episode_length > 0 else jnp.zeros_like(ended)
+    terminated = ended & ~truncated
+    return stored.discounted_return + jnp.where(terminated, 0.0, gamma ** n * end_value)
+
+
+def value_gate(stored: buffer_lib.Window, start_value: jax.Array, end_value: jax.Array, valid: jax.Array,
+               gamma: float, episode_length: int) -> jax.Array:
+    """Beyond the paper (Oh et al. 2018's R > V(s)): the windows whose bootstrapped n-step return
+    beats the critic's value of their start -> [R] bool (``valid`` slots only).
+
+    ``start_value`` and ``end_value`` [R] are in the return's units (the trainer divides out
+    ``reward_scaling``).
+    """
+    ret = bootstrapped_window_return(stored, end_value, gamma, episode_length)
+    return valid.astype(bool) & (ret > start_value)
+
+
 def memory_replacement(better: jax.Array, valid: jax.Array, done: jax.Array, rule: str) -> jax.Array:
     """Which replayed memory windows the new rollout replaces -> [R] bool.
 

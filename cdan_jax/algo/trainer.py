@@ -21,7 +21,8 @@ is a short list of phases, each returning its own metrics:
     whole envs ([L, M] transitions). With a state head the L1 loss of equation 4
     joins each minibatch loss.
  4b. (sc, ``sc_imitation`` > 0; beyond the paper) `self_imitation_update`: the actor alone
-    imitates the stored actions of the replayed windows that beat the new rollout.
+    imitates the stored actions of the replayed windows its gate takes (they beat the new
+    rollout, or with ``sc_imitation_gate="value"`` the critic's value of their start).
  5. (de / sc) `discriminator_update`: ``de_updates`` discriminator updates on ``de_windows``
     rollout windows [W, L, S]: the discriminator minimises the cross entropy of the maze
     label; with DE the policy minimises it too through its predicted states (equation 3).
@@ -117,7 +118,8 @@ class ReplayBatch:
     # self-imitation only (sc_imitation > 0), else None: the stored window's observations and actions
     stored_obs: Any = None  # [R, L, O] normalised
     stored_actions: Any = None  # [R, L, A]
-    imitate: Any = None  # [R] bool: `better`, and the window is in `sc_imitation_scope`
+    imitate: Any = None  # [R] bool: the gate's choice, and the window is in `sc_imitation_scope`
+    gate: Any = None  # [R] bool: `sc_imitation_gate`'s choice before the scope (`better` for "replay")
 
 
 def stage_weights(num_mazes: int, stage: int, distribution: str, mix_weight: float = 0.5) -> np.ndarray:
@@ -563,12 +565,19 @@ class Trainer:
         better = cdan_losses.self_correction_mask(
             replay.stored.discounted_return, replayed.discounted_return, replay.valid)
         imitation = {}
-        if self.config.sc_imitation != 0:
-            stored_obs = sc_lib.stored_observations(rep_windows.obs[:, 0], replay.stored)
-            imitate = sc_lib.imitation_mask(better, replay.stored.window_id, stage.first_window_id,
-                                            self.config.sc_imitation_scope)
-            imitation = dict(stored_obs=self._normalize(ts.obs_stats, stored_obs), stored_actions=replay.stored.actions,
-                             imitate=imitate)
+        cfg = self.config
+        if cfg.sc_imitation != 0:
+            stored_obs = self._normalize(ts.obs_stats, sc_lib.stored_observations(rep_windows.obs[:, 0], replay.stored))
+            gate = better
+            if cfg.sc_imitation_gate == "value":  # Oh et al.'s R > V(s), with the rollout-time critic
+                end_obs = self._normalize(ts.obs_stats, sc_lib.window_end_observations(replay.stored))
+                values = self.networks.value_apply(ts.params["value"], jnp.stack([stored_obs[:, 0], end_obs]))
+                values = values / cfg.reward_scaling  # the critic learns the scaled reward's returns
+                gate = sc_lib.value_gate(replay.stored, values[0], values[1], replay.valid, cfg.gamma,
+                                         self.env_config.episode_length)
+            imitate = sc_lib.imitation_mask(gate, replay.stored.window_id, stage.first_window_id,
+                                            cfg.sc_imitation_scope)
+            imitation = dict(stored_obs=stored_obs, stored_actions=replay.stored.actions, imitate=imitate, gate=gate)
         return replayed, ReplayBatch(
             obs=self._normalize(ts.obs_stats, rep_windows.obs), mask=replayed.mask,
             stored_real=self._normalize_states(ts.obs_stats, replay.stored.real_states),
@@ -614,14 +623,20 @@ class Trainer:
     def self_imitation_update(self, params, opt_state, r_batch: ReplayBatch, stage: StageData):
         """Beyond the paper (self-imitation): ``sc_imitation_steps`` steps of the actor alone, with
         PPO's Adam, on `cdan_losses.self_imitation_loss` over the replayed windows [R, L] of
-        ``r_batch.imitate``: the stored return beats the new one, and (scope ``past_stages``) the
-        window was stored before this stage. Unlike eq. 5 through the state head, this acts on the
+        ``r_batch.imitate``: the gate takes it (``sc_imitation_gate``: the stored return beats the
+        new one, or its bootstrapped return beats the critic's value of its start), and (scope
+        ``past_stages``) the window was stored before this stage. ``sc_imitation_target`` "mean"
+        holds the spread out of the gradient. Unlike eq. 5 through the state head, this acts on the
         policy directly. An iteration with no such window takes no step. -> (params, opt_state, metrics)."""
         net = self.networks
 
+        hold_spread = self.config.sc_imitation_target == "mean"
+
         def loss(p):
             out = net.policy_apply(p["policy"], r_batch.stored_obs)
-            log_probs = gaussian_log_prob(out.mean, out.log_std, r_batch.stored_actions)  # [R, L]
+            # "mean": the spread enters as a constant, so only the mean action is pulled
+            log_std = jax.lax.stop_gradient(out.log_std) if hold_spread else out.log_std
+            log_probs = gaussian_log_prob(out.mean, log_std, r_batch.stored_actions)  # [R, L]
             nll, metrics = cdan_losses.self_imitation_loss(log_probs, r_batch.stored_mask, r_batch.imitate)
             return stage.sc_imitation * nll, metrics
 
@@ -636,7 +651,11 @@ class Trainer:
 
         (params, opt_state), metrics = jax.lax.scan(step, (params, opt_state), None,
                                                     length=self.config.sc_imitation_steps)
-        return params, opt_state, {f"sc/{k}": v.mean() for k, v in metrics.items()}
+        metrics = {k: v.mean() for k, v in metrics.items()}
+        if r_batch.gate is not None:  # the gate's share of the filled slots, before the scope
+            valid = r_batch.valid.astype(jnp.float32)
+            metrics["imitation_gate_rate"] = jnp.sum(r_batch.gate * valid) / jnp.maximum(jnp.sum(valid), 1.0)
+        return params, opt_state, {f"sc/{k}": v for k, v in metrics.items()}
 
     def _clip_metrics(self, grads: dict) -> dict:
         """Gradient norms of one PPO minibatch step per network (``grad_norm_<net>``, before the

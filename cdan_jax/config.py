@@ -277,8 +277,9 @@ class TrainConfig:
                                           "(0 = off; needs a discriminator)")
     # --- beyond the paper (self-imitation, Oh et al. 2018): self-correction acts on the actor itself
     sc_imitation: float = _field(0.0, "weight of the actor's negative log-likelihood of a replayed memory window's "
-                                      "stored actions where its stored return beats the new rollout's (eq. 5's "
-                                      "condition) (0 = off; needs the memory: --algo sc or de+sc)")
+                                      "stored actions on the windows --sc-imitation-gate takes (by default "
+                                      "where its stored return beats the new rollout's, eq. 5's condition) "
+                                      "(0 = off; needs the memory: --algo sc or de+sc)")
     sc_imitation_steps: int = _field(4, "actor steps on the self-imitation loss per iteration (PPO's Adam)")
     # "all" collapsed on the GPU (results/cdan_probes, 2026-12-16 fourth): stage 1's memory holds the
     # untrained policy's windows, and imitating them kept the actor from learning to walk
@@ -288,8 +289,9 @@ class TrainConfig:
     # "Self-imitation from past stages"): imitating the full Gaussian held the spread wide, and the
     # replay gate let in more weak windows as the policy stalled
     sc_imitation_target: str = _field("nll", "what self-imitation fits: nll (the Gaussian's log-likelihood, mean and "
-                                             "spread) | mean (the same with the spread held, stop-gradient: "
-                                             "only the mean action moves)")
+                                             "spread) | mean (the same with the spread under a stop-gradient: "
+                                             "the imitation gradient reaches the mean action only; PPO's Adam "
+                                             "momentum still moves the spread a little in those steps)")
     sc_imitation_gate: str = _field("replay", "which replayed windows self-imitation takes: replay (the stored "
                                               "return beats the new rollout's from the same start, eq. 5's "
                                               "condition) | value (the stored window's return, bootstrapped "
@@ -403,6 +405,9 @@ class TrainConfig:
             bad("--sc-imitation needs self-correction's memory: use --algo sc or de+sc")
         if self.sc_imitation == 0 and (self.sc_imitation_target, self.sc_imitation_gate) != ("nll", "replay"):
             bad("--sc-imitation-target / --sc-imitation-gate act only with --sc-imitation > 0")
+        if self.sc_imitation_gate == "value" and self.diversity_reward != 0:
+            # the critic would value the diversity reward too, which the stored window's return lacks
+            bad("--sc-imitation-gate value compares env returns with the critic: not with --diversity-reward")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -449,20 +449,56 @@ def test_value_gate_bootstraps_all_but_terminated_windows():
     mask = [[1, 1, 1],   # went on past the window: bootstrap gamma^3
             [1, 1, 0],   # ended at step 2 with 2 of 10 steps gone: terminated, no bootstrap
             [1, 1, 0],   # ended at step 2 at the time limit (8 + 2): truncated, bootstrap gamma^2
-            [1, 0, 0]]   # ended at step 1 with 5 + 1 of 10: terminated
-    real = np.arange(4 * 3 * 2, dtype=np.float32).reshape(4, 3, 2)  # [R, L, S], each entry its own id
-    w = _windows(mask, [0, 0, 8, 5], [1.0, 1.0, 1.0, 2.0], real, np.eye(4, 2))
+            [1, 0, 0],   # ended at step 1 with 5 + 1 of 10: terminated
+            [1, 1, 0]]   # ended at step 2 one step short of the limit (7 + 2 = 9): terminated
+    real = np.arange(5 * 3 * 2, dtype=np.float32).reshape(5, 3, 2)  # [R, L, S], each entry its own id
+    w = _windows(mask, [0, 0, 8, 5, 7], [1.0, 1.0, 1.0, 2.0, 1.0], real, np.eye(5, 2))
     end_obs = sc_lib.window_end_observations(w)
     # the state after the last masked step (index n - 1), then the context
-    np.testing.assert_array_equal(end_obs, [[4, 5, 1, 0], [8, 9, 0, 1], [14, 15, 0, 0], [18, 19, 0, 0]])
-    end_v = jnp.array([8.0, 8.0, 8.0, 8.0])
+    np.testing.assert_array_equal(end_obs, [[4, 5, 1, 0], [8, 9, 0, 1], [14, 15, 0, 0], [18, 19, 0, 0],
+                                            [26, 27, 0, 0]])
+    end_v = jnp.full(5, 8.0)
     ret = sc_lib.bootstrapped_window_return(w, end_v, 0.5, 10)
-    np.testing.assert_allclose(ret, [1 + 0.125 * 8, 1.0, 1 + 0.25 * 8, 2.0])
+    np.testing.assert_allclose(ret, [1 + 0.125 * 8, 1.0, 1 + 0.25 * 8, 2.0, 1.0])
     # no time limit: an ended window always terminated
-    np.testing.assert_allclose(sc_lib.bootstrapped_window_return(w, end_v, 0.5, 0), [2.0, 1.0, 1.0, 2.0])
-    start_v = jnp.array([1.5, 0.5, 3.5, 1.0])
-    valid = jnp.array([True, True, True, False])
-    np.testing.assert_array_equal(sc_lib.value_gate(w, start_v, end_v, valid, 0.5, 10), [True, True, False, False])
+    np.testing.assert_allclose(sc_lib.bootstrapped_window_return(w, end_v, 0.5, 0), [2.0, 1.0, 1.0, 2.0, 1.0])
+    start_v = jnp.array([1.5, 0.5, 3.5, 1.0, 0.5])
+    valid = jnp.array([True, True, True, False, True])
+    np.testing.assert_array_equal(sc_lib.value_gate(w, start_v, end_v, valid, 0.5, 10),
+                                  [True, True, False, False, True])
+
+
+def test_value_gate_in_the_trainer_reads_the_normalised_critic(sc_run):
+    """`_replay_batch` with ``sc_imitation_gate="value"`` and ``reward_scaling`` 10, on trained
+    observation statistics: its gate is `value_gate` fed the critic's values of the normalised start
+    and end observations divided by 10. The stored returns sit just above / below the threshold
+    those values set, so a raw observation, a missing / 10 or a swapped pair would change the gate."""
+    tr0, ts, _ = sc_run
+    tr = Trainer(tr0.config.replace(sc_imitation=0.5, sc_imitation_gate="value", reward_scaling=10.0))
+    seed0 = jax.tree.map(lambda x: x[0], ts)
+    R, L, O, A, S = 4, tr.config.unroll_length, tr.env.observation_size, tr.env.action_size, tr.state_size
+    C = O - S
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(5), 3)
+    obs = 2.0 + 3.0 * jax.random.normal(k1, (R, L, O))  # the replay's rollout; step 0 is the stored start
+    real = 2.0 + 3.0 * jax.random.normal(k2, (R, L, S))
+    context = jnp.eye(R, C)
+    norm = lambda o: tr._normalize(seed0.obs_stats, o)  # noqa: E731
+    v_start = tr.networks.value_apply(seed0.params["value"], norm(obs[:, 0])) / 10
+    v_end = tr.networks.value_apply(seed0.params["value"], norm(jnp.concatenate([real[:, -1], context], -1))) / 10
+    threshold = v_start - tr.config.gamma ** L * v_end  # every mask is full: bootstrap gamma^L
+    delta = 1e-3 * (1.0 + jnp.abs(threshold))
+    stored = _windows(np.ones((R, L)), np.zeros(R), threshold + delta * jnp.array([1, -1, 1, -1]), real, context)
+    stored = stored.replace(actions=jax.random.normal(k3, (R, L, A)), pred_states=jnp.zeros((R, L, S)),
+                            qacc_warmstart=jnp.zeros((R, 1)))
+    replay = sc_lib.Replay(slots=jnp.arange(R), stored=stored, valid=jnp.ones(R, bool), env_state=None)
+    z = jnp.zeros((R, L))
+    rep = Transition(obs=obs, action=stored.actions, log_prob=z, value=z, reward=z, done=z, truncation=z,
+                     final_obs=obs, success=z, fell=z, nan=z, overflow=z, state_pred=jnp.zeros((R, L, S)))
+    _, r_batch = tr._replay_batch(seed0, replay, rep, tr.stage_data(1))
+    np.testing.assert_array_equal(r_batch.gate, [True, False, True, False])
+    np.testing.assert_array_equal(r_batch.imitate, r_batch.gate)  # ids 0 are all from before stage 2
+    # the raw observations would give another gate: the statistics are not the identity here
+    assert not np.allclose(norm(obs[:, 0]), obs[:, 0], atol=0.1)
 
 
 def test_self_imitation_mean_target_holds_the_spread(sc_run, curriculum):

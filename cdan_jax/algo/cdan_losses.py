@@ -257,13 +257,14 @@ def self_imitation_loss(
     log_probs: jax.Array, stored_mask: jax.Array, better: jax.Array
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Beyond the paper (self-imitation, Oh et al. 2018): the actor's negative log-likelihood of
-    a memory window's stored actions, on the windows where the stored return beats the new
-    rollout's from the same start (eq. 5's condition, :func:`self_correction_mask`).
+    a memory window's stored actions, on the windows the trainer's gate takes (by default those
+    whose stored return beats the new rollout's from the same start, eq. 5's condition,
+    :func:`self_correction_mask`; or `self_correction.value_gate`).
 
     Args:
         log_probs: ``[N, L]`` log pi(a'_t | s'_t) of the stored actions at the stored observations.
         stored_mask: ``[N, L]`` the stored window's mask (steps inside its first episode).
-        better: ``[N]`` bool, the stored window beats the new rollout (and its slot was filled).
+        better: ``[N]`` bool, the window is imitated (its slot was filled and the gate took it).
 
     Returns:
         ``(nll, metrics)``: ``nll`` the mean of ``-log_probs`` over the steps where

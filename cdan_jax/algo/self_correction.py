@@ -122,7 +122,8 @@ def window_end_observations(stored: buffer_lib.Window) -> jax.Array:
     That is the real state after the last masked action (the ended episode's final state where
     the episode ended inside the window) with the window's context, as in `stored_observations`.
     """
-    last = jnp.sum(stored.mask, axis=-1).astype(jnp.int32) - 1  # [R]; mask[0] is always 1
+    # mask[0] is 1 in every filled slot; an empty slot's -1 wraps to L - 1, and `valid` drops it
+    last = jnp.sum(stored.mask, axis=-1).astype(jnp.int32) - 1  # [R]
     state = jnp.take_along_axis(stored.real_states, last[:, None, None], axis=1)[:, 0]  # [R, S]
     return jnp.concatenate([state, stored.context], axis=-1)
 
@@ -140,7 +141,8 @@ def bootstrapped_window_return(stored: buffer_lib.Window, end_value: jax.Array, 
     The bootstrap is dropped where the episode terminated inside the window (goal, fall): the
     mask ends before step L and the step counter had not reached the time limit there. An
     episode that terminated on the window's very last step cannot be told from one that went on,
-    and is bootstrapped.
+    and one that terminated (goal, fall) on the step that reached the time limit cannot be told
+    from a truncation; both are bootstrapped (the window stores no termination flag).
     """
     n = jnp.sum(stored.mask, axis=-1)  # [R]
     ended = n < stored.mask.shape[-1]

@@ -277,8 +277,8 @@ class TrainConfig:
                                           "(0 = off; needs a discriminator)")
     # --- beyond the paper (self-imitation, Oh et al. 2018): self-correction acts on the actor itself
     sc_imitation: float = _field(0.0, "weight of the actor's negative log-likelihood of a replayed memory window's "
-                                      "stored actions on the windows --sc-imitation-gate takes (by default "
-                                      "where its stored return beats the new rollout's, eq. 5's condition) "
+                                      "stored actions on the windows --sc-imitation-gate takes (with the replay "
+                                      "gate, where its stored return beats the new rollout's: eq. 5's condition) "
                                       "(0 = off; needs the memory: --algo sc or de+sc)")
     sc_imitation_steps: int = _field(4, "actor steps on the self-imitation loss per iteration (PPO's Adam)")
     # "all" collapsed on the GPU (results/cdan_probes, 2026-12-16 fourth): stage 1's memory holds the

@@ -501,7 +501,7 @@ def test_value_gate_in_the_trainer_reads_the_normalised_critic(sc_run):
     assert not np.allclose(norm(obs[:, 0]), obs[:, 0], atol=0.1)
 
 
-def test_self_imitation_mean_target_holds_the_spread(sc_run, curriculum):
+def test_self_imitation_mean_target_holds_the_spread(sc_run):
     """``sc_imitation_target="mean"``: the imitation gradient reaches the mean's weights and not
     ``log_std`` (from Adam moments at zero, so a zero gradient means no step); "nll" moves both."""
     tr, ts, _ = sc_run

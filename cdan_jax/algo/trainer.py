@@ -653,8 +653,7 @@ class Trainer:
                                                     length=self.config.sc_imitation_steps)
         metrics = {k: v.mean() for k, v in metrics.items()}
         if r_batch.gate is not None:  # the gate's share of the filled slots, before the scope
-            valid = r_batch.valid.astype(jnp.float32)
-            metrics["imitation_gate_rate"] = jnp.sum(r_batch.gate * valid) / jnp.maximum(jnp.sum(valid), 1.0)
+            metrics["imitation_gate_rate"] = cdan_losses._masked_mean(r_batch.gate.astype(jnp.float32), r_batch.valid)
         return params, opt_state, {f"sc/{k}": v for k, v in metrics.items()}
 
     def _clip_metrics(self, grads: dict) -> dict:

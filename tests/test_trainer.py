@@ -471,7 +471,7 @@ def test_value_gate_bootstraps_all_but_terminated_windows():
 def test_value_gate_in_the_trainer_reads_the_normalised_critic(sc_run):
     """`_replay_batch` with ``sc_imitation_gate="value"`` and ``reward_scaling`` 10, on trained
     observation statistics: its gate is `value_gate` fed the critic's values of the normalised start
-    and end observations divided by 10. The stored returns sit just above / below the threshold
+    (the rollout's own value there) and end observations divided by 10. The stored returns sit just above / below the threshold
     those values set, so a raw observation, a missing / 10 or a swapped pair would change the gate."""
     tr0, ts, _ = sc_run
     tr = Trainer(tr0.config.replace(sc_imitation=0.5, sc_imitation_gate="value", reward_scaling=10.0))
@@ -492,7 +492,8 @@ def test_value_gate_in_the_trainer_reads_the_normalised_critic(sc_run):
                             qacc_warmstart=jnp.zeros((R, 1)))
     replay = sc_lib.Replay(slots=jnp.arange(R), stored=stored, valid=jnp.ones(R, bool), env_state=None)
     z = jnp.zeros((R, L))
-    rep = Transition(obs=obs, action=stored.actions, log_prob=z, value=z, reward=z, done=z, truncation=z,
+    value = z.at[:, 0].set(v_start * 10)  # the rollout's own critic value at the stored start
+    rep = Transition(obs=obs, action=stored.actions, log_prob=z, value=value, reward=z, done=z, truncation=z,
                      final_obs=obs, success=z, fell=z, nan=z, overflow=z, state_pred=jnp.zeros((R, L, S)))
     _, r_batch = tr._replay_batch(seed0, replay, rep, tr.stage_data(1))
     np.testing.assert_array_equal(r_batch.gate, [True, False, True, False])

@@ -570,11 +570,13 @@ class Trainer:
             stored_obs = self._normalize(ts.obs_stats, sc_lib.stored_observations(rep_windows.obs[:, 0], replay.stored))
             gate = better
             if cfg.sc_imitation_gate == "value":  # Oh et al.'s R > V(s), with the rollout-time critic
+                # V(start) is the rollout's own value of the replay's first step (same critic, same
+                # statistics, the stored start's observation); only the end needs a pass
                 end_obs = self._normalize(ts.obs_stats, sc_lib.window_end_observations(replay.stored))
-                values = self.networks.value_apply(ts.params["value"], jnp.stack([stored_obs[:, 0], end_obs]))
-                values = values / cfg.reward_scaling  # the critic learns the scaled reward's returns
-                gate = sc_lib.value_gate(replay.stored, values[0], values[1], replay.valid, cfg.gamma,
-                                         self.env_config.episode_length)
+                end_value = self.networks.value_apply(ts.params["value"], end_obs)
+                scale = 1.0 / cfg.reward_scaling  # the critic learns the scaled reward's returns
+                gate = sc_lib.value_gate(replay.stored, rep_windows.value[:, 0] * scale, end_value * scale,
+                                         replay.valid, cfg.gamma, self.env_config.episode_length)
             imitate = sc_lib.imitation_mask(gate, replay.stored.window_id, stage.first_window_id,
                                             cfg.sc_imitation_scope)
             imitation = dict(stored_obs=stored_obs, stored_actions=replay.stored.actions, imitate=imitate, gate=gate)

@@ -275,13 +275,24 @@ def test_two_device_step_matches_one_device(sc_run, tmp_path):
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0 and "SHARDED_OK" in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
     compiled = tr.run_chunk._cache_size()
-    ts, m = tr.run_chunk(tr.init(), tr.stage_data(1))  # the same first call on one device
+    ts0 = tr.init()
+    init = jax.tree.leaves(jax.device_get(ts0.params))
+    ts, m = tr.run_chunk(ts0, tr.stage_data(1))  # the same first call on one device
     assert tr.run_chunk._cache_size() == compiled
     one = jax.tree.leaves(jax.device_get(ts.params))
     with np.load(tmp_path / "two.npz") as two:
         assert len(two.files) == len(one) + 1
-        for i, a in enumerate(one):
-            np.testing.assert_allclose(a, two[f"p{i}"], atol=2e-5, rtol=2e-4)
+        # GSPMD partitions the same program, so only float reduction order differs. Compared per
+        # leaf and seed, as the norm of the difference of the two runs' updates against the update's
+        # norm: elementwise, Adam's normalised step lets a single weight carry the whole difference
+        # (mujoco-mjx 4.2.0: one of 1120 first-layer weights off by 6e-5, the rest below 2e-6; that
+        # leaf's update differs by 4.6e-3 of its norm, every other leaf by 3e-4 or less). A sharding
+        # that mixed envs or seeds would move whole updates, by the order of their norm.
+        for i, (a, a0) in enumerate(zip(one, init)):
+            d1, d2 = (a - a0).reshape(len(a), -1), (two[f"p{i}"] - a0).reshape(len(a), -1)
+            assert (np.linalg.norm(d1, axis=1) > 0).all(), i  # every leaf moves in every seed
+            rel = np.linalg.norm(d1 - d2, axis=1) / np.linalg.norm(d1, axis=1)  # [seeds]
+            assert (rel < 1e-2).all(), (i, rel)
         # the losses of the second iteration come from rollouts under parameters that already differ
         # by float reduction order (above); the policy's log-prob divides by its std (0.37 at init),
         # which magnifies those differences about 3x, hence a looser bound than on the parameters

@@ -75,6 +75,9 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "stall_timeout_s": 0.0,  # 79e0e89: no watchdog before it
     "devices": 1,  # b5150b6: one device before sharding
     "diversity_episodes": 0,  # e9a6271: no diversity rollout before it
+    # 1d30d0d / 6d075fb added them with true, the behaviour before them; false since 2026-12-24
+    "normalize_context": True,
+    "normalize_position": True,
 }
 # the same for EnvConfig's fields, in a config's env settings (flat or nested)
 LEGACY_ENV_DEFAULTS: dict[str, Any] = {
@@ -216,13 +219,16 @@ class TrainConfig:
     reward_scaling: float = _field(1.0, "factor on the env's reward before GAE (brax's ant setting: 10); "
                                         "logged rewards stay unscaled")
     normalize_observations: bool = _field(True, "running mean/std observation normalisation (true/false)")
-    # a maze's one-hot entry is 0 until its stage: std 1e-6 in the running statistics, so it enters at 1e6
-    normalize_context: bool = _field(True, "with --normalize-observations: normalise the context part too "
-                                           "(true/false); false passes the one-hot and its random part raw")
+    # a maze's one-hot entry is 0 until its stage: std 1e-6 in the running statistics, so it enters at
+    # 1e6 and the policy is blind to a maze it has not trained on (zero-shot NSD 0.0 in every such run).
+    # Raw since 2026-12-24: the gpu shaft probe (benchmarks/results/cdan_probes/README.md) took maze2's
+    # zero-shot NSD from 0.0 to 33-43%; the authors' code normalises no observation of their maze env
+    normalize_context: bool = _field(False, "with --normalize-observations: normalise the context part too "
+                                            "(true/false); false passes the one-hot and its random part raw")
     # the torso's x-y varies little on the first mazes (line is a corridor along x): a later maze's
     # other axis enters at many standard units, as the one-hot does; x-y * xy_scale is O(1) raw
-    normalize_position: bool = _field(True, "with --normalize-observations: normalise the torso's x-y too "
-                                            "(true/false); false passes x-y * xy_scale raw")
+    normalize_position: bool = _field(False, "with --normalize-observations: normalise the torso's x-y too "
+                                             "(true/false); false passes x-y * xy_scale raw")
     hidden_sizes: tuple[int, ...] = _field((64, 64), "policy/value MLP widths, comma-separated")
     value_hidden_sizes: tuple[int, ...] = _field((), "value MLP widths, comma-separated, if not those of "
                                                      "--hidden-sizes (empty: the same; brax's ant: 5 x 256)")

@@ -196,13 +196,17 @@ def test_import_turns_off_the_xla_cpu_scheduler_that_hung_unless_xla_flags_names
 
 
 def test_a_saved_config_without_later_fields_keeps_its_behaviour():
-    """`LEGACY_DEFAULTS`: a config.json written before `memory_eviction` / `sc_imitation_scope`
-    existed reloads with the values its run had, while a new config gets today's defaults."""
+    """`LEGACY_DEFAULTS`: a config.json written before `memory_eviction` / `sc_imitation_scope` /
+    the two input-normalisation fields existed reloads with the values its run had, while a new
+    config gets today's defaults."""
     fresh = apply_preset("gpu")
     assert (fresh.memory_eviction, fresh.sc_imitation_scope) == ("random", "past_stages")
+    assert (fresh.normalize_context, fresh.normalize_position) == (False, False)
     old = fresh.to_dict()
-    del old["memory_eviction"], old["sc_imitation_scope"]
+    del old["memory_eviction"], old["sc_imitation_scope"], old["normalize_context"], old["normalize_position"]
     cfg = TrainConfig.from_dict(old)
     assert (cfg.memory_eviction, cfg.sc_imitation_scope) == ("ring", "all")
-    assert cfg.replace(memory_eviction="random", sc_imitation_scope="past_stages") == fresh
+    assert (cfg.normalize_context, cfg.normalize_position) == (True, True)  # every run before the fields
+    assert cfg.replace(memory_eviction="random", sc_imitation_scope="past_stages",
+                       normalize_context=False, normalize_position=False) == fresh
     assert TrainConfig.from_dict(fresh.to_dict()) == fresh  # written today: read back as written

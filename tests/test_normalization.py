@@ -28,7 +28,7 @@ def _stats_before_maze_2():
 def test_normalize_context_leaves_the_context_raw_and_the_rest_as_before(normalize_context):
     stats = _stats_before_maze_2()
     env = SimpleNamespace(observation_parts=lambda: {"proprio": (0, 2), "context": (2, 2 + C)})
-    fake = SimpleNamespace(config=TrainConfig(normalize_context=normalize_context), env=env)
+    fake = SimpleNamespace(config=TrainConfig(normalize_context=normalize_context, normalize_position=True), env=env)
     fake._raw_inputs = lambda size: Trainer._raw_inputs(fake, size)
     obs = jnp.array([[2.0, 0.0, 0.0, 1.0, 0.25]])  # an env of maze 2
     out = np.asarray(Trainer._normalize(fake, stats, obs))[0]

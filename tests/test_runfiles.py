@@ -141,10 +141,10 @@ def test_results_md_exact(tmp_path):
     assert "Forgetting per maze, mean of each seed's own (%): line 25.0." in md  # one seed: no interval
     assert res["forgetting_per_maze_ci95"] == {"line": None}
     assert "Zero-shot transfer (NSD on maze i just before stage i, %): corner1 12.5" in md
-    assert ZERO_SHOT_NOTE in md  # the default normalises the context: say what zero-shot means then
+    assert ZERO_SHOT_NOTE not in md  # the default passes the context raw: zero-shot means what it says
     assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT
-    write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg.replace(normalize_context=False))
-    assert ZERO_SHOT_NOTE not in (tmp_path / "results.md").read_text()
+    write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg.replace(normalize_context=True))
+    assert ZERO_SHOT_NOTE in (tmp_path / "results.md").read_text()  # normalised: say what zero-shot means then
 
 
 def test_metrics_file_plain_or_gzipped(tmp_path):

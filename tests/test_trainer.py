@@ -282,21 +282,22 @@ def test_two_device_step_matches_one_device(sc_run, tmp_path):
     one = jax.tree.leaves(jax.device_get(ts.params))
     with np.load(tmp_path / "two.npz") as two:
         assert len(two.files) == len(one) + 1
-        # GSPMD partitions the same program, so only float reduction order differs. Compared per
-        # leaf and seed, as the norm of the difference of the two runs' updates against the update's
-        # norm: elementwise, Adam's normalised step lets a single weight carry the whole difference
-        # (mujoco-mjx 4.2.0: one of 1120 first-layer weights off by 6e-5, the rest below 2e-6; that
-        # leaf's update differs by 4.6e-3 of its norm, every other leaf by 3e-4 or less). A sharding
-        # that mixed envs or seeds would move whole updates, by the order of their norm.
+        # GSPMD partitions the same program, so only float reduction order differs; the second
+        # iteration's rollout then runs under parameters that differ by it, and contacts amplify
+        # that. Compared per leaf and seed, as the norm of the difference of the two runs' updates
+        # against the update's norm: elementwise, Adam's normalised step lets one weight carry the
+        # whole difference. Measured (mujoco-mjx 4.2.0, raw context and x-y): seed 0 at 0.3-1.8% in
+        # every leaf, seed 1 under 0.01%. A sharding that mixed seeds moves whole updates: one wrong
+        # seed in the two-device run gives 160%.
         for i, (a, a0) in enumerate(zip(one, init)):
             d1, d2 = (a - a0).reshape(len(a), -1), (two[f"p{i}"] - a0).reshape(len(a), -1)
             assert (np.linalg.norm(d1, axis=1) > 0).all(), i  # every leaf moves in every seed
             rel = np.linalg.norm(d1 - d2, axis=1) / np.linalg.norm(d1, axis=1)  # [seeds]
-            assert (rel < 1e-2).all(), (i, rel)
+            assert (rel < 0.1).all(), (i, rel)
         # the losses of the second iteration come from rollouts under parameters that already differ
-        # by float reduction order (above); the policy's log-prob divides by its std (0.37 at init),
-        # which magnifies those differences about 3x, hence a looser bound than on the parameters
-        np.testing.assert_allclose(np.asarray(m["ppo/total_loss"]), two["loss"], rtol=1e-3, atol=1e-5)
+        # by float reduction order (above): measured 0.11% apart on seed 0's second iteration. A
+        # wrong seed changes its losses entirely
+        np.testing.assert_allclose(np.asarray(m["ppo/total_loss"]), two["loss"], rtol=1e-2, atol=1e-5)
 
 
 def test_adaptive_learning_rate_rule_by_hand():

@@ -76,7 +76,8 @@ def policy_rows(iterations: int, seed: int) -> list:
     cur.write_text("".join(f"{MAZES_DIR / n}.maze\n" for n in ("line", "corner1", "corner2")))
     cfg = apply_preset("smoke").replace(curriculum=str(cur), num_envs=32, unroll_length=20, num_minibatches=2,
                                         update_epochs=2, stage_steps=640 * iterations, episode_length=200,
-                                        iterations_per_call=iterations, seeds=(seed,))
+                                        iterations_per_call=iterations, seeds=(seed,),
+                                        normalize_context=True, normalize_position=True)  # as trained before 2026-12-24
     tr = Trainer(cfg)
     ts, _ = tr.run_chunk(tr.init(), tr.stage_data(0))
     one = jax.tree.map(lambda x: x[0], ts)

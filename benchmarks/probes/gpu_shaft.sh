@@ -4,15 +4,16 @@
 # process of 3 seeds x 4096 envs does not fill an H100; XLA_PYTHON_CLIENT_PREALLOCATE=false lets them
 # share its memory), each through benchmarks/probes/gpu_probe.sh into OUT_DIR/<row>/probes.jsonl.
 #   bash benchmarks/probes/gpu_shaft.sh OUT_DIR [ROWS]      ROWS: comma-separated (default raw,ref,descraw)
-#     raw      baseline, context and torso x-y raw (--normalize-context/position false)
-#     ref      baseline, everything normalised (the preset)
+#     raw      baseline, context and torso x-y raw (--normalize-context/position false; the default
+#              since 2026-12-24, passed anyway so the row means the same on any commit)
+#     ref      baseline, everything normalised (the preset before 2026-12-24)
 #     rawctx   baseline, the context raw, torso x-y normalised (which of raw's two inputs matters)
 #     descraw  de+sc, context and torso x-y raw
 #     headraw  the next-state head alone (de+sc with DE and SC weights 0), context and torso x-y raw
 #     deraw    de (the head with DE), context and torso x-y raw
 #     scraw    sc (the head with SC and the memory), context and torso x-y raw
 #     descw0raw  de+sc with --sc-weight 0 (de in de+sc's batch, the memory kept), context and x-y raw
-#     mix      baseline, normalised, --task-distribution mix (the new maze half of each stage)
+#     mix      baseline, everything normalised, --task-distribution mix (the new maze half of each stage)
 #     mixraw   baseline, raw context and x-y, --task-distribution mix
 #     descmixraw  de+sc, raw context and x-y, --task-distribution mix
 # SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
@@ -24,6 +25,7 @@ set -u
 out=$1; rows=${2:-raw,ref,descraw}
 common="--curriculum $PWD/benchmarks/probes/shaft.curriculum --eval-sampled false"
 raw="--normalize-context false --normalize-position false"
+norm="--normalize-context true --normalize-position true"
 mix="--task-distribution mix"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PROBE_RUN_ROOT=${PROBE_RUN_ROOT:-/tmp/shaft_runs}
 rm -rf "$PROBE_RUN_ROOT"; mkdir -p "$out" "$PROBE_RUN_ROOT"
@@ -37,14 +39,14 @@ pids=()
 for row in ${rows//,/ }; do
   case $row in
     raw) args="$common $raw" ;;
-    ref) args="$common" ;;
-    rawctx) args="$common --normalize-context false" ;;
+    ref) args="$common $norm" ;;
+    rawctx) args="$common --normalize-context false --normalize-position true" ;;
     descraw) args="--algo de+sc $common $raw" ;;
     headraw) args="--algo de+sc --de-weight 0 --sc-weight 0 $common $raw" ;;
     deraw) args="--algo de $common $raw" ;;
     scraw) args="--algo sc $common $raw" ;;
     descw0raw) args="--algo de+sc --sc-weight 0 $common $raw" ;;
-    mix) args="$common $mix" ;;
+    mix) args="$common $norm $mix" ;;
     mixraw) args="$common $raw $mix" ;;
     descmixraw) args="--algo de+sc $common $raw $mix" ;;
     *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;

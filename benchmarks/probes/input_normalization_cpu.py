@@ -39,7 +39,7 @@ from benchmarks._common import (cpu_probe_args, gpu_preset_at, ppo_term_grads, p
                                 two_maze_curriculum, write_probe)
 from cdan_jax.algo.trainer import Trainer  # noqa: E402
 
-SETTINGS = (("normalised (default)", dict()),
+SETTINGS = (("normalised (the default before 2026-12-24)", dict(normalize_context=True, normalize_position=True)),
             ("context + position raw", dict(normalize_context=False, normalize_position=False)))
 STAGE2_ITERATIONS = 12
 METRICS = ("input/context_abs_max", "input/context_over_5", "input/position_abs_max", "input/position_over_5",

@@ -247,6 +247,9 @@ SHARDED_SCRIPT = textwrap.dedent("""
     tr = Trainer(dataclasses.replace(TrainConfig.from_dict(json.load(open(config_path))), devices=2))
     ts = tr.init()
     assert len(ts.env_state.obs.sharding.device_set) == 2
+    # one iteration from init (the call's second skipped): both sides roll out under the same
+    # parameters, so this is the sharded update alone
+    ts1, m1 = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1, active=1))
     ts, m = tr.run_chunk(ts, tr.stage_data(1))
     assert len(ts.env_state.obs.sharding.device_set) == 2, "env axis not sharded after the step"
     # a second call must not recompile (shardings in == shardings out)
@@ -260,7 +263,9 @@ SHARDED_SCRIPT = textwrap.dedent("""
     loss3 = np.asarray(m3["ppo/total_loss"])  # [seeds, iterations]
     assert loss3.shape == (2, 2) and np.isfinite(loss3[:, 0]).all() and np.isnan(loss3[:, 1]).all(), loss3
     leaves = jax.tree.leaves(jax.device_get(ts.params))
-    np.savez(out_path, loss=np.asarray(m["ppo/total_loss"]), **{f"p{i}": x for i, x in enumerate(leaves)})
+    leaves1 = jax.tree.leaves(jax.device_get(ts1.params))
+    np.savez(out_path, loss=np.asarray(m["ppo/total_loss"]), loss1=np.asarray(m1["ppo/total_loss"][:, 0]),
+             **{f"p{i}": x for i, x in enumerate(leaves)}, **{f"q{i}": x for i, x in enumerate(leaves1)})
     print("SHARDED_OK")
 """)
 
@@ -277,27 +282,38 @@ def test_two_device_step_matches_one_device(sc_run, tmp_path):
     compiled = tr.run_chunk._cache_size()
     ts0 = tr.init()
     init = jax.tree.leaves(jax.device_get(ts0.params))
-    ts, m = tr.run_chunk(ts0, tr.stage_data(1))  # the same first call on one device
+    ts1, m1 = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts0), tr.stage_data(1, active=1))
+    ts, m = tr.run_chunk(ts0, tr.stage_data(1))  # the same calls on one device
     assert tr.run_chunk._cache_size() == compiled
-    one = jax.tree.leaves(jax.device_get(ts.params))
+    one, one1 = (jax.tree.leaves(jax.device_get(t.params)) for t in (ts, ts1))
+
+    def relative_update_gap(i, a, b):  # [seeds]: |update_a - update_b| / |update_a| of leaf i
+        d1, d2 = (a - init[i]).reshape(len(a), -1), (b - init[i]).reshape(len(a), -1)
+        assert (np.linalg.norm(d1, axis=1) > 0).all(), i  # every leaf moves in every seed
+        return np.linalg.norm(d1 - d2, axis=1) / np.linalg.norm(d1, axis=1)
+
     with np.load(tmp_path / "two.npz") as two:
-        assert len(two.files) == len(one) + 1
-        # GSPMD partitions the same program, so only float reduction order differs; the second
-        # iteration's rollout then runs under parameters that differ by it, and contacts amplify
-        # that. Compared per leaf and seed, as the norm of the difference of the two runs' updates
-        # against the update's norm: elementwise, Adam's normalised step lets one weight carry the
-        # whole difference. Measured (mujoco-mjx 4.2.0, raw context and x-y): seed 0 at 0.3-1.8% in
-        # every leaf, seed 1 under 0.01%. A sharding that mixed seeds moves whole updates: one wrong
-        # seed in the two-device run gives 160%.
-        for i, (a, a0) in enumerate(zip(one, init)):
-            d1, d2 = (a - a0).reshape(len(a), -1), (two[f"p{i}"] - a0).reshape(len(a), -1)
-            assert (np.linalg.norm(d1, axis=1) > 0).all(), i  # every leaf moves in every seed
-            rel = np.linalg.norm(d1 - d2, axis=1) / np.linalg.norm(d1, axis=1)  # [seeds]
-            assert (rel < 0.1).all(), (i, rel)
-        # the losses of the second iteration come from rollouts under parameters that already differ
-        # by float reduction order (above): measured 0.11% apart on seed 0's second iteration. A
-        # wrong seed changes its losses entirely
-        np.testing.assert_allclose(np.asarray(m["ppo/total_loss"]), two["loss"], rtol=1e-2, atol=1e-5)
+        assert len(two.files) == 2 * len(one) + 2
+        # GSPMD partitions the same program, so only float reduction order differs. Compared per
+        # leaf and seed, as the norm of the difference of the two sides' updates against the
+        # update's norm: elementwise, Adam's normalised step lets a few weights carry the whole
+        # difference. A sharding that mixed seeds or envs moves whole updates: one wrong seed on
+        # two devices does. Measured on this suite's CPU (mujoco-mjx 4.2.0, raw context and
+        # x-y), one iteration from init, where both sides roll out under the same parameters: the
+        # losses 2e-5 apart, the policy's first layer 0.56% in seed 0, every other leaf 0.03% or less
+        # (with seed 2 in place of seed 1 on two devices, that seed's gap is 1.8)
+        for i, a in enumerate(one1):
+            gap = relative_update_gap(i, a, two[f"q{i}"])
+            assert (gap < 0.05).all(), (i, gap)
+        np.testing.assert_allclose(np.asarray(m1["ppo/total_loss"][:, 0]), two["loss1"], rtol=1e-3)
+        # two iterations: the second rolls out under parameters that already differ, and contacts
+        # amplify that (measured: seed 0's updates 0.3-1.8% apart in every leaf, its second loss
+        # 0.11%), so these bounds are looser; they catch an iteration-to-iteration carry that
+        # breaks under sharding
+        for i, a in enumerate(one):
+            gap = relative_update_gap(i, a, two[f"p{i}"])
+            assert (gap < 0.2).all(), (i, gap)
+        np.testing.assert_allclose(np.asarray(m["ppo/total_loss"]), two["loss"], rtol=5e-2)
 
 
 def test_adaptive_learning_rate_rule_by_hand():

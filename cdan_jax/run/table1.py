@@ -217,6 +217,7 @@ def main(argv=None) -> int:
             return 2
         write_table(out, found)
         print((out / "table1.md").read_text())
+        print(f"table: {out / 'table1.md'} and {out / 'table1.json'}")
         return 0
     from cdan_jax.run.directory import check_run_dir
     from cdan_jax.run.loop import TrainingInterrupted, run_training
@@ -246,6 +247,7 @@ def main(argv=None) -> int:
             return 130
         write_table(out, results)
     print((out / "table1.md").read_text())
+    print(f"table: {out / 'table1.md'} and {out / 'table1.json'}")
     return 0
 
 

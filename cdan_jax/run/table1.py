@@ -179,6 +179,12 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     return payload
 
 
+def print_table(out: Path) -> None:
+    """The table as written to the console, then where its two files are."""
+    print((out / "table1.md").read_text())
+    print(f"table: {out / 'table1.md'} and {out / 'table1.json'}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
@@ -216,8 +222,7 @@ def main(argv=None) -> int:
             print(f"error: no <algo>/results.json under {out}", file=sys.stderr)
             return 2
         write_table(out, found)
-        print((out / "table1.md").read_text())
-        print(f"table: {out / 'table1.md'} and {out / 'table1.json'}")
+        print_table(out)
         return 0
     from cdan_jax.run.directory import check_run_dir
     from cdan_jax.run.loop import TrainingInterrupted, run_training
@@ -246,8 +251,7 @@ def main(argv=None) -> int:
             print(str(e), file=sys.stderr)
             return 130
         write_table(out, results)
-    print((out / "table1.md").read_text())
-    print(f"table: {out / 'table1.md'} and {out / 'table1.json'}")
+    print_table(out)
     return 0
 
 

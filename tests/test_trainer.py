@@ -247,24 +247,22 @@ SHARDED_SCRIPT = textwrap.dedent("""
     tr = Trainer(dataclasses.replace(TrainConfig.from_dict(json.load(open(config_path))), devices=2))
     ts = tr.init()
     assert len(ts.env_state.obs.sharding.device_set) == 2
-    # one iteration from init (the call's second skipped): both sides roll out under the same
-    # parameters, so this is the sharded update alone
+    # one iteration from init, the call's second skipped (a stage's iterations not a multiple of
+    # iterations_per_call): one iteration's step, NaN metrics for the other. Both sides roll out
+    # under the same parameters, so its parameters are the sharded update alone
+    iteration0 = np.asarray(ts.iteration)
     ts1, m1 = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1, active=1))
+    np.testing.assert_array_equal(np.asarray(ts1.iteration), iteration0 + 1)
+    loss1 = np.asarray(m1["ppo/total_loss"])  # [seeds, iterations]
+    assert loss1.shape == (2, 2) and np.isfinite(loss1[:, 0]).all() and np.isnan(loss1[:, 1]).all(), loss1
     ts, m = tr.run_chunk(ts, tr.stage_data(1))
     assert len(ts.env_state.obs.sharding.device_set) == 2, "env axis not sharded after the step"
-    # a second call must not recompile (shardings in == shardings out)
+    # a later call must not recompile (shardings in == shardings out), skipped iteration or not
     tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1))
     assert tr.run_chunk._cache_size() == 1, tr.run_chunk._cache_size()
-    # a call with its last iteration skipped (a stage's iterations not a multiple of
-    # iterations_per_call): one iteration's step, NaN metrics for the other, same program
-    ts3, m3 = tr.run_chunk(jax.tree.map(lambda x: x.copy(), ts), tr.stage_data(1, active=1))
-    assert tr.run_chunk._cache_size() == 1, tr.run_chunk._cache_size()
-    np.testing.assert_array_equal(np.asarray(ts3.iteration), np.asarray(ts.iteration) + 1)
-    loss3 = np.asarray(m3["ppo/total_loss"])  # [seeds, iterations]
-    assert loss3.shape == (2, 2) and np.isfinite(loss3[:, 0]).all() and np.isnan(loss3[:, 1]).all(), loss3
     leaves = jax.tree.leaves(jax.device_get(ts.params))
     leaves1 = jax.tree.leaves(jax.device_get(ts1.params))
-    np.savez(out_path, loss=np.asarray(m["ppo/total_loss"]), loss1=np.asarray(m1["ppo/total_loss"][:, 0]),
+    np.savez(out_path, loss=np.asarray(m["ppo/total_loss"]), loss1=loss1[:, 0],
              **{f"p{i}": x for i, x in enumerate(leaves)}, **{f"q{i}": x for i, x in enumerate(leaves1)})
     print("SHARDED_OK")
 """)

@@ -147,6 +147,41 @@ def test_results_md_exact(tmp_path):
     assert ZERO_SHOT_NOTE in (tmp_path / "results.md").read_text()  # normalised: say what zero-shot means then
 
 
+def test_results_md_rebuilds_from_results_json(tmp_path):
+    """results.md has one formatter: the text write_results wrote comes back from results.json alone,
+    also from a results.json written before its interval and per-seed forgetting fields (derived
+    again from nsd_matrix_per_seed), and `rebuild_results_md` rewrites an old file with the 95%
+    interval where the population std stood."""
+    import dataclasses
+
+    from cdan_jax.config import apply_preset
+    from cdan_jax.run.results import rebuild_results_md, results_markdown
+
+    cfg = dataclasses.replace(apply_preset("smoke"), algo="baseline", seeds=(0, 1, 2))
+    names = ("line", "corner1")
+    m = np.array([[[0.8, 0.1], [0.6, 0.6]], [[0.3, 0.1], [0.9, 0.2]], [[0.5, 0.0], [0.4, 0.3]]])  # [S, stages, mazes]
+    ev = lambda st: {"nsd": m[:, st], "sd_m": np.ones((3, 2)), "sd_units": np.ones((3, 2)),
+                     "success_rate": np.zeros((3, 2)), "mean_return": np.ones((3, 2)), "mean_length": np.ones((3, 2))}
+    write_results(tmp_path, names, [ev(0), ev(1)], cfg)
+    md = (tmp_path / "results.md").read_text()
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert results_markdown(res) == md
+    old = {k: v for k, v in res.items() if not k.startswith("forgetting_per") and k not in (
+        "average_nsd_percent_ci95", "forgetting_percent_ci95")}
+    assert "forgetting_percent_per_seed" not in old and results_markdown(old) == md
+    # final NSD per seed: 0.6, 0.55, 0.35 -> mean 50.00, t(2) 4.302653 * std 13.2288 / sqrt(3) = 32.86
+    assert "| baseline (SD, 2 m units) | 1.00 | 1.00 | 50.00 ± 32.86 | 1.00 |" in md
+    # forgetting per seed (line only): 0.2, -0.6, 0.1 -> mean -10, std 43.589, t(2) * 43.589 / sqrt(3) = 108.28
+    assert "Average forgetting per seed (each seed's own matrix, %): 20.00, -60.00, 10.00; mean -10.00 ± 108.28 (95% interval)." in md
+    # a run of the old formatter, normalised as runs were before the fields existed: rewritten, note kept
+    (tmp_path / "results.md").write_text(md.replace("50.00 ± 32.86", "50.00 ± 10.80"))
+    (tmp_path / "results.json").write_text(json.dumps(old))
+    legacy = {k: v for k, v in cfg.to_dict().items() if k not in ("normalize_context", "normalize_position")}
+    (tmp_path / "config.json").write_text(json.dumps(legacy))
+    text = rebuild_results_md(tmp_path)
+    assert (tmp_path / "results.md").read_text() == text == md + "\n" + ZERO_SHOT_NOTE + "\n"
+
+
 def test_metrics_file_plain_or_gzipped(tmp_path):
     """A committed run keeps metrics.jsonl gzipped: the readers get the same text, the plain file
     first where both exist, and a gzip stream cut short gives the lines before the cut."""

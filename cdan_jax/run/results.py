@@ -141,24 +141,57 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
         w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
     runfiles.write_text_atomic(run_dir / "results.csv", fh.getvalue())
+    zero_shot_note = config.normalize_observations and config.normalize_context
+    runfiles.write_text_atomic(run_dir / "results.md", results_markdown(res, zero_shot_note))
+    return res
+
+
+def _with_derived_fields(res: dict) -> dict:
+    """A results.json dict with the fields results.json gained later (the NSD interval; the
+    per-seed forgetting and its intervals, a0a215d) filled in from its
+    ``nsd_matrix_per_seed``, as `write_results` computes them; a dict that has them is unchanged."""
+    res = dict(res)
+    if "average_nsd_percent_ci95" not in res:
+        res["average_nsd_percent_ci95"] = ci95_or_none(res["average_nsd_percent_per_seed"])
+    per_seed = np.asarray(res["nsd_matrix_per_seed"], np.float64)  # [S, stages, mazes]
+    fps = forgetting_percent_per_seed(per_seed)
+    if fps is not None and "forgetting_percent_per_seed" not in res:
+        res["forgetting_percent_per_seed"] = fps.tolist()
+        res["forgetting_percent_ci95"] = ci95_or_none(fps)
+    if fps is not None and "forgetting_per_maze_seed_mean" not in res:  # added after the per-seed mean
+        fpm = 100 * forgetting_per_maze_per_seed(per_seed)
+        cols = {n: fpm[:, i] for i, n in enumerate(res["mazes"]) if not np.all(np.isnan(fpm[:, i]))}
+        res["forgetting_per_maze_seed_mean"] = {n: float(c.mean()) for n, c in cols.items()}
+        res["forgetting_per_maze_ci95"] = {n: ci95_or_none(c) for n, c in cols.items()}
+    return res
+
+
+def results_markdown(res: dict, zero_shot_note: bool = False) -> str:
+    """results.md from a results.json dict alone (what `write_results` writes, and what
+    `rebuild_results_md` rewrites for a run whose results.md an older formatter wrote).
+
+    ``zero_shot_note``: the run normalised its context (`ZERO_SHOT_NOTE` then follows)."""
+    res = _with_derived_fields(res)
+    maze_names, seeds = res["mazes"], res["seeds"]
+    nsd_mean = np.asarray(res["nsd_matrix"], np.float64)
+    ci = res["average_nsd_percent_ci95"]
     sd_row = runfiles.sd_row_markdown(
-        f"{config.algo} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
+        f"{res['algo']} (SD, 2 m units)", [res["final"][n]["sd_units"] for n in maze_names],
         # ± the 95% interval, as table1.md shows it (the _std keys are population stds, ddof 0: no ±)
-        f"{res['average_nsd_percent']:.2f}" + (f" ± {res['average_nsd_percent_ci95']:.2f}"
-                                               if res["average_nsd_percent_ci95"] is not None else " (1 seed)"),
+        f"{res['average_nsd_percent']:.2f}" + (f" ± {ci:.2f}" if ci is not None else " (1 seed)"),
         f"{res['mean_return']:.2f}")
-    lines = [f"# Results: {config.algo}, seeds {list(config.seeds)}", "", "Final shortened distance per maze (Table 1 layout):", "",
+    lines = [f"# Results: {res['algo']}, seeds {list(seeds)}", "", "Final shortened distance per maze (Table 1 layout):", "",
              *runfiles.md_header(["model", *maze_names, "% NSD", "reward"]), sd_row, "",
              "NSD[stage, maze] (%, mean over seeds; row = after training stage):", "",
              *runfiles.nsd_matrix_markdown(nsd_mean, maze_names)]
-    ci = res["average_nsd_percent_ci95"]
-    lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(config.seeds)} seeds)" if ci is not None else " (one seed: no interval)")
+    lines += ["", f"Average NSD {res['average_nsd_percent']:.2f}%" + (f" ± {ci:.2f} (95% interval over {len(seeds)} seeds)" if ci is not None else " (one seed: no interval)")
               + (f"; with sampled actions {res['average_nsd_sampled_percent']:.2f}%" if "average_nsd_sampled_percent" in res else "") + "."]
+    forgetting = [res["forgetting"][n] for n in maze_names]  # of the seed-mean matrix; None = undefined
     lines += ["", "Forgetting (a maze's best NSD from its own stage to the one before the last, minus its final "
               "NSD, %, of the seed-mean matrix): "
-              + runfiles.named_percents(maze_names, cm["forgetting"], skip_undefined=True)]
-    if fps is not None:
-        fci = res["forgetting_percent_ci95"]
+              + runfiles.named_percents(maze_names, forgetting, skip_undefined=True)]
+    if "forgetting_percent_per_seed" in res:
+        fps, fci = np.asarray(res["forgetting_percent_per_seed"]), res["forgetting_percent_ci95"]
         lines += [f"Average forgetting per seed (each seed's own matrix, %): {', '.join(f'{x:.2f}' for x in fps)}; "
                   f"mean {fps.mean():.2f}" + (f" ± {fci:.2f} (95% interval)" if fci is not None else "") + "."]
         lines += ["Forgetting per maze, mean of each seed's own" + (" ± 95% interval" if fci is not None else "") + " (%): "
@@ -166,8 +199,38 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
                               + ("" if res["forgetting_per_maze_ci95"][n] is None else f" ± {res['forgetting_per_maze_ci95'][n]:.1f}")
                               for n in res["forgetting_per_maze_seed_mean"]) + "."]
     lines += ["Zero-shot transfer (NSD on maze i just before stage i, %): "
-              + runfiles.named_percents(maze_names, cm["zero_shot"], skip_undefined=True), ""]
-    if config.normalize_observations and config.normalize_context:
+              + runfiles.named_percents(maze_names, [res["zero_shot_transfer"][n] for n in maze_names],
+                                        skip_undefined=True), ""]
+    if zero_shot_note:
         lines += [ZERO_SHOT_NOTE, ""]
-    runfiles.write_text_atomic(run_dir / "results.md", "\n".join(lines))
-    return res
+    return "\n".join(lines)
+
+
+def rebuild_results_md(run_dir: Path) -> str:
+    """Rewrite ``run_dir/results.md`` from its results.json and config.json with today's formatter
+    (results.json is left as it is) -> the new text. Before 285e9d6 results.md showed the
+    population std over seeds after the ±, where table1.md shows the 95% interval."""
+    run_dir = Path(run_dir)
+    res = json.loads((run_dir / "results.json").read_text())
+    config = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    text = results_markdown(res, config.normalize_observations and config.normalize_context)
+    runfiles.write_text_atomic(run_dir / "results.md", text)
+    return text
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m cdan_jax.run.results",
+                                 description="Rewrite RUN_DIR/results.md from its results.json and config.json.")
+    ap.add_argument("run_dirs", nargs="+", type=Path, help="run directories (results.json and config.json)")
+    args = ap.parse_args(argv)
+    for d in args.run_dirs:
+        before = (d / "results.md").read_text() if (d / "results.md").exists() else None
+        after = rebuild_results_md(d)
+        print(f"{d}: {'unchanged' if before == after else 'rewritten'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -173,7 +173,7 @@ def test_results_md_rebuilds_from_results_json(tmp_path):
     assert "| baseline (SD, 2 m units) | 1.00 | 1.00 | 50.00 ± 32.86 | 1.00 |" in md
     # forgetting per seed (line only): 0.2, -0.6, 0.1 -> mean -10, std 43.589, t(2) * 43.589 / sqrt(3) = 108.28
     assert "Average forgetting per seed (each seed's own matrix, %): 20.00, -60.00, 10.00; mean -10.00 ± 108.28 (95% interval)." in md
-    # a run of the old formatter, normalised as runs were before the fields existed: rewritten, note kept
+    # a run of the old formatter, normalised as runs were before the fields existed: rewritten, with the note
     (tmp_path / "results.md").write_text(md.replace("50.00 ± 32.86", "50.00 ± 10.80"))
     (tmp_path / "results.json").write_text(json.dumps(old))
     legacy = {k: v for k, v in cfg.to_dict().items() if k not in ("normalize_context", "normalize_position")}

@@ -225,6 +225,9 @@ def main(argv=None) -> int:
                                  description="Rewrite RUN_DIR/results.md from its results.json and config.json.")
     ap.add_argument("run_dirs", nargs="+", type=Path, help="run directories (results.json and config.json)")
     args = ap.parse_args(argv)
+    missing = [str(d) for d in args.run_dirs if not ((d / "results.json").is_file() and (d / "config.json").is_file())]
+    if missing:
+        ap.error(f"no results.json and config.json in: {', '.join(missing)}")
     for d in args.run_dirs:
         before = (d / "results.md").read_text() if (d / "results.md").exists() else None
         after = rebuild_results_md(d)

@@ -70,6 +70,22 @@ def forgetting_per_maze_per_seed(nsd_per_seed) -> np.ndarray:
     return np.stack([continual_metrics(a)["forgetting"] for a in m])
 
 
+def forgetting_fields(nsd_per_seed, maze_names) -> dict:
+    """results.json's per-seed forgetting keys (``forgetting_percent_*``, ``forgetting_per_maze_*``)
+    from NSD [S, stages, mazes] (fractions); empty while no maze has a stage after its own. A
+    maze's entries are left out where no seed has a forgetting for it (the last maze)."""
+    fps = forgetting_percent_per_seed(nsd_per_seed)
+    if fps is None:
+        return {}
+    fpm = 100 * forgetting_per_maze_per_seed(nsd_per_seed)  # [S, mazes]
+    cols = {n: fpm[:, i] for i, n in enumerate(maze_names) if not np.all(np.isnan(fpm[:, i]))}
+    return {"forgetting_percent_per_seed": fps.tolist(), "forgetting_percent_seed_mean": float(fps.mean()),
+            "forgetting_percent_ci95": ci95_or_none(fps),
+            "forgetting_per_maze_per_seed": {n: c.tolist() for n, c in cols.items()},
+            "forgetting_per_maze_seed_mean": {n: float(c.mean()) for n, c in cols.items()},
+            "forgetting_per_maze_ci95": {n: ci95_or_none(c) for n, c in cols.items()}}
+
+
 def _f(x):
     return None if x is None or (isinstance(x, float) and np.isnan(x)) else float(x)
 
@@ -117,16 +133,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "zero_shot_transfer": {n: _f(v) for n, v in zip(maze_names, cm["zero_shot"])},
         "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
     }
-    fps = forgetting_percent_per_seed(nsd.transpose(1, 0, 2))
-    if fps is not None:
-        res["forgetting_percent_per_seed"] = fps.tolist()
-        res["forgetting_percent_seed_mean"] = float(fps.mean())
-        res["forgetting_percent_ci95"] = ci95_or_none(fps)
-        fpm = 100 * forgetting_per_maze_per_seed(nsd.transpose(1, 0, 2))  # [S, mazes]
-        defined = ~np.all(np.isnan(fpm), axis=0)
-        res["forgetting_per_maze_per_seed"] = {n: fpm[:, i].tolist() for i, n in enumerate(maze_names) if defined[i]}
-        res["forgetting_per_maze_seed_mean"] = {n: float(fpm[:, i].mean()) for i, n in enumerate(maze_names) if defined[i]}
-        res["forgetting_per_maze_ci95"] = {n: ci95_or_none(fpm[:, i]) for i, n in enumerate(maze_names) if defined[i]}
+    res.update(forgetting_fields(nsd.transpose(1, 0, 2), maze_names))
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
         res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
@@ -151,18 +158,9 @@ def _with_derived_fields(res: dict) -> dict:
     per-seed forgetting and its intervals, a0a215d) filled in from its
     ``nsd_matrix_per_seed``, as `write_results` computes them; a dict that has them is unchanged."""
     res = dict(res)
-    if "average_nsd_percent_ci95" not in res:
-        res["average_nsd_percent_ci95"] = ci95_or_none(res["average_nsd_percent_per_seed"])
-    per_seed = np.asarray(res["nsd_matrix_per_seed"], np.float64)  # [S, stages, mazes]
-    fps = forgetting_percent_per_seed(per_seed)
-    if fps is not None and "forgetting_percent_per_seed" not in res:
-        res["forgetting_percent_per_seed"] = fps.tolist()
-        res["forgetting_percent_ci95"] = ci95_or_none(fps)
-    if fps is not None and "forgetting_per_maze_seed_mean" not in res:  # added after the per-seed mean
-        fpm = 100 * forgetting_per_maze_per_seed(per_seed)
-        cols = {n: fpm[:, i] for i, n in enumerate(res["mazes"]) if not np.all(np.isnan(fpm[:, i]))}
-        res["forgetting_per_maze_seed_mean"] = {n: float(c.mean()) for n, c in cols.items()}
-        res["forgetting_per_maze_ci95"] = {n: ci95_or_none(c) for n, c in cols.items()}
+    res.setdefault("average_nsd_percent_ci95", ci95_or_none(res["average_nsd_percent_per_seed"]))
+    for key, value in forgetting_fields(res["nsd_matrix_per_seed"], res["mazes"]).items():
+        res.setdefault(key, value)  # per key: some files have the per-seed keys but not the per-maze ones
     return res
 
 

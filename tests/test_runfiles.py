@@ -165,10 +165,10 @@ def test_results_md_rebuilds_from_results_json(tmp_path):
     write_results(tmp_path, names, [ev(0), ev(1)], cfg)
     md = (tmp_path / "results.md").read_text()
     res = json.loads((tmp_path / "results.json").read_text())
-    assert results_markdown(res) == md
+    assert results_markdown(res, cfg) == md
     old = {k: v for k, v in res.items() if not k.startswith("forgetting_per") and k not in (
         "average_nsd_percent_ci95", "forgetting_percent_ci95")}
-    assert "forgetting_percent_per_seed" not in old and results_markdown(old) == md
+    assert "forgetting_percent_per_seed" not in old and results_markdown(old, cfg) == md
     # final NSD per seed: 0.6, 0.55, 0.35 -> mean 50.00, t(2) 4.302653 * std 13.2288 / sqrt(3) = 32.86
     assert "| baseline (SD, 2 m units) | 1.00 | 1.00 | 50.00 ± 32.86 | 1.00 |" in md
     # forgetting per seed (line only): 0.2, -0.6, 0.1 -> mean -10, std 43.589, t(2) * 43.589 / sqrt(3) = 108.28

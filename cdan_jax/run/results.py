@@ -148,8 +148,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
     for s, row in enumerate(nsd_mean, start=1):  # stages count from 1, as the console does
         w.writerow([s] + [f"{v:.4f}" for v in row] + [f"{row.mean():.4f}"])
     runfiles.write_text_atomic(run_dir / "results.csv", fh.getvalue())
-    zero_shot_note = config.normalize_observations and config.normalize_context
-    runfiles.write_text_atomic(run_dir / "results.md", results_markdown(res, zero_shot_note))
+    runfiles.write_text_atomic(run_dir / "results.md", results_markdown(res, config))
     return res
 
 
@@ -164,11 +163,11 @@ def _with_derived_fields(res: dict) -> dict:
     return res
 
 
-def results_markdown(res: dict, zero_shot_note: bool = False) -> str:
+def results_markdown(res: dict, config: TrainConfig) -> str:
     """results.md from a results.json dict alone (what `write_results` writes, and what
     `rebuild_results_md` rewrites for a run whose results.md an older formatter wrote).
 
-    ``zero_shot_note``: the run normalised its context (`ZERO_SHOT_NOTE` then follows)."""
+    ``config``: the run's; where it normalised the context, `ZERO_SHOT_NOTE` follows."""
     res = _with_derived_fields(res)
     maze_names, seeds = res["mazes"], res["seeds"]
     nsd_mean = np.asarray(res["nsd_matrix"], np.float64)
@@ -199,7 +198,7 @@ def results_markdown(res: dict, zero_shot_note: bool = False) -> str:
     lines += ["Zero-shot transfer (NSD on maze i just before stage i, %): "
               + runfiles.named_percents(maze_names, [res["zero_shot_transfer"][n] for n in maze_names],
                                         skip_undefined=True), ""]
-    if zero_shot_note:
+    if config.normalize_observations and config.normalize_context:
         lines += [ZERO_SHOT_NOTE, ""]
     return "\n".join(lines)
 
@@ -211,7 +210,7 @@ def rebuild_results_md(run_dir: Path) -> str:
     run_dir = Path(run_dir)
     res = json.loads((run_dir / "results.json").read_text())
     config = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    text = results_markdown(res, config.normalize_observations and config.normalize_context)
+    text = results_markdown(res, config)
     runfiles.write_text_atomic(run_dir / "results.md", text)
     return text
 

@@ -15,6 +15,8 @@ CONFIG (an `EnvConfig`):
   analytic       nearest with the analytic sphere-box collider (wall_collider=analytic): the same
                  contacts as MJX's general sphere-convex path, by a clamp to the box
   analytic_condim1  both that and frictionless walls
+  analytic_condim1_foot1  and one slot per foot: the cheapest set; its rows report how often a
+                 foot touched a wall box its one slot did not hold (``missed_contact_rate``)
 
 MODE (what one control step runs):
   step           the env's full step (`env.step`: slot refill, 5 physics steps, reward,
@@ -29,7 +31,10 @@ MODE (what one control step runs):
                  cannot drop the work; that sum is part of their time)
 
 Step rows also report NaN steps, slot overflows (a box within the margin that no slot
-holds) and steps with the torso centre inside a wall box.
+holds), steps with the torso centre inside a wall box, and, for layouts with one slot per foot,
+missed contacts per env step (a sphere overlapping a wall box that none of its slots held:
+``ContinualAntMaze.missed_contacts``; not checked, and reported 0, for two slots each, where
+``overflow_rate`` covers the rarer third box).
 
     python benchmarks/env_profile.py --sizes 16384
     python benchmarks/env_profile.py --sizes 32 --steps 5 --repeats 1 --out-dir /tmp/prof   # CPU check
@@ -63,9 +68,11 @@ CONFIGS = {
     "slots1": dict(slots_per_sphere=1),
     "analytic": dict(wall_collider="analytic"),
     "analytic_condim1": dict(wall_collider="analytic", wall_condim=1),
+    "analytic_condim1_foot1": dict(wall_collider="analytic", wall_condim=1, foot_slots=1),
 }
 MODES = ("step", "physics", "fixed", "to_collision", "to_constraint")
-DEFAULT_VARIANTS = ("plain:step,nearest:step,analytic:step,analytic_condim1:step,condim1:step,foot1:step,"
+DEFAULT_VARIANTS = ("plain:step,nearest:step,analytic:step,analytic_condim1:step,analytic_condim1_foot1:step,"
+                    "condim1:step,foot1:step,"
                     "foot1_condim1:step,nearest:fixed,"
                     "nearest:physics,plain:to_constraint,nearest:to_constraint,plain:to_collision,"
                     "nearest:to_collision,analytic:to_collision,slots1:step")
@@ -120,7 +127,7 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int, mode: str):
             if mode == "physics":  # refill every control step, as the env does
                 models = jax.vmap(slots)(maze_of_env, d)
             d, c = jax.vmap(one_env)(*models, d, a)
-            acc = acc + jnp.stack([jnp.isnan(d.qpos).any(-1).sum().astype(jnp.float32), 0.0, 0.0, c.sum()])
+            acc = acc + jnp.stack([jnp.isnan(d.qpos).any(-1).sum().astype(jnp.float32), 0.0, 0.0, c.sum(), 0.0])
             return ((d, models), acc), None
 
     @jax.jit
@@ -132,7 +139,7 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int, mode: str):
         else:
             d = state.pipeline_state
             carry = (d, jax.vmap(slots)(maze_of_env, d))
-        (_, acc), _ = jax.lax.scan(body, (carry, jnp.zeros(4)), jax.random.split(k_act, steps))
+        (_, acc), _ = jax.lax.scan(body, (carry, jnp.zeros(5)), jax.random.split(k_act, steps))
         return acc
 
     return rollout
@@ -179,7 +186,7 @@ def main(argv=None):
                    "nan_steps": float(acc[0])}
             if mode == "step":
                 row.update(overflow_rate=float(acc[1]) / total, torso_in_wall_rate=float(acc[2]) / total,
-                           episodes_ended=float(acc[3]))
+                           episodes_ended=float(acc[3]), missed_contact_rate=float(acc[4]) / total)
             rows.append(row)
             base = next((r for r in rows if r.get("variant") == "plain:step" and r["num_envs"] == n), None)
             for r in rows:  # the plain row itself (1.0), and rows measured before it at this size
@@ -188,7 +195,8 @@ def main(argv=None):
             print(f"{row['variant']:22s} envs={n:6d} pairs={row['collision_pairs']:3d} "
                   f"{row['control_steps_per_s']:13,.0f} ctrl steps/s  x{row.get('ratio_vs_plain', float('nan')):.3f} "
                   f"of plain (compile {compile_s:.0f}s) nan={row['nan_steps']:.0f} "
-                  f"overflow={row.get('overflow_rate', 0):.2e} in_wall={row.get('torso_in_wall_rate', 0):.2e}",
+                  f"overflow={row.get('overflow_rate', 0):.2e} in_wall={row.get('torso_in_wall_rate', 0):.2e} "
+                  f"missed={row.get('missed_contact_rate', 0):.2e}",
                   flush=True)
             write_result(args.name, out, args.out_dir)
     out["partial"] = False

@@ -30,7 +30,8 @@ from cdan_jax.env.cam import ContinualAntMaze, EnvConfig
 
 def make_random_step(env: ContinualAntMaze, num_envs: int):
     """``body((state, acc), key)`` for `lax.scan`: one batched env step with uniform random
-    actions, adding [NaN steps, slot overflows, torso-in-wall steps, episode ends] to ``acc [4]``."""
+    actions, adding [NaN steps, slot overflows, torso-in-wall steps, episode ends, missed wall
+    contacts (spheres on a box no slot held; counted only for one-slot layouts)] to ``acc [5]``."""
     lo = env._box_centre[..., :2] - env._box_half[..., :2]
     hi = env._box_centre[..., :2] + env._box_half[..., :2]
 
@@ -48,7 +49,8 @@ def make_random_step(env: ContinualAntMaze, num_envs: int):
         walls = (jax.vmap(inside_wall)(s.info["maze_index"], xy) & (s.done == 0)
                  if env.config.wall_mode != "none" else jnp.zeros(num_envs, bool))
         acc = acc + jnp.stack([s.metrics["nan"].sum(), s.metrics["wall/slot_overflow"].sum(),
-                               walls.sum().astype(jnp.float32), s.done.sum()])
+                               walls.sum().astype(jnp.float32), s.done.sum(),
+                               s.metrics.get("wall/missed_contact", jnp.zeros(num_envs)).sum()])
         return (s, acc), None
 
     return body
@@ -63,7 +65,7 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(env.reset_to_maze)(jax.random.split(k_reset, num_envs), maze_of_env)
 
-        (s, acc), _ = jax.lax.scan(body, (state, jnp.zeros(4)), jax.random.split(k_act, steps))
+        (s, acc), _ = jax.lax.scan(body, (state, jnp.zeros(5)), jax.random.split(k_act, steps))
         return acc
 
     return rollout
@@ -108,6 +110,7 @@ def main(argv=None):
                     "run_s": runs, "compile_s": compile_s,
                     "nan_steps": float(acc[0]), "overflow_rate": float(acc[1]) / total,
                     "torso_in_wall_rate": float(acc[2]) / total, "episodes_ended": float(acc[3]),
+                    "missed_contact_rate": float(acc[4]) / total,
                 }
                 results.append(row)
                 print(f"{design:8s} rays={n_rays:2d} envs={n:6d} {row['control_steps_per_s']:12,.0f} ctrl steps/s "

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -58,6 +59,11 @@ def test_torso_and_feet_stop_at_the_wall(which, cam, cam_cheap_walls, cam_analyt
     for s in _push_at_corner1_wall(h):
         assert (np.asarray(s.metrics["nan"]) == 0).all()
         assert (np.asarray(s.metrics["wall/slot_overflow"]) == 0).all()
+        # a straight wall: one box per foot is enough. Only a one-slot layout carries the count;
+        # the others keep the env state (and so their checkpoints) as they were before it
+        assert ("wall/missed_contact" in s.metrics) == (which == "cheap")
+        if which == "cheap":
+            assert (np.asarray(s.metrics["wall/missed_contact"]) == 0).all()
     torso_y = np.asarray(s.pipeline_state.qpos[:, 1])
     feet_y = np.asarray(s.pipeline_state.geom_xpos[:, h.env.scene.sphere_geom_ids[1:], 1]).max(1)
     wall_face = 8.0
@@ -78,3 +84,45 @@ def test_analytic_collider_follows_mjx_trajectory(cam, cam_analytic):
     # and the pushes did touch: the corner1 envs ended well short of where square1's went
     y = np.asarray(ref[-1].pipeline_state.qpos[:, 1])
     assert y[1::2].min() - y[0::2].max() > 0.5
+
+
+def _inner_corner(env, radius: float) -> tuple[int, np.ndarray]:
+    """(maze, x-y) of a point outside every wall box of that maze and within ``radius`` of two
+    of them: an inner corner, found next to a box corner (offset diagonally by 0.3 radius)."""
+    t = env.tables
+    for maze in range(env.num_mazes):
+        v = np.asarray(t.box_valid[maze])
+        c, h = np.asarray(t.box_centre[maze])[v, :2], np.asarray(t.box_half[maze])[v, :2]
+        for corner in (c[:, None] + h[:, None] * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])).reshape(-1, 2):
+            for off in np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * 0.3 * radius:
+                p = corner + off
+                gap = np.maximum(np.abs(p - c) - h, 0.0)
+                dist = np.sqrt((gap ** 2).sum(-1))
+                if (dist > 0).all() and (dist < radius).sum() == 2:
+                    return maze, p
+    raise AssertionError("no inner corner in the test mazes")
+
+
+def _missed_with_foot_at(h: CamHarness, maze: int, xy: np.ndarray) -> float:
+    """`missed_contacts` for one env in ``maze`` standing at its start, its left foot moved to
+    x-y ``xy`` (10 cm up) before the slots are filled."""
+    env = h.env
+    s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
+    data = jax.tree.map(lambda x: x[0], s.pipeline_state)
+    foot = int(env.scene.sphere_geom_ids[1])
+    data = data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.array([xy[0], xy[1], 0.1], jnp.float32)))
+    model, _ = env.model_for(jnp.int32(maze), data)
+    return float(env.missed_contacts(model, data, jnp.int32(maze)))
+
+
+def test_missed_contact_at_an_inner_corner(cam, cam_cheap_walls):
+    """A foot touching two wall boxes at once (an inner corner): with one slot per foot the
+    second box is not held, and `missed_contacts` counts that foot; with two slots (the default)
+    both are held. At the maze start nothing touches a wall."""
+    radius = float(cam.env.mj_model.geom_size[cam.env.scene.sphere_geom_ids[1], 0])
+    maze, corner = _inner_corner(cam.env, radius)
+    assert _missed_with_foot_at(cam_cheap_walls, maze, corner) == 1.0
+    assert _missed_with_foot_at(cam, maze, corner) == 0.0
+    start = cam.start_xy[maze]
+    assert _missed_with_foot_at(cam_cheap_walls, maze, start) == 0.0
+    assert cam_cheap_walls.env._checks_missed and not cam.env._checks_missed

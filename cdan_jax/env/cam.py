@@ -189,6 +189,9 @@ class ContinualAntMaze(Env):
         # slot k belongs to sphere _slot_owner[k] and holds its _slot_rank[k]-th nearest box
         self._slot_owner = np.repeat(np.arange(len(counts)), counts).astype(np.int32)
         self._slot_rank = np.concatenate([np.arange(c) for c in counts]).astype(np.int32) if counts else None
+        # a layout that gives a sphere one slot can miss an inner corner's second box: check it
+        self._checks_missed = bool(counts) and min(counts) < 2
+        self._sphere_radius = jnp.asarray(self.mj_model.geom_size[self.scene.sphere_geom_ids, 0], jnp.float32)
 
     def observation_parts(self) -> dict[str, tuple[int, int]]:
         """Each part of the observation -> its [start, stop) entries (see the module docstring)."""
@@ -364,6 +367,8 @@ class ContinualAntMaze(Env):
             x=xy[0], y=xy[1],
         )
         metrics["wall/slot_overflow"] = overflow
+        if self._checks_missed:  # only there: the other layouts keep the state (and checkpoints) as before
+            metrics["wall/missed_contact"] = self.missed_contacts(model, data, maze)
         return state.replace(pipeline_state=data, obs=obs, reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics, info=info)
 
@@ -397,6 +402,31 @@ class ContinualAntMaze(Env):
         geom_pos = self.mjx_model.geom_pos.at[self._slot_ids].set(slot_c)
         geom_size = self.mjx_model.geom_size.at[self._slot_ids].set(slot_h)
         return self.mjx_model.tree_replace({"geom_pos": geom_pos, "geom_size": geom_size}), overflow
+
+    def missed_contacts(self, model: mjx.Model, data: mjx.Data, maze_index: jax.Array) -> jax.Array:
+        """Spheres (float [], 0-5) that overlap a wall box of their maze that none of their own
+        slots in ``model`` holds: wall contacts the slot layout missed.
+
+        ``model`` is the step's (`model_for` at its start), ``data`` the physics state after it.
+        Overlap: the sphere's centre closer to the box in x-y than its radius, and its bottom below
+        the box's top. The env logs it as ``wall/missed_contact`` for layouts that give a sphere
+        fewer than two slots (``foot_slots=1``, ``slots_per_sphere=1``), and only those (the others
+        carry no such metric, so their state and checkpoints are as before it); with two, a sphere
+        can touch two boxes at once (an inner corner) and both are held (`wall/slot_overflow`
+        counts the rarer case of a third box within the margin).
+        """
+        centre, half = self._box_centre[maze_index], self._box_half[maze_index]  # [K, 3]
+        sphere = data.geom_xpos[self._sphere_ids]  # [5, 3]
+        r = self._sphere_radius[:, None]  # [5, 1]
+        overlap = ((_point_box_distance_xy(sphere[:, :2], centre, half) < r)
+                   & (sphere[:, 2:3] - r < centre[None, :, 2] + half[None, :, 2])
+                   & self._box_valid[maze_index][None])  # [5, K]
+        slot_c, slot_h = model.geom_pos[self._slot_ids], model.geom_size[self._slot_ids]  # [n_slots, 3]
+        # a slot holds box k when it was filled with it (copied, so equal bit for bit)
+        fills = jnp.all(slot_c[:, None] == centre[None], -1) & jnp.all(slot_h[:, None] == half[None], -1)
+        owns = jnp.asarray(self._slot_owner[None, :] == np.arange(len(self._sphere_ids))[:, None])  # [5, n_slots]
+        held = jnp.any(owns[:, :, None] & fills[None], axis=1)  # [5, K]
+        return jnp.sum(jnp.any(overlap & ~held, axis=1)).astype(jnp.float32)
 
     def _nearest_uneven(self, data, centre, half, box_valid):
         """"nearest" slots when the spheres own different numbers of slots (foot_slots != M)."""
@@ -457,6 +487,7 @@ class ContinualAntMaze(Env):
         z = jnp.zeros(())
         keys = [f"{REWARD_PREFIX}{k}" for k in REWARD_TERMS]
         keys += ["distance", "success", "fell", "nan", "truncated", "x", "y", "wall/slot_overflow"]
+        keys += ["wall/missed_contact"] if self._checks_missed else []
         return {k: z for k in keys}
 
 

@@ -37,6 +37,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "task_distribution": TASK_DISTRIBUTIONS,
     "wall_mode": WALL_MODES,
     "wall_collider": ("mjx", "analytic"),
+    "wall_condim": (1, 3, 4, 6),
     "activation": ("tanh", "relu", "swish", "elu"),
     "state_head": ("critic", "separate", "actor"),
     "state_loss_reduction": ("mean", "sum"),
@@ -172,7 +173,7 @@ class EnvConfig:
 
 # EnvConfig fields that a training run sets by a flat flag or --set name (--episode-length,
 # --set healthy_reward=0); the env's other settings are set in code (TrainConfig(env=EnvConfig(...)))
-ENV_FLAGS = ("wall_mode", "wall_collider", "episode_length", "context_random_size", "wall_rays", "progress_scale",
+ENV_FLAGS = ("wall_mode", "wall_collider", "wall_condim", "foot_slots", "episode_length", "context_random_size", "wall_rays", "progress_scale",
              "time_penalty", "ctrl_cost", "contact_cost", "goal_bonus", "healthy_reward")
 
 
@@ -374,7 +375,7 @@ class TrainConfig:
 
         for name, allowed in CHOICES.items():
             if self.get(name) not in allowed:
-                bad(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {self.get(name)!r}")
+                bad(f"--{name.replace('_', '-')} must be one of {', '.join(map(str, allowed))}; got {self.get(name)!r}")
         if not self.env.auto_reset:  # brax_wrappers=True turns it off (and episode_length to 0) too
             bad("the trainer's env resets itself: env.auto_reset must be true and env.brax_wrappers false")
         check_ranges(self)
@@ -486,6 +487,7 @@ RANGES: dict[str, tuple[str, str]] = {
     "episode_length": ("[1, inf)", "control steps before truncation"),
     "context_random_size": ("[0, inf)", "0 = one-hot maze part only"),
     "wall_rays": ("[0, inf)", "0 = off"),
+    "foot_slots": ("[0, inf)", "0 = as many as the torso"),
     "time_penalty": ("[0, inf)", ""),
     "ctrl_cost": ("[0, inf)", ""),
     "num_envs": ("[1, inf)", ""),

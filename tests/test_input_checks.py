@@ -34,6 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
     (["--eval-steps", "-5"], "error: --eval-steps must be >= 0 (0 = --episode-length); got -5"),
     (["--context-random-size", "-1"], "error: --context-random-size must be >= 0"),
     (["--wall-rays", "-3"], "error: --wall-rays must be >= 0 (0 = off); got -3"),
+    (["--wall-condim", "2"], "error: --wall-condim must be one of 1, 3, 4, 6; got 2"),
+    (["--foot-slots", "-1"], "error: --foot-slots must be >= 0 (0 = as many as the torso); got -1"),
     (["--episode-length", "0"], "error: --episode-length must be >= 1"),
     (["--progress-scale", "nan"], "error: --progress-scale must be a finite number; got nan"),
     (["--devices", "4"], "error: --devices 4 but only 1 device (cpu) is present"),

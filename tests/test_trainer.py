@@ -194,6 +194,18 @@ def test_maze_metrics_by_hand():
     assert set(rollout_lib.maze_metrics(tr, ["line", "line", "maze2"])) >= {"maze/line_1/success", "maze/line_2/success"}
 
 
+def test_episode_metrics_log_missed_contacts_only_where_counted():
+    # L = 2 steps of N = 2 envs: 3 sphere-steps on a wall box no slot held, over 4 env steps
+    z = jnp.zeros((2, 2))
+    base = dict(obs=z, action=z, log_prob=z, value=z, reward=z, done=z, truncation=z, final_obs=z,
+                success=z, fell=z, nan=z, overflow=z, reward_terms={"reward/progress": z})
+    _, m = rollout_lib.episode_metrics(Transition(**base, missed_contact=jnp.array([[0.0, 2.0], [1.0, 0.0]])),
+                                       jnp.zeros(2))
+    assert float(m["env/missed_contact"]) == pytest.approx(0.75)
+    _, m = rollout_lib.episode_metrics(Transition(**base), jnp.zeros(2))  # a two-slot layout: no such key
+    assert "env/missed_contact" not in m and "env/slot_overflow" in m
+
+
 # ---------------------------------------------------------------------- the compiled step
 @pytest.fixture(scope="module")
 def sc_run(curriculum):

@@ -199,11 +199,13 @@ def test_episode_metrics_log_missed_contacts_only_where_counted():
     z = jnp.zeros((2, 2))
     base = dict(obs=z, action=z, log_prob=z, value=z, reward=z, done=z, truncation=z, final_obs=z,
                 success=z, fell=z, nan=z, overflow=z, reward_terms={"reward/progress": z})
-    _, m = rollout_lib.episode_metrics(Transition(**base, missed_contact=jnp.array([[0.0, 2.0], [1.0, 0.0]])),
+    _, m = rollout_lib.episode_metrics(Transition(**base, missed_contact=jnp.array([[0.0, 2.0], [1.0, 0.0]]),
+                                                  missed_depth=jnp.array([[0.0, 0.01], [0.03, 0.0]])),
                                        jnp.zeros(2))
     assert float(m["env/missed_contact"]) == pytest.approx(0.75)
+    assert float(m["env/missed_depth_max"]) == pytest.approx(0.03)
     _, m = rollout_lib.episode_metrics(Transition(**base), jnp.zeros(2))  # a two-slot layout: no such key
-    assert "env/missed_contact" not in m and "env/slot_overflow" in m
+    assert "env/missed_contact" not in m and "env/missed_depth_max" not in m and "env/slot_overflow" in m
 
 
 # ---------------------------------------------------------------------- the compiled step

@@ -88,7 +88,8 @@ def test_analytic_collider_follows_mjx_trajectory(cam, cam_analytic):
 
 def _inner_corner(env, radius: float) -> tuple[int, np.ndarray]:
     """(maze, x-y) of a point outside every wall box of that maze and within ``radius`` of two
-    of them: an inner corner, found next to a box corner (offset diagonally by 0.3 radius)."""
+    of them whose nearest faces are perpendicular: an inner (concave) corner, not the seam of
+    two flush boxes. Found next to a box corner, offset diagonally by 0.3 radius."""
     t = env.tables
     for maze in range(env.num_mazes):
         v = np.asarray(t.box_valid[maze])
@@ -96,23 +97,26 @@ def _inner_corner(env, radius: float) -> tuple[int, np.ndarray]:
         for corner in (c[:, None] + h[:, None] * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])).reshape(-1, 2):
             for off in np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * 0.3 * radius:
                 p = corner + off
-                gap = np.maximum(np.abs(p - c) - h, 0.0)
+                gap = np.sign(p - c) * np.maximum(np.abs(p - c) - h, 0.0)  # [K, 2] box -> p
                 dist = np.sqrt((gap ** 2).sum(-1))
-                if (dist > 0).all() and (dist < radius).sum() == 2:
-                    return maze, p
+                near = np.flatnonzero(dist < radius)
+                if (dist > 0).all() and len(near) == 2:
+                    n1, n2 = gap[near[0]] / dist[near[0]], gap[near[1]] / dist[near[1]]
+                    if abs(float(n1 @ n2)) < 1e-6:  # one box's face is along x, the other's along y
+                        return maze, p
     raise AssertionError("no inner corner in the test mazes")
 
 
-def _missed_with_foot_at(h: CamHarness, maze: int, xy: np.ndarray) -> float:
-    """`missed_contacts` for one env in ``maze`` standing at its start, its left foot moved to
-    x-y ``xy`` (10 cm up) before the slots are filled."""
+def _missed_with_foot_at(h: CamHarness, maze: int, xy: np.ndarray) -> tuple[float, float]:
+    """`missed_contacts` (spheres, depth) for one env in ``maze`` standing at its start, its left
+    foot moved to x-y ``xy`` (10 cm up) before the slots are filled."""
     env = h.env
     s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
     data = jax.tree.map(lambda x: x[0], s.pipeline_state)
     foot = int(env.scene.sphere_geom_ids[1])
     data = data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.array([xy[0], xy[1], 0.1], jnp.float32)))
     model, _ = env.model_for(jnp.int32(maze), data)
-    return float(env.missed_contacts(model, data, jnp.int32(maze)))
+    return tuple(float(x) for x in env.missed_contacts(model, data, jnp.int32(maze)))
 
 
 def test_missed_contact_at_an_inner_corner(cam, cam_cheap_walls):
@@ -121,8 +125,55 @@ def test_missed_contact_at_an_inner_corner(cam, cam_cheap_walls):
     both are held. At the maze start nothing touches a wall."""
     radius = float(cam.env.mj_model.geom_size[cam.env.scene.sphere_geom_ids[1], 0])
     maze, corner = _inner_corner(cam.env, radius)
-    assert _missed_with_foot_at(cam_cheap_walls, maze, corner) == 1.0
-    assert _missed_with_foot_at(cam, maze, corner) == 0.0
+    # in the corner the point is 0.3 r from each of the two perpendicular faces: the one slot
+    # holds one box, and the other is missed, r - 0.3 r deep
+    count, depth = _missed_with_foot_at(cam_cheap_walls, maze, corner)
+    assert count == 1.0 and depth == pytest.approx(0.7 * radius, abs=1e-5)
+    assert _missed_with_foot_at(cam, maze, corner) == (0.0, 0.0)
     start = cam.start_xy[maze]
-    assert _missed_with_foot_at(cam_cheap_walls, maze, start) == 0.0
+    assert _missed_with_foot_at(cam_cheap_walls, maze, start) == (0.0, 0.0)
     assert cam_cheap_walls.env._checks_missed and not cam.env._checks_missed
+
+
+def _push_into_inner_corner(h: CamHarness, steps: int = 30):
+    """The ant carried at 3 m/s along the diagonal into the inner corner of `_inner_corner`, feet
+    off the floor, all B envs alike. Returns (spheres missed per step [steps], deepest missed
+    overlap, deepest overlap of any sphere with any box of the maze), in metres."""
+    env = h.env
+    radius = float(env.mj_model.geom_size[env.scene.sphere_geom_ids[1], 0])
+    maze, p = _inner_corner(env, radius)
+    t = env.tables
+    v = np.asarray(t.box_valid[maze])
+    c, half = np.asarray(t.box_centre[maze])[v, :2], np.asarray(t.box_half[maze])[v, :2]
+    free = [d for d in np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) / np.sqrt(2)
+            if not np.all(np.abs(p + 0.5 * d - c) <= half, -1).any()]
+    assert len(free) == 1  # an inner corner opens onto one quadrant
+    d = free[0]
+    s = h.reset(h.standing_qpos(p + 1.5 * d), maze=np.full(B, maze))
+    missed, deepest_missed, deepest = [], 0.0, 0.0
+    radii = np.asarray(env.mj_model.geom_size[env.scene.sphere_geom_ids, 0])
+    for _ in range(steps):
+        ps = s.pipeline_state
+        q = ps.qpos.at[:, 2].set(0.75)
+        vel = -3.0 * d
+        s = h.step(h.reset_like(s, qpos=q, qvel=ps.qvel.at[:, :6].set(jnp.array([vel[0], vel[1], 0, 0, 0, 0.0]))),
+                   h.zeros_action())
+        if "wall/missed_contact" in s.metrics:
+            missed.append(float(np.asarray(s.metrics["wall/missed_contact"]).sum()))
+            deepest_missed = max(deepest_missed, float(np.asarray(s.metrics["wall/missed_depth"]).max()))
+        xy = np.asarray(s.pipeline_state.geom_xpos[:, env.scene.sphere_geom_ids, :2])  # [B, 5, 2]
+        gap = np.maximum(np.abs(xy[:, :, None] - c) - half, 0.0)
+        deepest = max(deepest, float((radii[None, :, None] - np.sqrt((gap ** 2).sum(-1))).max()))
+    return np.array(missed), deepest_missed, deepest
+
+
+def test_one_foot_slot_misses_contacts_in_an_inner_corner_but_shallowly(cam, cam_cheap_walls):
+    """Pushed into an inner corner, one slot per foot leaves a foot on a box it does not hold on
+    some steps, and the env counts it; the miss stays about as shallow as the default layout's
+    held contacts in the same push (1.64 cm against 1.59 cm, measured 2026-12-24), far from the
+    8 cm foot radius that a foot going into the wall would reach."""
+    missed, deepest_missed, deepest_cheap = _push_into_inner_corner(cam_cheap_walls)
+    _, _, deepest_default = _push_into_inner_corner(cam)
+    assert (missed > 0).sum() >= 3, missed
+    assert 0.0 < deepest_missed <= deepest_cheap < 0.025, (deepest_missed, deepest_cheap)
+    assert deepest_default < 0.025, deepest_default

@@ -42,6 +42,7 @@ class Transition:
     # picks its fields)
     reward_terms: Optional[dict] = None
     missed_contact: Optional[jax.Array] = None  # [L, N] spheres on a wall box no slot held (one-slot layouts)
+    missed_depth: Optional[jax.Array] = None  # [L, N] metres, the deepest such overlap (0: none)
 
     @property
     def progress(self) -> jax.Array:
@@ -79,7 +80,7 @@ def rollout(networks: Networks, env, normalize: Callable[[jax.Array], jax.Array]
             success=nxt.metrics["success"], fell=nxt.metrics["fell"], nan=nxt.metrics["nan"],
             overflow=nxt.metrics["wall/slot_overflow"], state_pred=state_pred, maze=state.info["maze_index"],
             reward_terms={k: v for k, v in nxt.metrics.items() if k.startswith(REWARD_PREFIX)},
-            missed_contact=nxt.metrics.get("wall/missed_contact"))
+            missed_contact=nxt.metrics.get("wall/missed_contact"), missed_depth=nxt.metrics.get("wall/missed_depth"))
         return nxt, tr
 
     return jax.lax.scan(step, env_state, jax.random.split(key, length))
@@ -108,8 +109,10 @@ def episode_metrics(tr: Transition, episode_return: jax.Array):
         "episode/fell": jnp.sum(tr.fell) / jnp.maximum(n_done, 1.0),
         "env/nan_steps": jnp.sum(tr.nan),
         "env/slot_overflow": jnp.mean(tr.overflow),
-        # spheres per env step on a wall box that no slot held (`ContinualAntMaze.missed_contacts`)
-        **({} if tr.missed_contact is None else {"env/missed_contact": jnp.mean(tr.missed_contact)}),
+        # spheres per env step on a wall box that no slot held, and the deepest such overlap in the
+        # rollout (`ContinualAntMaze.missed_contacts`); only one-slot layouts count them
+        **({} if tr.missed_contact is None else {"env/missed_contact": jnp.mean(tr.missed_contact),
+                                                 "env/missed_depth_max": jnp.max(tr.missed_depth)}),
         REWARD_PER_STEP: jnp.mean(tr.reward),
         "env/progress_per_step": jnp.mean(tr.progress),
     }

@@ -368,7 +368,7 @@ class ContinualAntMaze(Env):
         )
         metrics["wall/slot_overflow"] = overflow
         if self._checks_missed:  # only there: the other layouts keep the state (and checkpoints) as before
-            metrics["wall/missed_contact"] = self.missed_contacts(model, data, maze)
+            metrics["wall/missed_contact"], metrics["wall/missed_depth"] = self.missed_contacts(model, data, maze)
         return state.replace(pipeline_state=data, obs=obs, reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics, info=info)
 
@@ -403,9 +403,11 @@ class ContinualAntMaze(Env):
         geom_size = self.mjx_model.geom_size.at[self._slot_ids].set(slot_h)
         return self.mjx_model.tree_replace({"geom_pos": geom_pos, "geom_size": geom_size}), overflow
 
-    def missed_contacts(self, model: mjx.Model, data: mjx.Data, maze_index: jax.Array) -> jax.Array:
-        """Spheres (float [], 0-5) that overlap a wall box of their maze that none of their own
-        slots in ``model`` holds: wall contacts the slot layout missed.
+    def missed_contacts(self, model: mjx.Model, data: mjx.Data,
+                        maze_index: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(spheres, depth): how many spheres (float [], 0-5) overlap a wall box of their maze that
+        none of their own slots in ``model`` holds, and the deepest such overlap (metres, [], 0 if
+        none; at most the sphere's radius, reached when its centre is inside the box).
 
         ``model`` is the step's (`model_for` at its start), ``data`` the physics state after it.
         Overlap: the sphere's centre closer to the box in x-y than its radius, and its bottom below
@@ -413,20 +415,25 @@ class ContinualAntMaze(Env):
         fewer than two slots (``foot_slots=1``, ``slots_per_sphere=1``), and only those (the others
         carry no such metric, so their state and checkpoints are as before it); with two, a sphere
         can touch two boxes at once (an inner corner) and both are held (`wall/slot_overflow`
-        counts the rarer case of a third box within the margin).
+        counts the rarer case of a third box within the margin). Logged as ``wall/missed_contact``
+        and ``wall/missed_depth``. The depth is what tells a miss that matters: a held contact is
+        soft too and lets a sphere in by a centimetre or two, so a shallow miss can be one that a
+        held slot would not have changed, and a flush seam between two boxes counts as well.
         """
         centre, half = self._box_centre[maze_index], self._box_half[maze_index]  # [K, 3]
         sphere = data.geom_xpos[self._sphere_ids]  # [5, 3]
         r = self._sphere_radius[:, None]  # [5, 1]
-        overlap = ((_point_box_distance_xy(sphere[:, :2], centre, half) < r)
-                   & (sphere[:, 2:3] - r < centre[None, :, 2] + half[None, :, 2])
+        depth = r - _point_box_distance_xy(sphere[:, :2], centre, half)  # [5, K] > 0: overlapping in x-y
+        overlap = ((depth > 0) & (sphere[:, 2:3] - r < centre[None, :, 2] + half[None, :, 2])
                    & self._box_valid[maze_index][None])  # [5, K]
         slot_c, slot_h = model.geom_pos[self._slot_ids], model.geom_size[self._slot_ids]  # [n_slots, 3]
         # a slot holds box k when it was filled with it (copied, so equal bit for bit)
         fills = jnp.all(slot_c[:, None] == centre[None], -1) & jnp.all(slot_h[:, None] == half[None], -1)
         owns = jnp.asarray(self._slot_owner[None, :] == np.arange(len(self._sphere_ids))[:, None])  # [5, n_slots]
         held = jnp.any(owns[:, :, None] & fills[None], axis=1)  # [5, K]
-        return jnp.sum(jnp.any(overlap & ~held, axis=1)).astype(jnp.float32)
+        missed = overlap & ~held
+        return (jnp.sum(jnp.any(missed, axis=1)).astype(jnp.float32),
+                jnp.max(jnp.where(missed, depth, 0.0)).astype(jnp.float32))
 
     def _nearest_uneven(self, data, centre, half, box_valid):
         """"nearest" slots when the spheres own different numbers of slots (foot_slots != M)."""
@@ -487,7 +494,7 @@ class ContinualAntMaze(Env):
         z = jnp.zeros(())
         keys = [f"{REWARD_PREFIX}{k}" for k in REWARD_TERMS]
         keys += ["distance", "success", "fell", "nan", "truncated", "x", "y", "wall/slot_overflow"]
-        keys += ["wall/missed_contact"] if self._checks_missed else []
+        keys += ["wall/missed_contact", "wall/missed_depth"] if self._checks_missed else []
         return {k: z for k in keys}
 
 

@@ -411,14 +411,14 @@ class ContinualAntMaze(Env):
 
         ``model`` is the step's (`model_for` at its start), ``data`` the physics state after it.
         Overlap: the sphere's centre closer to the box in x-y than its radius, and its bottom below
-        the box's top. The env logs it as ``wall/missed_contact`` for layouts that give a sphere
-        fewer than two slots (``foot_slots=1``, ``slots_per_sphere=1``), and only those (the others
-        carry no such metric, so their state and checkpoints are as before it); with two, a sphere
-        can touch two boxes at once (an inner corner) and both are held (`wall/slot_overflow`
-        counts the rarer case of a third box within the margin). Logged as ``wall/missed_contact``
-        and ``wall/missed_depth``. The depth is what tells a miss that matters: a held contact is
-        soft too and lets a sphere in by a centimetre or two, so a shallow miss can be one that a
-        held slot would not have changed, and a flush seam between two boxes counts as well.
+        the box's top. The env logs the two as ``wall/missed_contact`` and ``wall/missed_depth``
+        for layouts that give a sphere fewer than two slots (``foot_slots=1``,
+        ``slots_per_sphere=1``), and only those (the others carry no such metric, so their state
+        and checkpoints are as before it). With two, a sphere can touch two boxes at once (an inner
+        corner) and both are held (`wall/slot_overflow` counts the rarer case of a third box
+        within the margin). The depth is what tells a miss that matters: a held contact is soft too
+        and lets a sphere in by a centimetre or two, so a shallow miss can be one that a held slot
+        would not have changed, and a flush seam between two boxes counts as well.
         """
         centre, half = self._box_centre[maze_index], self._box_half[maze_index]  # [K, 3]
         sphere = data.geom_xpos[self._sphere_ids]  # [5, 3]

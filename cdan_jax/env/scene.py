@@ -21,7 +21,8 @@ every control step. Two layouts are offered (`wall_mode`):
   merged boxes meet within reach; the env counts those steps
   (``metrics['wall/slot_overflow']``). With one slot for a sphere (``foot_slots=1``,
   ``slots_per_sphere=1``) an inner corner can need a second; the env then counts the spheres
-  that end a step on a box no slot of theirs held (``metrics['wall/missed_contact']``).
+  that end a step on a box no slot of theirs held, and how deep (``metrics['wall/missed_contact']``,
+  ``metrics['wall/missed_depth']``).
 - ``"none"``: the plain ant on a floor (the benchmark's baseline).
 
 Only spheres collide with walls: the torso and the four foot spheres of brax's

@@ -27,19 +27,25 @@ def cam_analytic() -> CamHarness:
     return CamHarness(dataclasses.replace(TEST_CONFIG, wall_collider="analytic"))
 
 
+def _carry(h: CamHarness, s, velocity_xy, steps: int):
+    """From state ``s``, the ant carried at ``velocity_xy`` (m/s) with its torso held 0.75 m up
+    (feet off the floor) for ``steps`` control steps, zero actions. Returns the states after each."""
+    states = []
+    for _ in range(steps):
+        ps = s.pipeline_state
+        q = ps.qpos.at[:, 2].set(0.75)
+        v = ps.qvel.at[:, :6].set(jnp.array([velocity_xy[0], velocity_xy[1], 0.0, 0.0, 0.0, 0.0]))
+        s = h.step(h.reset_like(s, qpos=q, qvel=v), h.zeros_action())
+        states.append(s)
+    return states
+
+
 def _push_at_corner1_wall(h: CamHarness, steps: int = 16):
     """The ant carried at 3 m/s towards corner1's wall (y = 8), feet off the floor, B/2 envs in
     corner1 and B/2 in square1 (a free cell). Returns the states after each control step."""
     maze = np.array([CORNER1, SQUARE1] * (B // 2))
     s = h.reset(h.standing_qpos(h.start_xy[CORNER1] + np.array([0.0, 0.5])), maze=maze)
-    states = []
-    for _ in range(steps):
-        ps = s.pipeline_state
-        q = ps.qpos.at[:, 2].set(0.75)
-        v = ps.qvel.at[:, :6].set(jnp.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.0]))
-        s = h.step(h.reset_like(s, qpos=q, qvel=v), h.zeros_action())
-        states.append(s)
-    return states
+    return _carry(h, s, (0.0, 3.0), steps)
 
 
 def test_scene_counts_and_condim(cam_cheap_walls):
@@ -152,12 +158,7 @@ def _push_into_inner_corner(h: CamHarness, steps: int = 30):
     s = h.reset(h.standing_qpos(p + 1.5 * d), maze=np.full(B, maze))
     missed, deepest_missed, deepest = [], 0.0, 0.0
     radii = np.asarray(env.mj_model.geom_size[env.scene.sphere_geom_ids, 0])
-    for _ in range(steps):
-        ps = s.pipeline_state
-        q = ps.qpos.at[:, 2].set(0.75)
-        vel = -3.0 * d
-        s = h.step(h.reset_like(s, qpos=q, qvel=ps.qvel.at[:, :6].set(jnp.array([vel[0], vel[1], 0, 0, 0, 0.0]))),
-                   h.zeros_action())
+    for s in _carry(h, s, -3.0 * d, steps):
         if "wall/missed_contact" in s.metrics:
             missed.append(float(np.asarray(s.metrics["wall/missed_contact"]).sum()))
             deepest_missed = max(deepest_missed, float(np.asarray(s.metrics["wall/missed_depth"]).max()))

@@ -31,8 +31,8 @@ MEMORY_EVICTIONS = ("random", "ring")  # see cdan_jax/algo/buffer.py
 # --desired-kl's rule (legged_gym / rsl_rl PPO): the rate's step factor and bounds (trainer.adaptive_learning_rate)
 ADAPTIVE_LR_FACTOR = 1.5
 ADAPTIVE_LR_BOUNDS = (1e-5, 1e-2)
-# string fields with a fixed set of values (validated in TrainConfig.validate)
-CHOICES: dict[str, tuple[str, ...]] = {
+# fields with a fixed set of values (strings; wall_condim's integers), validated in TrainConfig.validate
+CHOICES: dict[str, tuple[str | int, ...]] = {
     "algo": ALGOS,
     "task_distribution": TASK_DISTRIBUTIONS,
     "wall_mode": WALL_MODES,
@@ -366,7 +366,7 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         """Raises ConfigError (one line naming the option) for a configuration that cannot run.
 
-        Numeric ranges come from the table ``RANGES`` and string choices from ``CHOICES`` (a
+        Numeric ranges come from the table ``RANGES`` and choices from ``CHOICES`` (a
         new field adds a row there); float fields without a row must still be finite. Nothing
         here imports jax or compiles.
         """

@@ -10,7 +10,8 @@
 #      results give NSD beside Table 1's same-seed baseline. OUT_DIR/walls_run.tgz (config,
 #      results, metrics.jsonl; no checkpoints, eval files or events) is rewritten every 20 s.
 #   bash benchmarks/probes/gpu_walls.sh OUT_DIR
-# T_PROFILE (default 120) and T_TRAIN (default 400) bound the two parts, in seconds.
+# T_PROFILE (default 120) and T_TRAIN (default 400) bound the two parts, in seconds. PARTS (default
+# profile,train) picks the parts, so the two can go into separate device calls.
 # PROFILE_SIZES (default 16384), PRESET, SEED override; PRESET=smoke PROFILE_SIZES=32 runs it on a CPU.
 set -u
 out=${1:?usage: gpu_walls.sh OUT_DIR}
@@ -18,10 +19,15 @@ mkdir -p "$out"; out=$(cd "$out" && pwd)
 cd "$(dirname "$0")/../.." || exit 1
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 steps=50; [ "${PRESET:-gpu}" = smoke ] && steps=5
+parts=,${PARTS:-profile,train},
+if [[ $parts == *,profile,* ]]; then
 timeout "${T_PROFILE:-120}" python benchmarks/env_profile.py --sizes "${PROFILE_SIZES:-16384}" --steps "$steps" \
     --repeats 2 --variants plain:step,analytic_condim1:step,analytic_condim1_foot1:step --out-dir "$out" \
     > "$out/env_profile.log" 2>&1
 echo "profile rc=$?" >> "$out/env_profile.log"
+grep -v -i warp "$out/env_profile.log" | grep -E "envs=|rc="
+fi
+[[ $parts == *,train,* ]] || exit 0
 run=/tmp/walls_run; rm -rf "$run"
 snap() { tar czf "$out/walls_run.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
     -C "$(dirname "$run")" "$(basename "$run")" 2>/dev/null && mv "$out/walls_run.tmp" "$out/walls_run.tgz"; }
@@ -31,4 +37,4 @@ timeout "${T_TRAIN:-400}" python train.py --preset "${PRESET:-gpu}" --seeds "${S
     --wall-collider analytic --wall-condim 1 --run-dir "$run" > "$out/walls_run.log" 2>&1
 echo "train rc=$?" >> "$out/walls_run.log"
 snapshots_stop
-grep -v -i warp "$out/env_profile.log" | grep -E "envs=|rc=" ; grep -E "done:|finished|rc=" "$out/walls_run.log"
+grep -E "done:|finished|rc=" "$out/walls_run.log"

@@ -141,6 +141,53 @@ def test_missed_contact_at_an_inner_corner(cam, cam_cheap_walls):
     assert cam_cheap_walls.env._checks_missed and not cam.env._checks_missed
 
 
+def test_point_box_signed_distance_by_hand():
+    """Outside: the Euclidean distance to the box; inside: minus the distance to the nearest face."""
+    from cdan_jax.env.cam import _point_box_signed_distance
+
+    centre, half = jnp.array([[0.0, 0.0, 0.5]]), jnp.array([[2.0, 1.0, 0.5]])  # x [-2, 2], y [-1, 1], z [0, 1]
+    p = jnp.array([[3.0, 0.0, 0.5],    # 1 m beyond the +x face
+                   [3.0, 2.0, 0.5],    # beyond an edge: sqrt(1 + 1)
+                   [0.0, 0.0, 1.3],    # 0.3 m over the top
+                   [1.9, 0.0, 0.5],    # inside, 0.1 m from the +x face
+                   [0.0, 0.0, 0.95]])  # inside, 0.05 m under the top
+    got = np.asarray(_point_box_signed_distance(p, centre, half))[:, 0]
+    np.testing.assert_allclose(got, [1.0, np.sqrt(2.0), 0.3, -0.1, -0.05], atol=1e-6)
+
+
+def test_missed_depth_is_three_dimensional(cam_cheap_walls):
+    """A foot that moved during a step into the box its one slot did not hold: its depth is the
+    radius plus how far its centre went in (not capped at the radius), and over the same box's
+    top it is only the overlap from above, which the x-y depth (before the thirty-first session)
+    could not tell from a foot inside the wall."""
+    h, env = cam_cheap_walls, cam_cheap_walls.env
+    radius = float(env.mj_model.geom_size[env.scene.sphere_geom_ids[1], 0])
+    maze, corner = _inner_corner(env, radius)
+    s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
+    data = jax.tree.map(lambda x: x[0], s.pipeline_state)
+    foot = int(env.scene.sphere_geom_ids[1])
+    at = lambda xyz: data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.asarray(xyz, jnp.float32)))
+    model, _ = env.model_for(jnp.int32(maze), at([corner[0], corner[1], 0.1]))  # slots filled in the corner
+    t = env.tables
+    v = np.asarray(t.box_valid[maze])
+    c, half = np.asarray(t.box_centre[maze])[v], np.asarray(t.box_half[maze])[v]
+    gap = np.sign(corner - c[:, :2]) * np.maximum(np.abs(corner - c[:, :2]) - half[:, :2], 0.0)
+    near = np.flatnonzero(np.sqrt((gap ** 2).sum(-1)) < radius)
+    slots = np.asarray(model.geom_pos)[np.asarray(env.scene.slot_geom_ids)[env._slot_owner == 1]]  # the foot's own
+    unheld = [k for k in near if not np.any(np.all(slots == c[k], -1))]
+    assert len(near) == 2 and len(unheld) == 1
+    k = unheld[0]
+    normal = gap[k] / np.linalg.norm(gap[k])  # from box k's face out to the corner
+    inside = corner - gap[k] - 0.02 * normal  # 2 cm past box k's face, in x-y
+    count, depth = env.missed_contacts(model, at([inside[0], inside[1], 0.5]), jnp.int32(maze))
+    assert float(count) == 1.0 and float(depth) == pytest.approx(radius + 0.02, abs=1e-5)
+    # the same x-y, 0.6 radius over the wall's 1 m top: overlapping from above by 0.4 radius
+    count, depth = env.missed_contacts(model, at([inside[0], inside[1], 1.0 + 0.6 * radius]), jnp.int32(maze))
+    assert float(count) == 1.0 and float(depth) == pytest.approx(0.4 * radius, abs=1e-5)
+    count, depth = env.missed_contacts(model, at([inside[0], inside[1], 1.0 + 1.1 * radius]), jnp.int32(maze))
+    assert (float(count), float(depth)) == (0.0, 0.0)
+
+
 def _push_into_inner_corner(h: CamHarness, steps: int = 30):
     """The ant carried at 3 m/s along the diagonal into the inner corner of `_inner_corner`, feet
     off the floor, all B envs alike. Returns (spheres missed per step [steps], deepest missed

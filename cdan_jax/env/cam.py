@@ -116,6 +116,14 @@ def _point_box_distance_xy(p: jax.Array, centre: jax.Array, half: jax.Array) -> 
     return jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-12)
 
 
+def _point_box_signed_distance(p: jax.Array, centre: jax.Array, half: jax.Array) -> jax.Array:
+    """Signed distance in 3-D from points p [..., 3] to axis-aligned boxes [K, 3] -> [..., K]:
+    the distance to the box outside it, minus the distance to its nearest face inside it."""
+    q = jnp.abs(p[..., None, :] - centre) - half  # [..., K, 3] > 0: outside along that axis
+    outside = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2, axis=-1) + 1e-12)
+    return jnp.where(jnp.all(q < 0, axis=-1), jnp.max(q, axis=-1), outside)
+
+
 def ray_box_distances(origin: jax.Array, dirs: jax.Array, lo: jax.Array, hi: jax.Array,
                       valid: jax.Array, max_range: float) -> jax.Array:
     """2-D ray casting against axis-aligned boxes (slab method).
@@ -407,11 +415,14 @@ class ContinualAntMaze(Env):
                         maze_index: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(spheres, depth): how many spheres (float [], 0-5) overlap a wall box of their maze that
         none of their own slots in ``model`` holds, and the deepest such overlap (metres, [], 0 if
-        none; at most the sphere's radius, reached when its centre is inside the box).
+        none): the sphere's radius minus the signed 3-D distance from its centre to the box, so a
+        centre inside the box gives more than the radius (radius + the distance to the nearest
+        face), and a foot resting on a box's top from above gives only its soft penetration.
 
         ``model`` is the step's (`model_for` at its start), ``data`` the physics state after it.
-        Overlap: the sphere's centre closer to the box in x-y than its radius, and its bottom below
-        the box's top. The env logs the two as ``wall/missed_contact`` and ``wall/missed_depth``
+        (Before 2026-12-24's thirty-first session the overlap was taken in x-y only, with the
+        sphere's bottom below the box's top, and capped at the radius: it could not tell a foot in
+        a wall from one on top of it.) The env logs the two as ``wall/missed_contact`` and ``wall/missed_depth``
         for layouts that give a sphere fewer than two slots (``foot_slots=1``,
         ``slots_per_sphere=1``), and only those (the others carry no such metric, so their state
         and checkpoints are as before it). With two, a sphere can touch two boxes at once (an inner
@@ -423,9 +434,8 @@ class ContinualAntMaze(Env):
         centre, half = self._box_centre[maze_index], self._box_half[maze_index]  # [K, 3]
         sphere = data.geom_xpos[self._sphere_ids]  # [5, 3]
         r = self._sphere_radius[:, None]  # [5, 1]
-        depth = r - _point_box_distance_xy(sphere[:, :2], centre, half)  # [5, K] > 0: overlapping in x-y
-        overlap = ((depth > 0) & (sphere[:, 2:3] - r < centre[None, :, 2] + half[None, :, 2])
-                   & self._box_valid[maze_index][None])  # [5, K]
+        depth = r - _point_box_signed_distance(sphere, centre, half)  # [5, K] > 0: overlapping
+        overlap = (depth > 0) & self._box_valid[maze_index][None]  # [5, K]
         slot_c, slot_h = model.geom_pos[self._slot_ids], model.geom_size[self._slot_ids]  # [n_slots, 3]
         # a slot holds box k when it was filled with it (copied, so equal bit for bit)
         fills = jnp.all(slot_c[:, None] == centre[None], -1) & jnp.all(slot_h[:, None] == half[None], -1)

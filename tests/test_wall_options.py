@@ -158,8 +158,8 @@ def test_point_box_signed_distance_by_hand():
 def test_missed_depth_is_three_dimensional(cam_cheap_walls):
     """A foot that moved during a step into the box its one slot did not hold: its depth is the
     radius plus how far its centre went in (not capped at the radius), and over the same box's
-    top it is only the overlap from above, which the x-y depth (before the thirty-first session)
-    could not tell from a foot inside the wall."""
+    top it is only the overlap from above, which the earlier x-y depth could not tell from a foot
+    inside the wall."""
     h, env = cam_cheap_walls, cam_cheap_walls.env
     radius = float(env.mj_model.geom_size[env.scene.sphere_geom_ids[1], 0])
     maze, corner = _inner_corner(env, radius)

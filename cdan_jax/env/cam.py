@@ -420,9 +420,9 @@ class ContinualAntMaze(Env):
         face), and a foot resting on a box's top from above gives only its soft penetration.
 
         ``model`` is the step's (`model_for` at its start), ``data`` the physics state after it.
-        (Before 2026-12-24's thirty-first session the overlap was taken in x-y only, with the
-        sphere's bottom below the box's top, and capped at the radius: it could not tell a foot in
-        a wall from one on top of it.) The env logs the two as ``wall/missed_contact`` and ``wall/missed_depth``
+        (An earlier version took the overlap in x-y only, with the sphere's bottom below the box's
+        top, capped at the radius, so it could not tell a foot in a wall from one over its top;
+        `benchmarks/results/issue13_h200/walls_run/` logged that version.) The env logs the two as ``wall/missed_contact`` and ``wall/missed_depth``
         for layouts that give a sphere fewer than two slots (``foot_slots=1``,
         ``slots_per_sphere=1``), and only those (the others carry no such metric, so their state
         and checkpoints are as before it). With two, a sphere can touch two boxes at once (an inner

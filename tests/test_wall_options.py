@@ -92,10 +92,12 @@ def test_analytic_collider_follows_mjx_trajectory(cam, cam_analytic):
     assert y[1::2].min() - y[0::2].max() > 0.5
 
 
-def _inner_corner(env, radius: float) -> tuple[int, np.ndarray]:
-    """(maze, x-y) of a point outside every wall box of that maze and within ``radius`` of two
-    of them whose nearest faces are perpendicular: an inner (concave) corner, not the seam of
-    two flush boxes. Found next to a box corner, offset diagonally by 0.3 radius."""
+def _inner_corner(env, radius: float) -> tuple[int, np.ndarray, dict[int, np.ndarray]]:
+    """(maze, x-y, {box: gap}) of a point outside every wall box of that maze and within
+    ``radius`` of two of them whose nearest faces are perpendicular: an inner (concave) corner,
+    not the seam of two flush boxes. Found next to a box corner, offset diagonally by 0.3 radius.
+    The two boxes are indices into the maze's valid boxes, each with the x-y vector from its
+    nearest point to the corner point."""
     t = env.tables
     for maze in range(env.num_mazes):
         v = np.asarray(t.box_valid[maze])
@@ -109,7 +111,7 @@ def _inner_corner(env, radius: float) -> tuple[int, np.ndarray]:
                 if (dist > 0).all() and len(near) == 2:
                     n1, n2 = gap[near[0]] / dist[near[0]], gap[near[1]] / dist[near[1]]
                     if abs(float(n1 @ n2)) < 1e-6:  # one box's face is along x, the other's along y
-                        return maze, p
+                        return maze, p, {int(k): gap[k] for k in near}
     raise AssertionError("no inner corner in the test mazes")
 
 
@@ -130,7 +132,7 @@ def test_missed_contact_at_an_inner_corner(cam, cam_cheap_walls):
     second box is not held, and `missed_contacts` counts that foot; with two slots (the default)
     both are held. At the maze start nothing touches a wall."""
     radius = float(cam.env.mj_model.geom_size[cam.env.scene.sphere_geom_ids[1], 0])
-    maze, corner = _inner_corner(cam.env, radius)
+    maze, corner, _ = _inner_corner(cam.env, radius)
     # in the corner the point is 0.3 r from each of the two perpendicular faces: the one slot
     # holds one box, and the other is missed, r - 0.3 r deep
     count, depth = _missed_with_foot_at(cam_cheap_walls, maze, corner)
@@ -162,23 +164,18 @@ def test_missed_depth_is_three_dimensional(cam_cheap_walls):
     inside the wall."""
     h, env = cam_cheap_walls, cam_cheap_walls.env
     radius = float(env.mj_model.geom_size[env.scene.sphere_geom_ids[1], 0])
-    maze, corner = _inner_corner(env, radius)
+    maze, corner, gaps = _inner_corner(env, radius)
     s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
     data = jax.tree.map(lambda x: x[0], s.pipeline_state)
     foot = int(env.scene.sphere_geom_ids[1])
     at = lambda xyz: data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.asarray(xyz, jnp.float32)))
     model, _ = env.model_for(jnp.int32(maze), at([corner[0], corner[1], 0.1]))  # slots filled in the corner
-    t = env.tables
-    v = np.asarray(t.box_valid[maze])
-    c, half = np.asarray(t.box_centre[maze])[v], np.asarray(t.box_half[maze])[v]
-    gap = np.sign(corner - c[:, :2]) * np.maximum(np.abs(corner - c[:, :2]) - half[:, :2], 0.0)
-    near = np.flatnonzero(np.sqrt((gap ** 2).sum(-1)) < radius)
+    c = np.asarray(env.tables.box_centre[maze])[np.asarray(env.tables.box_valid[maze])]
     slots = np.asarray(model.geom_pos)[np.asarray(env.scene.slot_geom_ids)[env._slot_owner == 1]]  # the foot's own
-    unheld = [k for k in near if not np.any(np.all(slots == c[k], -1))]
-    assert len(near) == 2 and len(unheld) == 1
-    k = unheld[0]
-    normal = gap[k] / np.linalg.norm(gap[k])  # from box k's face out to the corner
-    inside = corner - gap[k] - 0.02 * normal  # 2 cm past box k's face, in x-y
+    unheld = [k for k in gaps if not np.any(np.all(slots == c[k], -1))]
+    assert len(unheld) == 1
+    gap = gaps[unheld[0]]  # from that box's nearest point out to the corner
+    inside = corner - gap - 0.02 * gap / np.linalg.norm(gap)  # 2 cm past its face, in x-y
     count, depth = env.missed_contacts(model, at([inside[0], inside[1], 0.5]), jnp.int32(maze))
     assert float(count) == 1.0 and float(depth) == pytest.approx(radius + 0.02, abs=1e-5)
     # the same x-y, 0.6 radius over the wall's 1 m top: overlapping from above by 0.4 radius
@@ -194,7 +191,7 @@ def _push_into_inner_corner(h: CamHarness, steps: int = 30):
     overlap, deepest overlap of any sphere with any box of the maze), in metres."""
     env = h.env
     radius = float(env.mj_model.geom_size[env.scene.sphere_geom_ids[1], 0])
-    maze, p = _inner_corner(env, radius)
+    maze, p, _ = _inner_corner(env, radius)
     t = env.tables
     v = np.asarray(t.box_valid[maze])
     c, half = np.asarray(t.box_centre[maze])[v, :2], np.asarray(t.box_half[maze])[v, :2]

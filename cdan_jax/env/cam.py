@@ -234,8 +234,11 @@ class ContinualAntMaze(Env):
     def step(self, state: State, action: jax.Array) -> State:
         """One control step; with ``auto_reset`` a finished episode restarts in a new maze."""
         next_state = self.step_no_reset(state, action)
-        if not self.config.auto_reset:
-            return next_state
+        return self.auto_reset(next_state) if self.config.auto_reset else next_state
+
+    def auto_reset(self, next_state: State) -> State:
+        """``next_state`` (from `step_no_reset`), or a fresh episode in a new maze where it is done;
+        its reward, done and metrics stay those of the step that ended."""
         rng, key = jax.random.split(next_state.info["rng"])
         fresh = self.reset_with_weights(key, next_state.info["maze_weights"])
         done = next_state.done > 0

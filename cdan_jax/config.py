@@ -120,7 +120,9 @@ class EnvConfig:
     samples_per_cell: int = _field(9, "distance-field samples per cell side (odd, >= 3: a cell centre is a sample)")
     wall_mode: str = _field("nearest", "wall collision layout: nearest (fast), union, none (no walls)")
     slots_per_sphere: int = _field(2, '"nearest": wall slots of each colliding sphere (M)')
-    foot_slots: int = _field(0, '"nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M')
+    foot_slots: int = _field(0, '"nearest": slots of each foot (0 = slots_per_sphere); the torso keeps M. '
+                                '1 is faster but lets a foot into a wall it meets beside another one '
+                                '(logged as env/missed_contact, env/missed_depth_max)')
     # 1 is cheaper: one constraint row per contact instead of four
     wall_condim: int = _field(3, "sphere-wall contacts: 3 with friction (the ant's), 1 frictionless")
     wall_collider: str = _field("mjx", "sphere-wall contacts: mjx (MJX's general sphere-convex) | analytic "

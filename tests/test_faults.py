@@ -125,6 +125,7 @@ def test_resuming_a_finished_run_trains_nothing(args, full, tmp_path):
     run = tmp_path / "finished"
     shutil.copytree(full, run)
     before = (run / "results.json").read_bytes(), (run / "metrics.jsonl").read_bytes()
+    files = sorted(p.name for p in run.iterdir())
     saved = json.loads((run / "config.json").read_text())
     # a resume may change how the run executes (config.RESUME_MAY_CHANGE), and the run takes it
     r = _run(args[:2] + ["--resume", str(run), "--stall-timeout-s", "0"])
@@ -133,6 +134,7 @@ def test_resuming_a_finished_run_trains_nothing(args, full, tmp_path):
     assert "compiling the training step" not in r.stdout
     assert ((run / "results.json").read_bytes(), (run / "metrics.jsonl").read_bytes()) == before
     assert json.loads((run / "config.json").read_text()) == dict(saved, stall_timeout_s=0.0, run_dir=str(run))
+    assert sorted(p.name for p in run.iterdir()) == files  # no second TensorBoard events file
 
 
 def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, full, tmp_path):

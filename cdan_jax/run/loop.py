@@ -260,7 +260,7 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
     if state is None:
         state = trainer.init()
     tb = None
-    if main_process:
+    if main_process and progress["stage"] < trainer.num_stages:  # a finished run writes no new events file
         try:
             from tensorboardX import SummaryWriter
 

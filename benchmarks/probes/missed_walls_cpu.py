@@ -4,7 +4,7 @@ The seven-maze env with one slot per foot, frictionless walls and the analytic c
 layout `gpu_walls.sh` times), N envs spread over the mazes, uniform random actions in [-1, 1],
 the env's own auto-reset. After every control step it finds each sphere that overlaps a wall box
 of its maze that none of its own slots held (as `ContinualAntMaze.missed_contacts`, from the
-slots filled at the step's start), and records for it: the 3-D depth (radius minus the signed
+slots filled at the step's start: `ContinualAntMaze.unheld_overlaps`), and records for it: the 3-D depth (radius minus the signed
 distance from its centre to the box), whether its centre is inside the box, whether it is over the
 box's top (centre higher than the top), the torso's height, and whether the step ended the
 episode by a fall. It prints and writes (``--out``) the counts, the depth distribution and the
@@ -32,7 +32,7 @@ import numpy as np
 from benchmarks._common import environment_stamp
 from cdan_jax.config import EnvConfig
 from cdan_jax.env import mazes as mazes_lib
-from cdan_jax.env.cam import ContinualAntMaze, _point_box_signed_distance
+from cdan_jax.env.cam import ContinualAntMaze
 
 
 def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
@@ -41,23 +41,14 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
     [T, N], the fell flag [T, N] and the env's own `wall/missed_contact` [T, N] (a cross-check)."""
     maze_of_env = jnp.arange(num_envs) % env.num_mazes
     sphere_ids = jnp.asarray(env.scene.sphere_geom_ids)
-    slot_ids = jnp.asarray(env.scene.slot_geom_ids)
-    owner = np.asarray(env._slot_owner)
-    owns = jnp.asarray(owner[None, :] == np.arange(len(env.scene.sphere_geom_ids))[:, None])  # [5, n_slots]
-    radius = jnp.asarray(env.mj_model.geom_size[env.scene.sphere_geom_ids, 0], jnp.float32)[:, None]
-    t = env.tables
+    radius = jnp.asarray(env.mj_model.geom_size[env.scene.sphere_geom_ids, 0], jnp.float32)
+    box_top = jnp.asarray(env.tables.box_centre)[..., 2] + jnp.asarray(env.tables.box_half)[..., 2]  # [M, K]
 
-    def misses(model, data, maze):  # one env: [5] depth, height over the top, inside
-        centre, half = jnp.asarray(t.box_centre)[maze], jnp.asarray(t.box_half)[maze]
-        sd = _point_box_signed_distance(data.geom_xpos[sphere_ids], centre, half)  # [5, K]
-        slot_c, slot_h = model.geom_pos[slot_ids], model.geom_size[slot_ids]
-        fills = jnp.all(slot_c[:, None] == centre[None], -1) & jnp.all(slot_h[:, None] == half[None], -1)
-        held = jnp.any(owns[:, :, None] & fills[None], axis=1)  # [5, K]
-        depth = jnp.where((radius - sd > 0) & ~held & jnp.asarray(t.box_valid)[maze][None], radius - sd, 0.0)
-        k = jnp.argmax(depth, axis=1)  # [5] the deepest unheld box of each sphere
-        z = data.geom_xpos[sphere_ids, 2]
-        over = z - (centre[k, 2] + half[k, 2])
-        return jnp.max(depth, axis=1), over, sd[jnp.arange(len(k)), k] < 0
+    def misses(model, data, maze):  # one env: [5] depth, height over that box's top, centre inside it
+        d = env.unheld_overlaps(model, data, maze)  # [5, K]
+        k = jnp.argmax(d, axis=1)  # [5] the deepest unheld box of each sphere
+        depth = jnp.max(d, axis=1)
+        return depth, data.geom_xpos[sphere_ids, 2] - box_top[maze][k], depth > radius
 
     def one_step(state, key):
         a = jax.random.uniform(key, (num_envs, env.action_size), minval=-1.0, maxval=1.0)

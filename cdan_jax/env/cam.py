@@ -434,6 +434,13 @@ class ContinualAntMaze(Env):
         and lets a sphere in by a centimetre or two, so a shallow miss can be one that a held slot
         would not have changed, and a flush seam between two boxes counts as well.
         """
+        depth = self.unheld_overlaps(model, data, maze_index)  # [5, K]
+        return jnp.sum(jnp.any(depth > 0, axis=1)).astype(jnp.float32), jnp.max(depth).astype(jnp.float32)
+
+    def unheld_overlaps(self, model: mjx.Model, data: mjx.Data, maze_index: jax.Array) -> jax.Array:
+        """[5, K]: how deep each sphere overlaps each wall box of its maze that none of its own
+        slots in ``model`` holds (metres, as in `missed_contacts`), 0 where it does not or a slot
+        holds the box. K is the padded box count; padding boxes give 0."""
         centre, half = self._box_centre[maze_index], self._box_half[maze_index]  # [K, 3]
         sphere = data.geom_xpos[self._sphere_ids]  # [5, 3]
         r = self._sphere_radius[:, None]  # [5, 1]
@@ -444,9 +451,7 @@ class ContinualAntMaze(Env):
         fills = jnp.all(slot_c[:, None] == centre[None], -1) & jnp.all(slot_h[:, None] == half[None], -1)
         owns = jnp.asarray(self._slot_owner[None, :] == np.arange(len(self._sphere_ids))[:, None])  # [5, n_slots]
         held = jnp.any(owns[:, :, None] & fills[None], axis=1)  # [5, K]
-        missed = overlap & ~held
-        return (jnp.sum(jnp.any(missed, axis=1)).astype(jnp.float32),
-                jnp.max(jnp.where(missed, depth, 0.0)).astype(jnp.float32))
+        return jnp.where(overlap & ~held, depth, 0.0)
 
     def _nearest_uneven(self, data, centre, half, box_valid):
         """"nearest" slots when the spheres own different numbers of slots (foot_slots != M)."""

@@ -115,16 +115,21 @@ def _inner_corner(env, radius: float) -> tuple[int, np.ndarray, dict[int, np.nda
     raise AssertionError("no inner corner in the test mazes")
 
 
+def _foot_placer(h: CamHarness, maze: int):
+    """``at(xyz)``: the physics state of one env in ``maze`` standing at its start, with its left
+    foot's sphere moved to ``xyz``."""
+    s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
+    data = jax.tree.map(lambda x: x[0], s.pipeline_state)
+    foot = int(h.env.scene.sphere_geom_ids[1])
+    return lambda xyz: data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.asarray(xyz, jnp.float32)))
+
+
 def _missed_with_foot_at(h: CamHarness, maze: int, xy: np.ndarray) -> tuple[float, float]:
     """`missed_contacts` (spheres, depth) for one env in ``maze`` standing at its start, its left
     foot moved to x-y ``xy`` (10 cm up) before the slots are filled."""
-    env = h.env
-    s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
-    data = jax.tree.map(lambda x: x[0], s.pipeline_state)
-    foot = int(env.scene.sphere_geom_ids[1])
-    data = data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.array([xy[0], xy[1], 0.1], jnp.float32)))
-    model, _ = env.model_for(jnp.int32(maze), data)
-    return tuple(float(x) for x in env.missed_contacts(model, data, jnp.int32(maze)))
+    data = _foot_placer(h, maze)([xy[0], xy[1], 0.1])
+    model, _ = h.env.model_for(jnp.int32(maze), data)
+    return tuple(float(x) for x in h.env.missed_contacts(model, data, jnp.int32(maze)))
 
 
 def test_missed_contact_at_an_inner_corner(cam, cam_cheap_walls):
@@ -165,10 +170,7 @@ def test_missed_depth_is_three_dimensional(cam_cheap_walls):
     h, env = cam_cheap_walls, cam_cheap_walls.env
     radius = float(env.mj_model.geom_size[env.scene.sphere_geom_ids[1], 0])
     maze, corner, gaps = _inner_corner(env, radius)
-    s = h.reset(h.standing_qpos(h.start_xy[maze]), maze=np.full(B, maze))
-    data = jax.tree.map(lambda x: x[0], s.pipeline_state)
-    foot = int(env.scene.sphere_geom_ids[1])
-    at = lambda xyz: data.replace(geom_xpos=data.geom_xpos.at[foot].set(jnp.asarray(xyz, jnp.float32)))
+    at = _foot_placer(h, maze)
     model, _ = env.model_for(jnp.int32(maze), at([corner[0], corner[1], 0.1]))  # slots filled in the corner
     c = np.asarray(env.tables.box_centre[maze])[np.asarray(env.tables.box_valid[maze])]
     slots = np.asarray(model.geom_pos)[np.asarray(env.scene.slot_geom_ids)[env._slot_owner == 1]]  # the foot's own

@@ -16,6 +16,15 @@
 #     mix      baseline, everything normalised, --task-distribution mix (the new maze half of each stage)
 #     mixraw   baseline, raw context and x-y, --task-distribution mix
 #     descmixraw  de+sc, raw context and x-y, --task-distribution mix
+#   issue 10's points one at a time: descraw with one CDAN choice set to its other variant
+#     descactor    --state-head actor (the paper's wording: the head on the actor's trunk)
+#     descl1sum    --state-loss-reduction sum (the paper's eq. 4: the L1 summed over dimensions)
+#     descadamsep  --aux-optimizer separate (DE / SC steps with their own Adam)
+#     descdiscold  --disc-input pred --disc-loss window (the discriminator on predicted windows,
+#                  window-mean logits)
+#     descclip5    --disc-loss-clip 5 (the authors' per-example clip of the cross entropy)
+#     descscsoft   --sc-loss soft_label --sc-replace beaten (the paper's eq. 5)
+#     descctx0     --context-random-size 0 (the authors' context: the one-hot maze part alone)
 # SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
 # runs it at toy size on a CPU. OUT_DIR/runs.tgz (the run directories without checkpoints, eval
 # files or events) is rewritten every 20 s, so a call cut off by its time limit still returns them.
@@ -49,7 +58,15 @@ for row in ${rows//,/ }; do
     mix) args="$common $norm $mix" ;;
     mixraw) args="$common $raw $mix" ;;
     descmixraw) args="--algo de+sc $common $raw $mix" ;;
-    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
+    descactor) args="--algo de+sc $common $raw --state-head actor" ;;
+    descl1sum) args="--algo de+sc $common $raw --state-loss-reduction sum" ;;
+    descadamsep) args="--algo de+sc $common $raw --aux-optimizer separate" ;;
+    descdiscold) args="--algo de+sc $common $raw --disc-input pred --disc-loss window" ;;
+    descclip5) args="--algo de+sc $common $raw --disc-loss-clip 5" ;;
+    descscsoft) args="--algo de+sc $common $raw --sc-loss soft_label --sc-replace beaten" ;;
+    descctx0) args="--algo de+sc $common $raw --context-random-size 0" ;;
+    *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw," \
+            "descactor, descl1sum, descadamsep, descdiscold, descclip5, descscsoft, descctx0)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
-import platform
 import re
-import shlex
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -15,10 +11,11 @@ from typing import NamedTuple
 
 import jax
 
+# the stamp every result JSON carries (device, versions, XLA flags, commit, command) has one source
+from cdan_jax.provenance import PACKAGES, environment_stamp  # noqa: F401 (re-exported)
 from cdan_jax.runfiles import write_text_atomic
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
-PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy")
 
 
 def cpu_probe_args(doc: str, argv=None, num_envs: int = 64):
@@ -133,26 +130,6 @@ def two_maze_curriculum() -> Path:
     path = Path(tempfile.mkdtemp()) / "two.curriculum"
     path.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
     return path
-
-
-def environment_stamp() -> dict:
-    """Device name, package versions and the exact command, for every result file."""
-    versions = {}
-    for p in PACKAGES:
-        try:
-            versions[p] = importlib.metadata.version(p)
-        except importlib.metadata.PackageNotFoundError:
-            versions[p] = None
-    dev = jax.devices()[0]
-    return {
-        "device": getattr(dev, "device_kind", str(dev)),
-        "platform": dev.platform,
-        "device_count": jax.device_count(),
-        "python": platform.python_version(),
-        "versions": versions,
-        "command": " ".join(shlex.quote(a) for a in ["python"] + sys.argv),
-        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }
 
 
 def timed(fn, *args, repeats: int = 3):

@@ -45,6 +45,22 @@ def save_npz_atomic(path: Path, **arrays) -> None:
     os.replace(tmp, path)
 
 
+# One line of JSON per process that trained in the run directory (its first start, then each resume):
+# the device, versions, XLA flags, commit and command (`cdan_jax.provenance.environment_stamp`).
+ENVIRONMENT_FILE = "environment.jsonl"
+
+
+def append_environment(run_dir: Path, start: str) -> dict:
+    """Appends this process's stamp, with ``start`` ("fresh" or "resume"), to run_dir/environment.jsonl
+    and returns it. A line, appended: a kill mid-write costs at most this line, never an earlier one."""
+    from cdan_jax.provenance import environment_stamp
+
+    stamp = {"start": start, **environment_stamp()}
+    with open(Path(run_dir) / ENVIRONMENT_FILE, "a") as fh:
+        fh.write(json.dumps(stamp) + "\n")
+    return stamp
+
+
 # One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
 # it gzipped (METRICS_FILE + ".gz", a tenth of the size: the working tree a GPU call sends is capped),
 # and every reader takes either.

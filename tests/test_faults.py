@@ -119,6 +119,11 @@ def test_uninterrupted_run_writes_every_output(full):
     assert np.isnan(rows[0]["maze/corner1/progress_per_step"]) and np.isfinite(rows[-1]["maze/corner1/progress_per_step"])
     with np.load(full / "eval" / "diversity.npz") as d:  # [seeds, contexts, episodes, T_rec, 2]
         assert d["trajectories"].shape[:3] == (1, 2, 2) and np.isfinite(d["trajectories"]).all()
+    # where it ran: one line for the one process, with what decides a GPU run's repeatability
+    (env,) = [json.loads(x) for x in (full / "environment.jsonl").read_text().splitlines()]
+    assert env["start"] == "fresh" and env["platform"] == "cpu" and env["versions"]["jax"] == jax.__version__
+    assert "--xla_cpu_enable_concurrency_optimized_scheduler" in env["xla_flags"]  # set by importing cdan_jax
+    assert "train.py" in env["command"] and "--seeds 3" in env["command"]
 
 
 def test_resuming_a_finished_run_trains_nothing(args, full, tmp_path):
@@ -135,6 +140,8 @@ def test_resuming_a_finished_run_trains_nothing(args, full, tmp_path):
     assert ((run / "results.json").read_bytes(), (run / "metrics.jsonl").read_bytes()) == before
     assert json.loads((run / "config.json").read_text()) == dict(saved, stall_timeout_s=0.0, run_dir=str(run))
     assert sorted(p.name for p in run.iterdir()) == files  # no second TensorBoard events file
+    starts = [json.loads(x)["start"] for x in (run / "environment.jsonl").read_text().splitlines()]
+    assert starts == ["fresh", "resume"]  # the resume's line appended, the first run's kept
 
 
 def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, full, tmp_path):

@@ -293,3 +293,33 @@ def test_results_forgetting_per_maze_per_seed(tmp_path):
 def test_maze_curve_names_number_a_repeated_maze_by_its_stage():
     assert maze_curve_names(["line", "corner1", "maze2"]) == ["line", "corner1", "maze2"]
     assert maze_curve_names(["line", "corner1", "line"]) == ["line_1", "corner1", "line_3"]
+
+
+def test_environment_lines_append_and_git_commit(tmp_path):
+    """environment.jsonl gains one whole line per start and keeps the earlier ones; the commit is
+    read from a checkout and is None outside one."""
+    import shutil
+    import subprocess
+
+    from cdan_jax.provenance import git_commit
+    from cdan_jax.runfiles import ENVIRONMENT_FILE, append_environment
+
+    first = append_environment(tmp_path, "fresh")
+    append_environment(tmp_path, "resume")
+    lines = [json.loads(x) for x in (tmp_path / ENVIRONMENT_FILE).read_text().splitlines()]
+    assert [x["start"] for x in lines] == ["fresh", "resume"] and lines[0] == first
+    assert set(first) >= {"device", "platform", "versions", "xla_flags", "git_commit", "command", "time_utc"}
+    assert git_commit(tmp_path) is None  # not a checkout
+    if shutil.which("git") is None:
+        pytest.skip("no git here")
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(repo)]
+    subprocess.run(git + ["init", "-q"], check=True)
+    (repo / "a.txt").write_text("1\n")
+    subprocess.run(git + ["add", "a.txt"], check=True)
+    subprocess.run(git + ["commit", "-q", "-m", "a"], check=True)
+    head = subprocess.run(git + ["rev-parse", "HEAD"], check=True, capture_output=True, text=True).stdout.strip()
+    assert git_commit(repo) == git_commit(repo / "a.txt") == head and len(head) == 40
+    (repo / "a.txt").write_text("2\n")  # a tracked file changed: the run is not that commit
+    assert git_commit(repo) == head + "+dirty"

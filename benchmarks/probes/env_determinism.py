@@ -7,7 +7,7 @@ mazes) for T control steps with random actions drawn from one key, twice in one 
 the same compiled program and inputs, and reports whether the two final states are identical and
 how far apart they are (qpos, qvel, the summed reward). Run it once plainly and once with
 ``XLA_FLAGS=--xla_gpu_deterministic_ops=true`` to see whether XLA's deterministic mode removes a
-difference; the JSON records the flags it ran under.
+difference; the JSON records the flags it ran under (`xla_flags`, from the shared stamp).
 
     python benchmarks/probes/env_determinism.py --envs 4096 --steps 200 --out /tmp/det.json
 """
@@ -19,7 +19,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 import argparse
 import json
-import os
 import time
 
 import jax
@@ -83,8 +82,7 @@ def main(argv=None):
     second = jax.device_get(rollout(key))
     t2 = time.perf_counter()
     res = {
-        **environment_stamp(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        **environment_stamp(),  # its "xla_flags" says which of the two runs this is
         "envs": args.envs, "steps": args.steps, "seed": args.seed,
         "first_call_s": round(t1 - t0, 1), "second_call_s": round(t2 - t1, 1),
         "same_program_same_inputs": compare(first, second),

@@ -235,6 +235,9 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
         held.append(lock_run_dir(run_dir))  # before anything in it is written or cut back
         # replaced whole: a kill in a resume's rewrite must not leave the directory without its config
         runfiles.write_text_atomic(run_dir / "config.json", config.to_json() + "\n")
+        # where this process runs: a resume may land on another card, versions or XLA flags, and on a
+        # GPU the flags decide whether the run is bit-repeatable (benchmarks/results/determinism/)
+        runfiles.append_environment(run_dir, "resume" if resume else "fresh")
     ckpt = Checkpoints(run_dir / "checkpoints")
 
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}

@@ -19,10 +19,13 @@ from typing import Sequence
 
 import numpy as np
 
+from cdan_jax.provenance import environment_stamp
+
 __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS",
            "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
            "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "nsd_matrix_markdown",
-           "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic"]
+           "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic", "ENVIRONMENT_FILE",
+           "append_environment"]
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -53,8 +56,6 @@ ENVIRONMENT_FILE = "environment.jsonl"
 def append_environment(run_dir: Path, start: str) -> dict:
     """Appends this process's stamp, with ``start`` ("fresh" or "resume"), to run_dir/environment.jsonl
     and returns it. A line, appended: a kill mid-write costs at most this line, never an earlier one."""
-    from cdan_jax.provenance import environment_stamp
-
     stamp = {"start": start, **environment_stamp()}
     with open(Path(run_dir) / ENVIRONMENT_FILE, "a") as fh:
         fh.write(json.dumps(stamp) + "\n")

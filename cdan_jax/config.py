@@ -27,6 +27,7 @@ from typing import Any
 ALGOS = ("baseline", "de", "sc", "de+sc")
 TASK_DISTRIBUTIONS = ("current", "seen", "mix")
 WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/env/scene.py
+WALL_CONDIMS = (1, 3, 4, 6)  # the contact dimensionalities MuJoCo allows (scene.build checks them too)
 MEMORY_EVICTIONS = ("random", "ring")  # see cdan_jax/algo/buffer.py
 # --desired-kl's rule (legged_gym / rsl_rl PPO): the rate's step factor and bounds (trainer.adaptive_learning_rate)
 ADAPTIVE_LR_FACTOR = 1.5
@@ -37,7 +38,7 @@ CHOICES: dict[str, tuple[str | int, ...]] = {
     "task_distribution": TASK_DISTRIBUTIONS,
     "wall_mode": WALL_MODES,
     "wall_collider": ("mjx", "analytic"),
-    "wall_condim": (1, 3, 4, 6),
+    "wall_condim": WALL_CONDIMS,
     "activation": ("tanh", "relu", "swish", "elu"),
     "state_head": ("critic", "separate", "actor"),
     "state_loss_reduction": ("mean", "sum"),

@@ -44,7 +44,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from cdan_jax.config import WALL_MODES, PhysicsConfig
+from cdan_jax.config import WALL_CONDIMS, WALL_MODES, PhysicsConfig
 
 # The wall-touching spheres of brax's ant.xml, in slot order.
 WALL_SPHERES = (
@@ -108,7 +108,7 @@ def build_scene(
         own setting; 1: frictionless walls, one constraint row per contact instead of four).
         Not 3 sets the slots' priority so their condim wins over the spheres' 3.
     """
-    if wall_condim not in (1, 3, 4, 6):
+    if wall_condim not in WALL_CONDIMS:
         raise ValueError(f"wall_condim must be 1, 3, 4 or 6, got {wall_condim}")
     if wall_mode not in WALL_MODES:
         raise ValueError(f"wall_mode must be one of {WALL_MODES}, got {wall_mode!r}")

@@ -9,6 +9,9 @@
 # still returns each run's metrics.jsonl and results.json as written so far.
 set -u
 out=$1; seeds=$2; tmo=$3; shift 3
+# A persistent compile cache: a call repeated on a warm machine (after a take-back, say) skips the
+# compiles, which took 44-118 s per program on an H200. Results are unchanged: the same executable.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/cdan_jax_compile_cache}
 mkdir -p "$out"
 cur=$(mktemp -d)/two.curriculum
 printf '%s\n' "$PWD/mazes/line.maze" "$PWD/mazes/corner1.maze" > "$cur"

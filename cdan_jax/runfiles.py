@@ -11,6 +11,7 @@ Stages count from 1, as everywhere a user sees them.
 from __future__ import annotations
 
 import gzip
+import lzma
 import json
 import math
 import os
@@ -63,33 +64,36 @@ def append_environment(run_dir: Path, start: str) -> dict:
 
 
 # One line of JSON per training iteration. A run directory committed under benchmarks/results/ keeps
-# it gzipped (METRICS_FILE + ".gz", a tenth of the size: the working tree a GPU call sends is capped),
-# and every reader takes either.
+# it compressed (METRICS_FILE + ".xz", about a fourteenth of the size; ".gz", a tenth, in older
+# commits: the working tree a GPU call sends is capped), and every reader takes any of the three.
 METRICS_FILE = "metrics.jsonl"
+_METRICS_NAMES = (METRICS_FILE, METRICS_FILE + ".xz", METRICS_FILE + ".gz")  # the order metrics_path tries
 
 
 def metrics_path(run_dir: Path) -> Path | None:
-    """run_dir/metrics.jsonl, else run_dir/metrics.jsonl.gz, else None."""
-    for name in (METRICS_FILE, METRICS_FILE + ".gz"):
+    """run_dir/metrics.jsonl, else run_dir/metrics.jsonl.xz, else run_dir/metrics.jsonl.gz, else None."""
+    for name in _METRICS_NAMES:
         if (Path(run_dir) / name).is_file():
             return Path(run_dir) / name
     return None
 
 
 def read_metrics_text(run_dir: Path) -> str | None:
-    """The text of run_dir's metrics file (plain or gzipped; see metrics_path), None without one. A
-    gzip stream a kill cut short gives what it holds up to the cut."""
+    """The text of run_dir's metrics file (plain, xz or gzip; see metrics_path), None without one.
+    A compressed stream a kill cut short gives what it holds up to the cut."""
     path = metrics_path(run_dir)
     if path is None:
         return None
-    if path.suffix != ".gz":
+    if path.suffix not in (".gz", ".xz"):
         return path.read_text()
+    opener, broken = ((gzip.open, (EOFError, gzip.BadGzipFile)) if path.suffix == ".gz"
+                      else (lzma.open, (EOFError, lzma.LZMAError)))
     out = []
-    with gzip.open(path, "rt") as fh:
+    with opener(path, "rt") as fh:
         try:
             for line in fh:
                 out.append(line)
-        except (EOFError, gzip.BadGzipFile):
+        except broken:
             pass
     return "".join(out)
 

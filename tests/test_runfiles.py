@@ -4,6 +4,7 @@ on hand-made numbers; and the Table 1 writer that uses both."""
 from __future__ import annotations
 
 import gzip
+import lzma
 import json
 import math
 
@@ -182,25 +183,34 @@ def test_results_md_rebuilds_from_results_json(tmp_path):
     assert (tmp_path / "results.md").read_text() == text == md + "\n" + ZERO_SHOT_NOTE + "\n"
 
 
-def test_metrics_file_plain_or_gzipped(tmp_path):
-    """A committed run keeps metrics.jsonl gzipped: the readers get the same text, the plain file
-    first where both exist, and a gzip stream cut short gives the lines before the cut."""
+@pytest.mark.parametrize("suffix, compress", [(".gz", gzip.compress), (".xz", lzma.compress)])
+def test_metrics_file_plain_or_compressed(tmp_path, suffix, compress):
+    """A committed run keeps metrics.jsonl compressed (xz; gzip in older commits): the readers get
+    the same text, the plain file first where both exist, and a stream cut short gives the lines
+    before the cut."""
     text = "".join(json.dumps({"iteration": i, "x": i * 0.5}) + "\n" for i in range(2000))
-    plain, gz = tmp_path / "plain", tmp_path / "gz"
-    plain.mkdir(), gz.mkdir()
+    plain, packed = tmp_path / "plain", tmp_path / "packed"
+    plain.mkdir(), packed.mkdir()
     (plain / "metrics.jsonl").write_text(text)
-    (gz / "metrics.jsonl.gz").write_bytes(gzip.compress(text.encode()))
-    assert read_metrics_text(plain) == read_metrics_text(gz) == text
-    assert metrics_path(gz).name == "metrics.jsonl.gz"
+    (packed / f"metrics.jsonl{suffix}").write_bytes(compress(text.encode()))
+    assert read_metrics_text(plain) == read_metrics_text(packed) == text
+    assert metrics_path(packed).name == f"metrics.jsonl{suffix}"
     assert read_metrics_text(tmp_path) is None and metrics_path(tmp_path) is None
-    (gz / "metrics.jsonl").write_text("plain wins\n")
-    assert read_metrics_text(gz) == "plain wins\n"
+    (packed / "metrics.jsonl").write_text("plain wins\n")
+    assert read_metrics_text(packed) == "plain wins\n"
     cut = tmp_path / "cut"
     cut.mkdir()
-    blob = gzip.compress(text.encode())
-    (cut / "metrics.jsonl.gz").write_bytes(blob[: len(blob) // 2])
+    blob = compress(text.encode())
+    (cut / f"metrics.jsonl{suffix}").write_bytes(blob[: len(blob) // 2])
     got = read_metrics_text(cut)
     assert 0 < len(got) < len(text) and text.startswith(got)
+
+
+def test_metrics_xz_wins_over_gz(tmp_path):
+    """A run directory converted from .gz to .xz that kept both reads the .xz."""
+    (tmp_path / "metrics.jsonl.gz").write_bytes(gzip.compress(b"old\n"))
+    (tmp_path / "metrics.jsonl.xz").write_bytes(lzma.compress(b"new\n"))
+    assert read_metrics_text(tmp_path) == "new\n"
 
 
 def test_parse_metrics_rows_skips_and_counts_unreadable_lines():

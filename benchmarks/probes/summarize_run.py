@@ -23,7 +23,7 @@ from cdan_jax.runfiles import parse_metrics_rows, read_metrics_text
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
-    """metrics.jsonl's (or metrics.jsonl.gz's) readable rows ([] without the file); a line a kill
+    """metrics.jsonl's (or metrics.jsonl.xz's, .gz's) readable rows ([] without the file); a line a kill
     cut short is skipped, as the report skips it."""
     return parse_metrics_rows(read_metrics_text(run_dir) or "")[0]
 

@@ -11,8 +11,8 @@ Stages count from 1, as everywhere a user sees them.
 from __future__ import annotations
 
 import gzip
-import lzma
 import json
+import lzma
 import math
 import os
 from pathlib import Path

@@ -4,8 +4,8 @@ on hand-made numbers; and the Table 1 writer that uses both."""
 from __future__ import annotations
 
 import gzip
-import lzma
 import json
+import lzma
 import math
 
 import numpy as np

@@ -67,7 +67,10 @@ def append_environment(run_dir: Path, start: str) -> dict:
 # it compressed (METRICS_FILE + ".xz", about a fourteenth of the size; ".gz", a tenth, in older
 # commits: the working tree a GPU call sends is capped), and every reader takes any of the three.
 METRICS_FILE = "metrics.jsonl"
-_METRICS_NAMES = (METRICS_FILE, METRICS_FILE + ".xz", METRICS_FILE + ".gz")  # the order metrics_path tries
+# each compressed format: its opener, and the errors a stream cut short raises (the order metrics_path tries)
+_METRICS_OPENERS = {".xz": (lzma.open, (EOFError, lzma.LZMAError)),
+                    ".gz": (gzip.open, (EOFError, gzip.BadGzipFile))}
+_METRICS_NAMES = (METRICS_FILE, *(METRICS_FILE + suffix for suffix in _METRICS_OPENERS))
 
 
 def metrics_path(run_dir: Path) -> Path | None:
@@ -84,10 +87,9 @@ def read_metrics_text(run_dir: Path) -> str | None:
     path = metrics_path(run_dir)
     if path is None:
         return None
-    if path.suffix not in (".gz", ".xz"):
+    if path.suffix not in _METRICS_OPENERS:
         return path.read_text()
-    opener, broken = ((gzip.open, (EOFError, gzip.BadGzipFile)) if path.suffix == ".gz"
-                      else (lzma.open, (EOFError, lzma.LZMAError)))
+    opener, broken = _METRICS_OPENERS[path.suffix]
     out = []
     with opener(path, "rt") as fh:
         try:

@@ -27,12 +27,11 @@ python - "$out" <<'EOF'
 import json, sys
 from pathlib import Path
 from benchmarks._common import environment_stamp
+from benchmarks.probes.summarize_run import read_metrics
 from cdan_jax.runfiles import TIMING_KEYS
 out = Path(sys.argv[1])
 def rows(i):
-    p = Path(f"/tmp/train_det/run{i}/metrics.jsonl")
-    rs = [json.loads(x) for x in p.read_text().splitlines()] if p.exists() else []
-    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rs]
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in read_metrics(Path(f"/tmp/train_det/run{i}"))]
 a, b = rows(1), rows(2)
 differ = sorted({k for ra, rb in zip(a, b) for k in ra if json.dumps(ra.get(k)) != json.dumps(rb.get(k))})
 res = {**environment_stamp(), "iterations": [len(a), len(b)],

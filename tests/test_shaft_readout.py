@@ -108,6 +108,26 @@ def test_zero_shot_of_a_row_cut_after_two_stages(tmp_path):
     assert set(r["own_stage"]) == {"line", "maze1"}
 
 
+def test_rows_over_different_stage_counts_are_refused_unless_cut_to_the_same(rows, tmp_path):
+    """A row killed in stage 3 against rows that finished: `compare` refuses, and `stages=2` reads
+    every row's stage 2 as its final one."""
+    prog = {(1, "line"): [0.1], (2, "maze1"): [0.2], (3, "maze2"): [0.3]}
+    cut = _run_dir(tmp_path / "cut", [100, 101], [np.asarray(_nsd(0.0))[0, :2].tolist(),
+                                                   np.asarray(_nsd(0.1))[0, :2].tolist()], prog)
+    with pytest.raises(ValueError, match="different numbers of stages"):
+        compare({"cut": read_row([cut], k=1), **rows})
+    two = {"cut": read_row([cut], k=1, stages=2), "new": read_row([tmp_path / "c"], k=1, stages=2)}
+    d = compare(two)["new - cut"]
+    # after stage 2 (0.2 + o, 0.3, 0.05 + o): new's offsets 0.02, 0.14 against cut's 0.0, 0.1, in %
+    assert d["final_average"]["per_seed"] == pytest.approx([100 * 0.04 / 3, 100 * 0.08 / 3], abs=1e-3)
+    assert d["final/maze2"]["per_seed"] == pytest.approx([2.0, 4.0])
+    assert "own_stage/maze2" not in d
+    assert math.isnan(two["new"]["stage_end_progress"][0]["maze2"])  # stage 3 is not read
+    assert two["new"]["stage_end_progress"][0]["maze1"] == pytest.approx(0.8)  # the fixture's last stage-2 value
+    with pytest.raises(ValueError, match="fewer than --stages 3"):
+        read_row([cut], k=1, stages=3)
+
+
 def test_a_run_without_results_is_named(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no results.json"):

@@ -2,7 +2,7 @@
 maze's training progress at the start of its own stage, per row, with paired differences by seed.
 
     python benchmarks/probes/shaft_readout.py raw=RUN_DIR[,RUN_DIR...] ref=RUN_DIR[,...] \
-        [--start-iterations 5] [--out readout.json]
+        [--start-iterations 5] [--stages N] [--out readout.json]
 
 A row may span several run directories (seeds run in separate calls); their seeds are concatenated
 and must not repeat. Differences are `row - first row`, paired by seed, over the seeds both rows have,
@@ -14,6 +14,10 @@ Read-outs, all in % NSD except the progress ones:
 - `zero_shot[maze]`: maze j's NSD after stage j-1, before it was ever trained (from stage 2 on).
 - `own_stage[maze]`: maze j's NSD after its own stage j (the diagonal).
 - `final_average`: the average over mazes after the last stage.
+
+Rows compared must have evaluated the same number of stages, or "final" would pair one row's stage 2
+with another's stage 3. `--stages N` reads every row over its first N stages (a row cut short in
+stage 3 against rows that finished, at N = 2); a row with fewer than N is refused.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
@@ -50,8 +54,9 @@ def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, di
     return start, end
 
 
-def read_row(run_dirs: list[Path], k: int) -> dict:
-    """One row's read-outs over its run directories (seeds concatenated)."""
+def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
+    """One row's read-outs over its run directories (seeds concatenated), over the first `stages`
+    stages (None: all that every directory evaluated)."""
     seeds, nsd, mazes = [], [], None
     start, end = [], []
     for rd in run_dirs:
@@ -62,12 +67,22 @@ def read_row(run_dirs: list[Path], k: int) -> dict:
             raise ValueError(f"{rd}: mazes {res['mazes']} differ from {mazes}")
         mazes = res["mazes"]
         seeds += list(res["seeds"])
-        nsd.append(100 * np.asarray(res["nsd_matrix_per_seed"], np.float64))  # [S, stages, mazes]
+        m = 100 * np.asarray(res["nsd_matrix_per_seed"], np.float64)  # [S, stages, mazes]
+        if stages is not None:
+            if m.shape[1] < stages:
+                raise ValueError(f"{rd}: {m.shape[1]} stage(s) evaluated, fewer than --stages {stages}")
+            m = m[:, :stages]
+        nsd.append(m)
         s, e = stage_progress(read_metrics(rd), mazes, k)
+        for maze in mazes[stages or len(mazes):]:  # a stage past --stages may be cut short: not read
+            s[maze] = e[maze] = float("nan")
         start.append(s)
         end.append(e)
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds repeat across {run_dirs}: {seeds}")
+    if len({x.shape[1] for x in nsd}) > 1:
+        raise ValueError(f"{run_dirs}: the directories evaluated {[x.shape[1] for x in nsd]} stages; "
+                         "pass --stages to read them over the same ones")
     m = np.concatenate(nsd)  # [S, stages, mazes]
     per_seed = [continual_metrics(ms) for ms in m]  # Table 1's own final average and zero-shot row
     zero_shot = np.stack([c["zero_shot"] for c in per_seed])  # [S, mazes], NaN where undefined
@@ -108,6 +123,10 @@ def compare(rows: dict, all_pairs: bool = False) -> dict:
     the final average, each maze's final NSD, each maze's zero-shot NSD and its NSD after its own
     stage. Keys are ``"later - earlier"``."""
     names = list(rows)
+    n_stages = {n: len(r["nsd_per_seed"][0]) for n, r in rows.items()}
+    if len(set(n_stages.values())) > 1:
+        raise ValueError(f"rows evaluated different numbers of stages {n_stages}; pass --stages N "
+                         "to compare them over the first N")
     pairs = [(n, m) for j, n in enumerate(names) for m in (names[:j] if all_pairs else names[:1]) if n != m]
     out = {}
     for name, ref_name in pairs:
@@ -145,17 +164,19 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("rows", nargs="+", help="NAME=RUN_DIR[,RUN_DIR...]; the first row is the reference")
     ap.add_argument("--start-iterations", type=int, default=5, help="iterations averaged at a stage's start and end")
+    ap.add_argument("--stages", type=int, default=None,
+                    help="read every row over its first N stages (rows cut short against rows that finished)")
     ap.add_argument("--out", type=Path, default=None, help="write the read-out as JSON here")
     ap.add_argument("--all-pairs", action="store_true", help="every row against every earlier row, not only the first")
     a = ap.parse_args(argv)
     rows = {}
     for spec in a.rows:
         name, dirs = spec.split("=", 1)
-        rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations)
+        rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations, a.stages)
     diffs = compare(rows, a.all_pairs)
     print(format_readout(rows, diffs))
     if a.out:
-        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "rows": rows, "differences": diffs},
+        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "rows": rows, "differences": diffs},
                                     indent=1) + "\n")
 
 

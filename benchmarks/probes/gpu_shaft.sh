@@ -25,6 +25,8 @@
 #     descclip5    --disc-loss-clip 5 (the authors' per-example clip of the cross entropy)
 #     descscsoft   --sc-loss soft_label --sc-replace beaten (the paper's eq. 5)
 #     descctx0     --context-random-size 0 (the authors' context: the one-hot maze part alone)
+#   beyond the paper
+#     descdivr     --diversity-reward 0.3 (the discriminator's log q(c | real states) paid to the actor)
 # SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
 # runs it at toy size on a CPU. OUT_DIR/runs.tgz (the run directories without checkpoints, eval
 # files or events) is rewritten every 20 s, so a call cut off by its time limit still returns them.
@@ -65,8 +67,9 @@ for row in ${rows//,/ }; do
     descclip5) args="--algo de+sc $common $raw --disc-loss-clip 5" ;;
     descscsoft) args="--algo de+sc $common $raw --sc-loss soft_label --sc-replace beaten" ;;
     descctx0) args="--algo de+sc $common $raw --context-random-size 0" ;;
+    descdivr) args="--algo de+sc $common $raw --diversity-reward 0.3" ;;
     *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw," \
-            "descactor, descl1sum, descadamsep, descdiscold, descclip5, descscsoft, descctx0)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
+            "descactor, descl1sum, descadamsep, descdiscold, descclip5, descscsoft, descctx0, descdivr)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

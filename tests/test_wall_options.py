@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -224,3 +225,11 @@ def test_one_foot_slot_misses_contacts_in_an_inner_corner_but_shallowly(cam, cam
     assert (missed > 0).sum() >= 3, missed
     assert 0.0 < deepest_missed <= deepest_cheap < 0.025, (deepest_missed, deepest_cheap)
     assert deepest_default < 0.025, deepest_default
+
+
+def test_build_scene_names_the_wall_condims_it_takes():
+    from cdan_jax.config import WALL_CONDIMS
+    from cdan_jax.env.scene import build_scene
+
+    with pytest.raises(ValueError, match=re.escape(f"one of {WALL_CONDIMS}, got 2")):
+        build_scene(wall_condim=2)

@@ -109,7 +109,7 @@ def build_scene(
         Not 3 sets the slots' priority so their condim wins over the spheres' 3.
     """
     if wall_condim not in WALL_CONDIMS:
-        raise ValueError(f"wall_condim must be 1, 3, 4 or 6, got {wall_condim}")
+        raise ValueError(f"wall_condim must be one of {WALL_CONDIMS}, got {wall_condim}")
     if wall_mode not in WALL_MODES:
         raise ValueError(f"wall_mode must be one of {WALL_MODES}, got {wall_mode!r}")
     root = ET.parse(str(ant_xml or brax_ant_xml_path())).getroot()

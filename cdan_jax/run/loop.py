@@ -304,8 +304,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
                     active = min(K, iters - it)
                     data = trainer.stage_data(stage, it, active)
                     if step_fn is None:
+                        # measured: 21 s (baseline, H100) to 118 s (de+sc, a cold H200); 58-89 s for
+                        # de+sc on 2 CPU cores shared by two runs, up to 270 s by three
                         log(f"compiling the training step ({S} seed(s), {config.num_envs} envs; "
-                            f"10-60 s on a CPU)...")
+                            f"20 s to 2 min, longer while other runs share the machine)...")
                         t0 = time.time()
                         try:  # ahead of time, so that the compile is timed apart from the first call
                             step_fn = trainer.run_chunk.lower(state, data).compile()

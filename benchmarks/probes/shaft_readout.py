@@ -14,14 +14,15 @@ Read-outs, all in % NSD except the progress ones:
 - `zero_shot[maze]`: maze j's NSD after stage j-1, before it was ever trained (from stage 2 on).
 - `own_stage[maze]`: maze j's NSD after its own stage j (the diagonal).
 - `final_average`: the average over mazes after the last stage.
-
-Rows compared must have evaluated the same number of stages, or "final" would pair one row's stage 2
-with another's stage 3. `--stages N` reads every row over its first N stages (a row cut short in
-stage 3 against rows that finished, at N = 2); a row with fewer than N is refused.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
   last iterations of the stage.
+
+Rows compared must have evaluated the same number of stages, or "final" would pair one row's stage 2
+with another's stage 3. `--stages N` reads every row over its first N stages (a row cut short in
+stage 3 against rows that finished, at N = 2), and not the training progress of a later stage; a
+row with fewer than N is refused.
 """
 
 from __future__ import annotations

@@ -126,6 +126,8 @@ def test_rows_over_different_stage_counts_are_refused_unless_cut_to_the_same(row
     assert two["new"]["stage_end_progress"][0]["maze1"] == pytest.approx(0.8)  # the fixture's last stage-2 value
     with pytest.raises(ValueError, match="fewer than --stages 3"):
         read_row([cut], k=1, stages=3)
+    with pytest.raises(ValueError, match="at least 1, got 0"):
+        read_row([cut], k=1, stages=0)
 
 
 def test_a_run_without_results_is_named(tmp_path):

@@ -58,6 +58,8 @@ def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, di
 def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
     """One row's read-outs over its run directories (seeds concatenated), over the first `stages`
     stages (None: all that every directory evaluated)."""
+    if stages is not None and stages < 1:
+        raise ValueError(f"--stages must be at least 1, got {stages}")
     seeds, nsd, mazes = [], [], None
     start, end = [], []
     for rd in run_dirs:

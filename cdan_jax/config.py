@@ -27,7 +27,7 @@ from typing import Any
 ALGOS = ("baseline", "de", "sc", "de+sc")
 TASK_DISTRIBUTIONS = ("current", "seen", "mix")
 WALL_MODES = ("nearest", "union", "none")  # see cdan_jax/env/scene.py
-WALL_CONDIMS = (1, 3, 4, 6)  # the contact dimensionalities MuJoCo allows (scene.build checks them too)
+WALL_CONDIMS = (1, 3, 4, 6)  # the contact dimensionalities MuJoCo allows (scene.build_scene checks them too)
 MEMORY_EVICTIONS = ("random", "ring")  # see cdan_jax/algo/buffer.py
 # --desired-kl's rule (legged_gym / rsl_rl PPO): the rate's step factor and bounds (trainer.adaptive_learning_rate)
 ADAPTIVE_LR_FACTOR = 1.5

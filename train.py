@@ -161,8 +161,8 @@ def main(argv=None) -> int:
             note = f"resuming {run_dir}"
         else:
             cfg, note = config_from_args(args)
-            if args.print_config:
-                print(cfg.to_json())
+            if args.print_config:  # "" means the default curriculum: show which file that is
+                print(dataclasses.replace(cfg, curriculum=cfg.curriculum or str(mazes_lib.DEFAULT_CURRICULUM)).to_json())
                 return 0
             run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))

@@ -129,7 +129,11 @@ def test_print_config_shows_the_resolved_config_and_exits(capsys, tmp_path, monk
     assert train_cli.main(["--preset", "paper", "--num-envs", "16", "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["preset"] == "paper" and cfg["num_envs"] == 16 and cfg["learning_rate"] == 1e-3
+    assert cfg["curriculum"] == str(mazes_lib.DEFAULT_CURRICULUM)  # the file, not "" for the default
     assert list(tmp_path.iterdir()) == []  # nothing created
+    shaft = REPO / "benchmarks" / "probes" / "shaft.curriculum"
+    assert train_cli.main(["--curriculum", str(shaft), "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["curriculum"] == str(shaft)
 
 
 # ---------------------------------------------------------------------- maze files

@@ -11,7 +11,9 @@ set -u
 O=$1; A=$2; shift 2
 F=${A//+/_}
 D=/tmp/t1; t0=$(date +%s)
-mkdir -p "$O" "$D"
+# the script's own scratch directory: a warm device machine still holds the last call's, and
+# table1 refuses to overwrite a run directory, so the next call stopped after 1 s
+rm -rf "$D"; mkdir -p "$O" "$D"
 # to a temp name, then renamed: a call killed mid-tar keeps the last whole tarball
 snap() { tar czf "$O/t1_$F.tmp" --exclude=checkpoints -C /tmp t1 2>/dev/null \
     && mv "$O/t1_$F.tmp" "$O/t1_$F.tgz"; }

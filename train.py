@@ -1,7 +1,7 @@
 """Train CDAN (or its ablations) on the Continual Ant Maze curriculum.
 
     python train.py                       # the main job: preset "gpu" on a GPU, "smoke" on a CPU
-    python train.py --preset smoke        # CPU, a few minutes
+    python train.py --preset smoke        # CPU, a minute or two
     python train.py --preset gpu --algo de+sc --seeds 0,1,2,3
     python train.py --resume runs/XYZ     # continue a killed run where it stopped
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -162,8 +163,8 @@ def main(argv=None) -> int:
         else:
             cfg, note = config_from_args(args)
             if args.print_config:  # "" means the default curriculum: show which file that is
-                print(dataclasses.replace(cfg, curriculum=cfg.curriculum or str(mazes_lib.DEFAULT_CURRICULUM)).to_json())
-                return 0
+                shown = dataclasses.replace(cfg, curriculum=cfg.curriculum or str(mazes_lib.DEFAULT_CURRICULUM))
+                return _print_to_pipe(shown.to_json() + "\n")
             run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
             check_run_dir(run_dir, overwrite=args.overwrite)
@@ -193,6 +194,18 @@ def main(argv=None) -> int:
         return 130
     if res is not None:
         print(f"results: {run_dir / 'results.md'}")
+    return 0
+
+
+def _print_to_pipe(text: str) -> int:
+    """Writes ``text`` to stdout -> 0, quietly also when the reader has gone (``| head``), as the
+    Python docs' recipe for SIGPIPE does: stdout then points at /dev/null, so the interpreter's
+    own flush at exit does not raise again."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 

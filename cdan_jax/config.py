@@ -47,6 +47,7 @@ CHOICES: dict[str, tuple[str | int, ...]] = {
     "disc_input": ("real", "pred"),
     "disc_loss": ("per_step", "window"),
     "sc_loss": ("hidden_l2", "soft_label"),
+    "sc_reduction": ("mean", "sum"),
     "sc_replace": ("ended", "beaten"),
     "sc_imitation_scope": ("past_stages", "all"),
     "sc_imitation_target": ("nll", "mean"),
@@ -267,9 +268,11 @@ class TrainConfig:
     de_windows: int = _field(32, "windows per discriminator update (authors 32)")
     de_updates: int = _field(4, "discriminator / DE updates per iteration")
     # --- adversarial self-correction (ASC)
-    sc_weight: float = _field(0.0033, "policy-side weight of self-correction (eq. 5; authors 0.0033)")
+    sc_weight: float = _field(0.0033, "policy-side weight of self-correction (authors 0.0033, on a sum: "
+                                      "see --sc-reduction)")
     # the discriminator maximises the soft cross-entropy
-    sc_disc_weight: float = _field(0.0033, "discriminator-side weight of self-correction")
+    sc_disc_weight: float = _field(0.0033, "discriminator-side weight of self-correction (soft_label only: "
+                                           "with hidden_l2 the discriminator gets no self-correction gradient)")
     buffer_capacity: int = _field(10_000, "memory capacity in windows (authors 10000)")
     replay_batch: int = _field(64, "stored windows replayed per iteration (authors 64)")
     buffer_insert: int = _field(256, "windows inserted into the buffer per iteration")
@@ -278,6 +281,9 @@ class TrainConfig:
     sc_loss: str = _field("hidden_l2", "self-correction: L2 between D's LSTM states on the stored real "
                                        "window and the new predicted one (authors' code) or the paper's "
                                        "soft-label eq. 5 (soft_label, minimax)")
+    sc_reduction: str = _field("mean", "hidden_l2 over the replayed windows' steps: mean, so --sc-weight does not "
+                                       "scale with --replay-batch, or sum (the authors' code: their 0.0033 on a "
+                                       "sum over 64 windows x 100 steps)")
     sc_replace: str = _field("ended", "replace a memory window when the new rollout is not worse and its "
                                       "episode ended in the window (ended, authors) or whenever not worse "
                                       "(beaten)")
@@ -415,6 +421,8 @@ class TrainConfig:
             bad("--sc-imitation needs self-correction's memory: use --algo sc or de+sc")
         if self.sc_imitation == 0 and (self.sc_imitation_target, self.sc_imitation_gate) != ("nll", "replay"):
             bad("--sc-imitation-target / --sc-imitation-gate act only with --sc-imitation > 0")
+        if self.sc_reduction != "mean" and self.sc_loss != "hidden_l2":
+            bad(f"--sc-reduction {self.sc_reduction} reduces the hidden_l2 term: use it with --sc-loss hidden_l2")
         if self.sc_imitation_gate == "value" and self.diversity_reward != 0:
             # the critic would value the diversity reward too, which the stored window's return lacks
             bad("--sc-imitation-gate value compares env returns with the critic: not with --diversity-reward")
@@ -595,7 +603,7 @@ def check_devices(config: "TrainConfig") -> int:
 
 
 # Presets: a name -> the settings it changes from the defaults (flat names, as the flags).
-# CPU, a few minutes: tiny batch, short episodes, two mazes' worth of steps per stage;
+# CPU, a minute or two: tiny batch, short episodes, two mazes' worth of steps per stage;
 # eval_sampled off: one evaluation program, not two (a CPU compile saved)
 _SMOKE = dict(num_envs=16, unroll_length=20, num_minibatches=2, update_epochs=2, stage_steps=640,
               episode_length=100, eval_episodes=2, eval_steps=60, iterations_per_call=2,
@@ -639,14 +647,20 @@ def parse_bool(text: str) -> bool:
 def parse_value(name: str, text: str) -> Any:
     """A setting's text (a flag's or ``--set``'s) -> its value, typed like its default.
 
-    Tuples are comma-separated ints (``0,1``, ``64,64``); booleans go through `parse_bool`.
-    ValueError if the text cannot be read so.
+    Tuples are comma-separated ints (``0,1``, ``64,64``; an empty text is the empty tuple);
+    booleans go through `parse_bool`. ValueError if the text cannot be read so, an empty item
+    included (``0,,1`` is more likely a typo than the seeds 0 and 1).
     """
     default = TrainConfig().get(name)
     if isinstance(default, bool):
         return parse_bool(text)
     if isinstance(default, tuple):
-        return tuple(int(x) for x in text.split(",") if x.strip())
+        if not text.strip():
+            return ()
+        items = [x.strip() for x in text.split(",")]
+        if "" in items:
+            raise ValueError(f"empty item in {text!r}")
+        return tuple(int(x) for x in items)
     return type(default)(text)
 
 

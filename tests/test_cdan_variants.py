@@ -143,6 +143,14 @@ def test_hidden_state_correction_loss_hand_values_and_gradient_side():
                         argnums=(0, 1))(hs, hn)
     assert float(jnp.abs(g_s).sum()) == 0.0  # the stored window is the target, not trained
     np.testing.assert_allclose(g_n[0, 0], jnp.array([3.0, 4.0]) / 5.0 / 2, rtol=1e-5)
+    # the authors' sum: 5 + 1 over the two counted steps; the logged mean stays the mean
+    total, m = cdan_losses.hidden_state_correction_loss(hs, hn, ones, ones, better, reduction="sum")
+    np.testing.assert_allclose(float(total), 6.0, rtol=1e-5)
+    np.testing.assert_allclose(float(m["sc_hidden_l2"]), 3.0, rtol=1e-5)
+    assert float(m["sc_counted_steps"]) == 2.0
+    g_sum = jax.grad(lambda b: cdan_losses.hidden_state_correction_loss(hs, b, ones, ones, better, "sum")[0])(hn)
+    np.testing.assert_allclose(g_sum[0, 0], jnp.array([3.0, 4.0]) / 5.0, rtol=1e-5)
+    assert float(jnp.abs(g_sum[1]).sum()) == 0.0  # window 1 was not beaten: no pull
 
 
 def test_memory_replacement_rules():

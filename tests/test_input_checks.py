@@ -31,6 +31,9 @@ REPO = Path(__file__).resolve().parents[1]
     (["--clip-eps", "0"], "error: --clip-eps must be > 0; got 0.0"),
     (["--hidden-sizes", "0,0"], "error: --hidden-sizes must be positive widths; got 0,0"),
     (["--hidden-sizes", ""], "error: --hidden-sizes needs at least one layer width (e.g. 64,64)"),
+    (["--seeds", "0,,1"], "error: argument --seeds: cannot read '0,,1' as comma-separated ints"),
+    (["--sc-reduction", "sum", "--sc-loss", "soft_label"],
+     "error: --sc-reduction sum reduces the hidden_l2 term: use it with --sc-loss hidden_l2"),
     (["--eval-steps", "-5"], "error: --eval-steps must be >= 0 (0 = --episode-length); got -5"),
     (["--context-random-size", "-1"], "error: --context-random-size must be >= 0"),
     (["--wall-rays", "-3"], "error: --wall-rays must be >= 0 (0 = off); got -3"),
@@ -131,6 +134,11 @@ def test_print_config_shows_the_resolved_config_and_exits(capsys, tmp_path, monk
     assert cfg["preset"] == "paper" and cfg["num_envs"] == 16 and cfg["learning_rate"] == 1e-3
     assert cfg["curriculum"] == str(mazes_lib.DEFAULT_CURRICULUM)  # the file, not "" for the default
     assert list(tmp_path.iterdir()) == []  # nothing created
+    # `--print-config | head`: a reader that has gone is no error (stdout is a pipe with no reader)
+    gone = ("import os, sys; r, w = os.pipe(); os.close(r); os.dup2(w, 1); import train; "
+            "sys.exit(train._print_to_pipe('x' * 100000))")
+    r = subprocess.run([sys.executable, "-c", gone], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stderr) == (0, ""), r.stderr
     shaft = REPO / "benchmarks" / "probes" / "shaft.curriculum"
     assert train_cli.main(["--curriculum", str(shaft), "--print-config"]) == 0
     assert json.loads(capsys.readouterr().out)["curriculum"] == str(shaft)

@@ -108,30 +108,35 @@ def hidden_state_correction_loss(
     stored_mask: jax.Array,
     new_mask: jax.Array,
     better_mask: jax.Array,
+    reduction: str = "mean",
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Self-correction as in the authors' code: the L2 distance between the discriminator's
     LSTM hidden states on the stored (real) window and on the new predicted window.
 
     ``h_loss = sum_t ||h'_t - h_hat_t||_2`` over steps valid in both windows, only where
-    the stored window was better; here it is a MEAN over those steps (the authors sum over
-    64 x 100 steps with weight 0.0033), so the weight does not scale with the batch.
-    Gradient flows into ``new_hidden`` only (the policy / critic side).
+    the stored window was better. ``reduction`` "mean" (the default) divides by the number of
+    those steps, so the weight does not scale with the batch; "sum" is the authors' code (their
+    weight 0.0033 on a sum over 64 windows x 100 steps: about 0.0033 x 6400 x the share of
+    counted steps on the mean). Gradient flows into ``new_hidden`` only (the policy / critic side).
 
     Args:
         stored_hidden: ``[N, L, H]`` D's LSTM states on tau' (no gradient taken).
         new_hidden: ``[N, L, H]`` D's LSTM states on the new predicted window.
         stored_mask, new_mask: ``[N, L]`` 0/1.
         better_mask: ``[N]`` bool, stored return > new return.
+        reduction: "mean" or "sum" over the counted steps.
 
     Returns:
-        ``(loss, metrics)`` with ``sc_hidden_l2``.
+        ``(loss, metrics)``: ``sc_hidden_l2`` is the mean whatever the reduction, and
+        ``sc_counted_steps`` the number of steps counted.
     """
     diff = jax.lax.stop_gradient(stored_hidden) - new_hidden
     # sqrt'(0) is infinite: a tiny floor keeps the gradient finite where the states coincide
     dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1) + 1e-12)  # [N, L]
     m = stored_mask * new_mask * better_mask.astype(stored_mask.dtype)[:, None]
-    loss = _masked_mean(dist, m)
-    return loss, {"sc_hidden_l2": loss}
+    mean = _masked_mean(dist, m)
+    loss = mean if reduction == "mean" else jnp.sum(dist * m)
+    return loss, {"sc_hidden_l2": mean, "sc_counted_steps": jnp.sum(m)}
 
 
 def diversity_loss(

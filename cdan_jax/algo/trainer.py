@@ -699,7 +699,8 @@ class Trainer:
                 h_stored, _ = D.apply(dp_sg, r_batch.stored_real, method=TrajectoryDiscriminator.per_step)
                 h_new, _ = D.apply(dp_sg, new_pred, method=TrajectoryDiscriminator.per_step)
                 term, metrics = cdan_losses.hidden_state_correction_loss(
-                    h_stored, h_new, r_batch.stored_mask, r_batch.mask, r_batch.better & r_batch.valid)
+                    h_stored, h_new, r_batch.stored_mask, r_batch.mask, r_batch.better & r_batch.valid,
+                    reduction=cfg.sc_reduction)
                 return term, jnp.zeros(()), metrics
             # the paper's eq. 5: D(tau') as a soft label; D maximises what the policy minimises
             p_label = D.apply(dp_sg, r_batch.stored_real, r_batch.stored_mask)

@@ -405,6 +405,8 @@ class TrainConfig:
             bad(f"--num-envs {self.num_envs} is not divisible by --devices {self.devices}")
         if self.buffer_insert > self.num_envs:
             bad(f"--buffer-insert {self.buffer_insert} exceeds --num-envs {self.num_envs}")
+        if self.buffer_insert > self.buffer_capacity:  # one iteration's windows would evict each other
+            bad(f"--buffer-insert {self.buffer_insert} exceeds --buffer-capacity {self.buffer_capacity}")
         if self.de_windows > self.num_envs:
             bad(f"--de-windows {self.de_windows} exceeds --num-envs {self.num_envs}")
         if not self.seeds:

@@ -31,6 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
     (["--clip-eps", "0"], "error: --clip-eps must be > 0; got 0.0"),
     (["--hidden-sizes", "0,0"], "error: --hidden-sizes must be positive widths; got 0,0"),
     (["--hidden-sizes", ""], "error: --hidden-sizes needs at least one layer width (e.g. 64,64)"),
+    (["--buffer-capacity", "4"], "error: --buffer-insert 8 exceeds --buffer-capacity 4"),
     (["--seeds", "0,,1"], "error: argument --seeds: cannot read '0,,1' as comma-separated ints"),
     (["--sc-reduction", "sum", "--sc-loss", "soft_label"],
      "error: --sc-reduction sum reduces the hidden_l2 term: use it with --sc-loss hidden_l2"),

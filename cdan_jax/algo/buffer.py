@@ -62,13 +62,16 @@ class Window:
 
 @flax.struct.dataclass
 class WindowBuffer:
-    """Fixed-capacity ring buffer of :class:`Window` s.
+    """Fixed-capacity buffer of :class:`Window` s: the self-correction memory. Once full, new
+    windows overwrite the oldest (:func:`buffer_insert`, ring eviction) or random slots
+    (:func:`buffer_insert_random`, the default ``memory_eviction``).
 
     Attributes:
         data: a :class:`Window` whose every field has a leading ``[capacity]`` axis.
-        insert_pos: ``[]`` int32, next slot to write (the oldest entry once the buffer is full).
+        insert_pos: ``[]`` int32, next slot to write: with ring eviction the oldest entry once the
+            buffer is full; with random eviction ``size % capacity`` (0 once full, unused then).
         size: ``[]`` int32, number of filled slots, ``<= capacity``. Filled slots are always
-            ``0 .. size-1`` (the ring fills from slot 0 and never leaves holes).
+            ``0 .. size-1`` (both evictions fill from slot 0 and never leave holes).
         capacity: static Python int.
     """
 
@@ -187,7 +190,9 @@ def buffer_insert_random(buf: WindowBuffer, windows: Window, key: jax.Array,
     instead of the ring's cliff at ``capacity``, so a memory of the earlier stages outlives a stage.
 
     One batch's victims are distinct and among the slots filled before the call (a batch never
-    overwrites itself, and no two rows scatter to one slot). Inserting one by one could, with
+    overwrites itself, and no two rows scatter to one slot). A batch with more valid windows than
+    free plus filled slots keeps its first ones (the ring keeps its last); the config refuses
+    ``buffer_insert > buffer_capacity``, so the trainer never meets that case. Inserting one by one could, with
     probability about ``N / capacity``, hit one slot twice; the difference is that small.
 
     Args:

@@ -1,7 +1,7 @@
 """Self-correction's memory M: replaying stored windows and updating the memory afterwards.
 
 One iteration (R replay envs, L = unroll_length):
-  * `prepare_replay`: sample R windows of the ring buffer, reset R replay envs to their stored
+  * `prepare_replay`: sample R windows of the memory (`buffer.WindowBuffer`), reset R replay envs to their stored
     physics states (they then step beside the training envs in the same rollout);
   * the trainer rolls out, builds the replayed windows with `make_windows` and trains on eq. 5
     where the stored return beats the new one (`cdan_losses.self_correction_mask`);

@@ -8,7 +8,7 @@ checkpoint.
 
 One iteration, `Trainer._iteration` (shapes for one seed; B envs, R replay envs, L = unroll_length),
 is a short list of phases, each returning its own metrics:
- 1. (sc) `self_correction.prepare_replay`: sample R stored windows from the ring buffer;
+ 1. (sc) `self_correction.prepare_replay`: sample R stored windows from the memory;
     reset R *replay envs* to their stored physics states (same maze and context). The
     replay envs step in the SAME vmapped batch as the B training envs, so self-correction
     adds R/B of env work and no sequential latency.

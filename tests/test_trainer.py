@@ -27,7 +27,7 @@ from cdan_jax.algo import rollout as rollout_lib
 from cdan_jax.algo.rollout import Transition
 from cdan_jax.algo import self_correction as sc_lib
 from cdan_jax.algo.self_correction import Replay, update_memory
-from cdan_jax.algo.trainer import ReplayBatch, Trainer, adaptive_learning_rate, stage_weights
+from cdan_jax.algo.trainer import ReplayBatch, Trainer, WindowBatch, adaptive_learning_rate, stage_weights
 from cdan_jax.config import TrainConfig, apply_preset, flag_fields
 from cdan_jax.env.cam import REWARD_PREFIX, REWARD_TERMS
 from cdan_jax.env.mazes import MAZES_DIR
@@ -425,6 +425,55 @@ def test_self_imitation_update_moves_the_actor_alone(sc_run):
     for a, b in zip(jax.tree.leaves((params0, opt0)), jax.tree.leaves((seed0.params, seed0.opt_state))):
         np.testing.assert_array_equal(a, b)
 
+
+
+def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
+    """`discriminator_update` on hand-made windows, DE off (de_weight 0), one step, from the same
+    state with the self-correction weights set one at a time. With the paper's eq. 5 (soft_label):
+    the policy-side weight lowers the soft cross entropy of D(new predicted window) to D(stored real
+    window) and leaves D exactly where the zero-weight step leaves it; the discriminator-side weight
+    raises it (D maximises) and leaves the state head's network exactly there. With the authors'
+    hidden_l2 the discriminator-side weight changes nothing."""
+    tr0, ts, _ = sc_run
+    seed0 = jax.tree.map(lambda x: x[0], ts)
+    B, R, L = tr0.config.num_envs, 4, tr0.config.unroll_length
+    O, S = tr0.env.observation_size, tr0.state_size
+    ks = jax.random.split(jax.random.PRNGKey(5), 4)
+    d_batch = WindowBatch(obs=jax.random.normal(ks[0], (B, L, O)), real=jax.random.normal(ks[1], (B, L, S)),
+                          mask=jnp.ones((B, L)), labels=jnp.arange(B, dtype=jnp.int32) % 2)
+    r_batch = ReplayBatch(obs=jax.random.normal(ks[2], (R, L, O)), mask=jnp.ones((R, L)),
+                          stored_real=jax.random.normal(ks[3], (R, L, S)), stored_mask=jnp.ones((R, L)),
+                          better=jnp.ones(R, bool), valid=jnp.ones(R, bool))
+    carry = (seed0.params, seed0.opt_state, seed0.aux_opt_state, seed0.disc_params, seed0.disc_opt_state)
+    for sc_loss in ("soft_label", "hidden_l2"):
+        tr = Trainer(tr0.config.replace(sc_loss=sc_loss, de_updates=1))
+        owner, D = tr.networks.state_owner, tr.discriminator
+        update = jax.jit(tr.discriminator_update)
+
+        def step(w_pol, w_disc):
+            stage = tr.stage_data(1).replace(de_weight=jnp.float32(0.0), sc_weight=jnp.float32(w_pol),
+                                             sc_disc_weight=jnp.float32(w_disc))
+            (params, _, _, dp, _), _ = update(carry, d_batch, r_batch, stage, jax.random.PRNGKey(0))
+            return params[owner], dp
+
+        def soft_ce(head_params, dp):  # eq. 5's term, the label from the starting D
+            label = D.apply(seed0.disc_params, r_batch.stored_real, r_batch.stored_mask)
+            pred = tr.networks.state_apply({**seed0.params, owner: head_params}, r_batch.obs)
+            return float(cdan_losses.self_correction_loss(label, D.apply(dp, pred, r_batch.mask),
+                                                          r_batch.better, r_batch.valid)[0])
+
+        head0, dp0 = step(0.0, 0.0)
+        head_pol, dp_pol = step(100.0, 0.0)
+        head_disc, dp_disc = step(0.0, 100.0)
+        same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+        assert same(dp_pol, dp0)  # the policy-side term never trains D
+        assert not same(head_pol, head0)
+        assert same(head_disc, head0)  # nor the discriminator-side term the state head
+        if sc_loss == "soft_label":
+            assert soft_ce(head_pol, dp0) < soft_ce(head0, dp0)  # the policy minimises eq. 5
+            assert not same(dp_disc, dp0) and soft_ce(head0, dp_disc) > soft_ce(head0, dp0)  # D maximises it
+        else:
+            assert same(dp_disc, dp0)  # hidden_l2: sc_disc_weight acts on nothing
 
 
 @pytest.mark.parametrize("algo, extra", [

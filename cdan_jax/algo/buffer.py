@@ -190,10 +190,10 @@ def buffer_insert_random(buf: WindowBuffer, windows: Window, key: jax.Array,
     instead of the ring's cliff at ``capacity``, so a memory of the earlier stages outlives a stage.
 
     One batch's victims are distinct and among the slots filled before the call (a batch never
-    overwrites itself, and no two rows scatter to one slot). A batch with more valid windows than
-    free plus filled slots keeps its first ones (the ring keeps its last); the config refuses
-    ``buffer_insert > buffer_capacity``, so the trainer never meets that case. Inserting one by one could, with
-    probability about ``N / capacity``, hit one slot twice; the difference is that small.
+    overwrites itself, and no two rows scatter to one slot). Inserting one by one could, with
+    probability about ``N / capacity``, hit one slot twice; the difference is that small. A batch
+    with more valid windows than free plus filled slots keeps its first ones (the ring keeps its
+    last); the config refuses ``buffer_insert > buffer_capacity``, so the trainer never meets it.
 
     Args:
         buf: the buffer.

@@ -306,8 +306,11 @@ def plot_curves(run: RunData, out: Path) -> tuple[Path, list[str]]:
         if len(ax.get_legend_handles_labels()[0]) > 1:
             ax.legend(fontsize=6, loc="best")
     if bounds:
-        # stage names along the top of the first panel
+        # stage names along the top of the first panel, in headroom added above the curves so that
+        # no label covers a curve's highest points
         ax = axes[0]
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(lo, hi + 0.12 * (hi - lo))
         for s, x0, x1, maze in bounds:
             # on a white box above the curves and the dashed stage lines, so no line strikes it through
             ax.text((x0 + x1) / 2, 0.98, maze, transform=ax.get_xaxis_transform(), ha="center", va="top",

@@ -476,6 +476,41 @@ def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
             assert same(dp_disc, dp0)  # hidden_l2: sc_disc_weight acts on nothing
 
 
+def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):
+    """`_ppo_data` on a hand-made rollout [L, B]: with ``diversity_reward`` w the advantages move by
+    exactly GAE(w * r_div) with zero values (GAE is linear in the reward), r_div being
+    `cdan_losses.diversity_reward` of D's per-step logits on the windows [B, L], transposed to the
+    rollout's time-major layout; ``reward/diversity`` logs its mean."""
+    from cdan_jax.algo.ppo_losses import compute_gae
+
+    tr0, ts, _ = sc_run
+    seed0 = jax.tree.map(lambda x: x[0], ts)
+    cfg = tr0.config
+    B, L, O, S, A = cfg.num_envs, cfg.unroll_length, tr0.env.observation_size, tr0.state_size, tr0.env.action_size
+    ks = jax.random.split(jax.random.PRNGKey(7), 6)
+    done = (jax.random.uniform(ks[0], (L, B)) < 0.15).astype(jnp.float32)
+    z = jnp.zeros((L, B))
+    train = Transition(obs=jax.random.normal(ks[1], (L, B, O)), action=jax.random.normal(ks[2], (L, B, A)),
+                       log_prob=z, value=jax.random.normal(ks[3], (L, B)), reward=jax.random.normal(ks[4], (L, B)),
+                       done=done, truncation=z, final_obs=jax.random.normal(ks[5], (L, B, O)), success=z,
+                       fell=z, nan=z, overflow=z)
+    mask = jnp.asarray(np.tril(np.ones((L, L)))[np.arange(B) % L], jnp.float32)  # window b: its first b + 1 steps
+    d_batch = WindowBatch(obs=jnp.swapaxes(train.obs, 0, 1), real=jax.random.normal(ks[0], (B, L, S)),
+                          mask=mask, labels=jnp.arange(B, dtype=jnp.int32) % 2)
+    w = 0.5
+    tr = Trainer(cfg.replace(diversity_reward=w))
+    data_w, m = jax.jit(tr._ppo_data)(seed0, train, d_batch)
+    data_0, m0 = jax.jit(tr0._ppo_data)(seed0, train, d_batch)
+    _, logits = tr.discriminator.apply(seed0.disc_params, d_batch.real, method=TrajectoryDiscriminator.per_step)
+    r_div = cdan_losses.diversity_reward(logits, d_batch.labels, d_batch.mask)  # [B, L]
+    assert float(jnp.abs(r_div).max()) > 0.01  # a reward that moves something
+    delta, _ = compute_gae(w * r_div.T, z, z, done, done, cfg.gamma, cfg.gae_lambda)
+    np.testing.assert_allclose(data_w["adv"] - data_0["adv"], delta, atol=2e-5)
+    np.testing.assert_allclose(data_w["ret"] - data_0["ret"], delta, atol=2e-5)
+    np.testing.assert_allclose(float(m["reward/diversity"]), float(jnp.mean(r_div)), rtol=1e-5)
+    assert "reward/diversity" not in m0
+
+
 @pytest.mark.parametrize("algo, extra", [
     ("de", {}), ("sc", {"sc_imitation": 0.5}),
     ("sc", {"sc_imitation": 0.5, "sc_imitation_gate": "value", "sc_imitation_target": "mean"})])

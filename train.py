@@ -164,7 +164,8 @@ def main(argv=None) -> int:
             cfg, note = config_from_args(args)
             if args.print_config:  # "" means the default curriculum: show which file that is
                 shown = dataclasses.replace(cfg, curriculum=cfg.curriculum or str(mazes_lib.DEFAULT_CURRICULUM))
-                return _print_to_pipe(shown.to_json() + "\n")
+                print(shown.to_json())
+                return 0
             run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
             check_run_dir(run_dir, overwrite=args.overwrite)
@@ -197,17 +198,18 @@ def main(argv=None) -> int:
     return 0
 
 
-def _print_to_pipe(text: str) -> int:
-    """Writes ``text`` to stdout -> 0, quietly also when the reader has gone (``| head``), as the
-    Python docs' recipe for SIGPIPE does: stdout then points at /dev/null, so the interpreter's
-    own flush at exit does not raise again."""
+def run_cli(argv=None) -> int:
+    """`main`, but a stdout whose reader has gone (``--print-config | head``, ``--help | head``)
+    ends it with exit status 1 and no traceback, as the Python docs' recipe for SIGPIPE does:
+    stdout then points at /dev/null, so the interpreter's own flush at exit does not raise again."""
     try:
-        sys.stdout.write(text)
-        sys.stdout.flush()
+        rc = main(argv)
+        sys.stdout.flush()  # inside the try: a pipe closed after the last write fails here
+        return rc
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-    return 0
+        return 1
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_cli())

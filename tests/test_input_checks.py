@@ -7,6 +7,7 @@ is created, so each case also asserts that no run directory was left behind.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -135,11 +136,18 @@ def test_print_config_shows_the_resolved_config_and_exits(capsys, tmp_path, monk
     assert cfg["preset"] == "paper" and cfg["num_envs"] == 16 and cfg["learning_rate"] == 1e-3
     assert cfg["curriculum"] == str(mazes_lib.DEFAULT_CURRICULUM)  # the file, not "" for the default
     assert list(tmp_path.iterdir()) == []  # nothing created
-    # `--print-config | head`: a reader that has gone is no error (stdout is a pipe with no reader)
-    gone = ("import os, sys; r, w = os.pipe(); os.close(r); os.dup2(w, 1); import train; "
-            "sys.exit(train._print_to_pipe('x' * 100000))")
-    r = subprocess.run([sys.executable, "-c", gone], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert (r.returncode, r.stderr) == (0, ""), r.stderr
+    # `--print-config | head`, `--help | head`: stdout a pipe whose reader has gone ends the CLI
+    # without a traceback (a plain write there raises BrokenPipeError): status 1 (the Python docs'
+    # recipe), and 0 for --help, whose writes argparse's own _print_message already guards
+    for flag, status in (("--print-config", 1), ("--help", 0)):
+        r_end, w_end = os.pipe()
+        os.close(r_end)
+        try:
+            r = subprocess.run([sys.executable, "train.py", flag], cwd=REPO, stdout=w_end,
+                               stderr=subprocess.PIPE, text=True, timeout=120)
+        finally:
+            os.close(w_end)
+        assert r.returncode == status and "Traceback" not in r.stderr and "Broken" not in r.stderr, (flag, r.stderr)
     shaft = REPO / "benchmarks" / "probes" / "shaft.curriculum"
     assert train_cli.main(["--curriculum", str(shaft), "--print-config"]) == 0
     assert json.loads(capsys.readouterr().out)["curriculum"] == str(shaft)

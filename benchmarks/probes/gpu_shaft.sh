@@ -25,6 +25,8 @@
 #     descclip5    --disc-loss-clip 5 (the authors' per-example clip of the cross entropy)
 #     descscsoft   --sc-loss soft_label --sc-replace beaten (the paper's eq. 5)
 #     descctx0     --context-random-size 0 (the authors' context: the one-hot maze part alone)
+#     descscsum    --sc-reduction sum (the authors' summed hidden-state L2; with the gpu preset's 64
+#                  replayed windows, their 0.0033 is their scale; the CPU probe, 16 windows, used 0.0132)
 #   beyond the paper
 #     descdivr     --diversity-reward 0.3 (the discriminator's log q(c | real states) paid to the actor)
 # SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
@@ -68,8 +70,9 @@ for row in ${rows//,/ }; do
     descscsoft) args="--algo de+sc $common $raw --sc-loss soft_label --sc-replace beaten" ;;
     descctx0) args="--algo de+sc $common $raw --context-random-size 0" ;;
     descdivr) args="--algo de+sc $common $raw --diversity-reward 0.3" ;;
+    descscsum) args="--algo de+sc $common $raw --sc-reduction sum" ;;
     *) echo "unknown row $row (raw, ref, rawctx, descraw, headraw, deraw, scraw, descw0raw, mix, mixraw, descmixraw," \
-            "descactor, descl1sum, descadamsep, descdiscold, descclip5, descscsoft, descctx0, descdivr)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
+            "descactor, descl1sum, descadamsep, descdiscold, descclip5, descscsoft, descctx0, descdivr, descscsum)" >&2; kill "$SNAPSHOTS_PID"; exit 2 ;;
   esac
   bash benchmarks/probes/gpu_probe.sh "$out/$row" "${SEEDS:-100,101,102}" "${TMO:-530}" "$row=$args" > /dev/null 2>&1 &
   pids+=($!); sleep 3  # staggered: the compiles do not start in the same second

@@ -163,13 +163,13 @@ def main(argv=None) -> int:
         else:
             cfg, note = config_from_args(args)
             if args.print_config:  # "" means the default curriculum: show which file that is
-                shown = dataclasses.replace(cfg, curriculum=cfg.curriculum or str(mazes_lib.DEFAULT_CURRICULUM))
+                shown = dataclasses.replace(cfg, curriculum=str(mazes_lib.curriculum_file(cfg.curriculum)))
                 print(shown.to_json())
                 return 0
             run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
             check_run_dir(run_dir, overwrite=args.overwrite)
-        mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
+        mazes_lib.load_curriculum(mazes_lib.curriculum_file(cfg.curriculum))
         check_devices(cfg)
     except (ConfigError, ValueError) as e:  # MazeError is a ValueError
         print(f"error: {e}", file=sys.stderr)

@@ -151,6 +151,8 @@ def test_hidden_state_correction_loss_hand_values_and_gradient_side():
     g_sum = jax.grad(lambda b: cdan_losses.hidden_state_correction_loss(hs, b, ones, ones, better, "sum")[0])(hn)
     np.testing.assert_allclose(g_sum[0, 0], jnp.array([3.0, 4.0]) / 5.0, rtol=1e-5)
     assert float(jnp.abs(g_sum[1]).sum()) == 0.0  # window 1 was not beaten: no pull
+    with pytest.raises(ValueError, match="reduction must be 'mean' or 'sum'; got 'max'"):
+        cdan_losses.hidden_state_correction_loss(hs, hn, ones, ones, better, reduction="max")
 
 
 def test_memory_replacement_rules():

@@ -23,6 +23,7 @@ from cdan_jax.agent.discriminator import TrajectoryDiscriminator
 from cdan_jax.agent.networks import gaussian_log_prob, make_networks
 from cdan_jax.algo import buffer as buffer_lib
 from cdan_jax.algo import cdan_losses
+from cdan_jax.algo.ppo_losses import compute_gae
 from cdan_jax.algo import rollout as rollout_lib
 from cdan_jax.algo.rollout import Transition
 from cdan_jax.algo import self_correction as sc_lib
@@ -481,8 +482,6 @@ def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):
     exactly GAE(w * r_div) with zero values (GAE is linear in the reward), r_div being
     `cdan_losses.diversity_reward` of D's per-step logits on the windows [B, L], transposed to the
     rollout's time-major layout; ``reward/diversity`` logs its mean."""
-    from cdan_jax.algo.ppo_losses import compute_gae
-
     tr0, ts, _ = sc_run
     seed0 = jax.tree.map(lambda x: x[0], ts)
     cfg = tr0.config

@@ -135,7 +135,12 @@ def hidden_state_correction_loss(
     dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1) + 1e-12)  # [N, L]
     m = stored_mask * new_mask * better_mask.astype(stored_mask.dtype)[:, None]
     mean = _masked_mean(dist, m)
-    loss = mean if reduction == "mean" else jnp.sum(dist * m)
+    if reduction == "mean":
+        loss = mean
+    elif reduction == "sum":
+        loss = jnp.sum(dist * m)
+    else:  # as `state_prediction_loss`: an unknown reduction is an error, not a sum
+        raise ValueError(f"reduction must be 'mean' or 'sum'; got {reduction!r}")
     return loss, {"sc_hidden_l2": mean, "sc_counted_steps": jnp.sum(m)}
 
 

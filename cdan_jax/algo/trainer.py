@@ -208,7 +208,7 @@ class Trainer:
     def __init__(self, config: TrainConfig, maze_list: Sequence[mazes_lib.Maze] | None = None):
         self.config = cfg = config.validate()
         if maze_list is None:
-            maze_list = mazes_lib.load_curriculum(cfg.curriculum or mazes_lib.DEFAULT_CURRICULUM)
+            maze_list = mazes_lib.load_curriculum(mazes_lib.curriculum_file(cfg.curriculum))
         self.maze_list = tuple(maze_list)
         self.env_config = cfg.env  # validate() refuses one that does not auto-reset
         self.env = ContinualAntMaze(self.maze_list, self.env_config)

@@ -96,7 +96,7 @@ def _resolve_mazes(names: Sequence[str], config: dict, run_dir: Path) -> list[ma
     """The Maze of each evaluated name: from the run's curriculum, else by name in mazes/."""
     by_name: dict[str, mazes_lib.Maze] = {}
     cur = config.get("curriculum") or ""
-    cur_path = Path(cur) if cur else mazes_lib.DEFAULT_CURRICULUM
+    cur_path = mazes_lib.curriculum_file(cur)
     candidates = [cur_path] if cur_path.is_absolute() else [cur_path, run_dir / cur_path]
     for p in candidates:
         if p.is_file():

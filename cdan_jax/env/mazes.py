@@ -51,6 +51,7 @@ __all__ = [
     "load_maze",
     "resolve_maze",
     "load_curriculum",
+    "curriculum_file",
     "grid_distance_cells",
     "wall_rectangles",
     "wall_boxes",
@@ -247,6 +248,11 @@ def resolve_maze(name_or_path, search_dir=MAZES_DIR) -> Maze:
     available = sorted(p.stem for p in search_dir.glob("*.maze")) if search_dir.is_dir() else []
     raise MazeError(f"{name_or_path}: maze not found (tried {', '.join(map(str, tried))}; "
                     f"available in {search_dir}: {', '.join(available) or 'none'})")
+
+
+def curriculum_file(spec: str | os.PathLike) -> Path:
+    """The curriculum file a config's ``curriculum`` names: ``""`` is :data:`DEFAULT_CURRICULUM`."""
+    return Path(spec) if spec else DEFAULT_CURRICULUM
 
 
 def load_curriculum(path=DEFAULT_CURRICULUM) -> list[Maze]:

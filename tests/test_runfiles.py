@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cdan_jax import paper
-from cdan_jax.run.results import ZERO_SHOT_NOTE, write_results
+from cdan_jax.run.results import ZERO_SHOT_NOTE, success_fields, write_results
 from cdan_jax.runfiles import maze_curve_names, metrics_path, parse_metrics_rows, read_metrics_text
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
@@ -69,13 +69,14 @@ def test_table1_md_exact(tmp_path):
     payload = write_table(tmp_path, {"baseline": _results(names, nsd, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.125])})
     md = (tmp_path / "table1.md").read_text().splitlines()
     assert "| model | line | corner1 | corner2 | square1 | square2 | maze1 | maze2 | % NSD | % NSD sampled | " \
-           "forgetting | reward |" in md
-    assert "| baseline (ours) | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.12 | 25.00 (1 seed) | - | - | 1.50 |" in md
+           "% success | forgetting | reward |" in md
+    # no success rates in this results dict: the cell says so
+    assert "| baseline (ours) | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.12 | 25.00 (1 seed) | - | - | - | 1.50 |" in md
     # the paper's row, from cdan_jax.paper: Table 1's seven mazes in its order
-    assert "| baseline (paper) | 5.38 | 5.13 | 10.42 | 5.83 | 9.68 | 2.55 | 4.27 | 57.87 | - | - | 1.16 |" in md
+    assert "| baseline (paper) | 5.38 | 5.13 | 10.42 | 5.83 | 9.68 | 2.55 | 4.27 | 57.87 | - | - | - | 1.16 |" in md
     dist = [r for r in md if r.startswith("| distance |")]
     header = next(r for r in md if r.startswith("| model |"))
-    assert len(dist) == 1 and dist[0].endswith("| - | - | - | - |") and dist[0].count("|") == header.count("|")
+    assert len(dist) == 1 and dist[0].endswith("| - | - | - | - | - |") and dist[0].count("|") == header.count("|")
     assert "| 2 (corner1) | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 | 25.0 |" in md
     assert payload["paper"] == paper.table1_json()
     assert json.loads((tmp_path / "table1.json").read_text())["paper"]["sc"]["nsd_percent"] == 66.41
@@ -146,6 +147,40 @@ def test_results_md_exact(tmp_path):
     assert res["paper_baseline_nsd_percent"] == paper.BASELINE_NSD_PERCENT
     write_results(tmp_path, names, [ev([0.5, 0.125]), ev([0.25, 0.75])], cfg.replace(normalize_context=True))
     assert ZERO_SHOT_NOTE in (tmp_path / "results.md").read_text()  # normalised: say what zero-shot means then
+
+
+def test_success_rate_per_seed_in_results_and_table1(tmp_path):
+    """The goal-cell rate beside NSD, hand-derived: final success per seed [[1, .5], [.5, .5], [0, .5]]
+    averages 75, 50, 25 over the mazes: mean 50, std 25, t(2) 4.302653 * 25 / sqrt(3) = 62.10. A
+    results.json from before the success keys shows the seed mean of its per-maze `final` rates with
+    no interval, in results.md as in table1.md."""
+    import dataclasses
+
+    from cdan_jax.config import apply_preset
+    from cdan_jax.run.results import results_markdown
+    from cdan_jax.run.table1 import write_table
+
+    cfg = dataclasses.replace(apply_preset("smoke"), algo="sc", seeds=(0, 1, 2))
+    names = ("line", "corner1")
+    succ = [np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]), np.array([[1.0, 0.5], [0.5, 0.5], [0.0, 0.5]])]
+    ev = lambda st: {"nsd": np.full((3, 2), 0.5), "sd_m": np.ones((3, 2)), "sd_units": np.ones((3, 2)),
+                     "success_rate": succ[st], "mean_return": np.ones((3, 2)), "mean_length": np.ones((3, 2))}
+    res = write_results(tmp_path, names, [ev(0), ev(1)], cfg)
+    assert res["success_matrix"] == [[0.5, 0.0], [0.5, 0.5]]
+    assert res["average_success_percent_per_seed"] == [75.0, 50.0, 25.0] and res["average_success_percent"] == 50.0
+    assert math.isclose(res["average_success_percent_ci95"], 62.10, abs_tol=5e-3)
+    md = (tmp_path / "results.md").read_text()
+    assert "Goal cell reached at the final evaluation (% of episodes, mean over seeds): line 50.0, corner1 50.0; " \
+           "average 50.0 ± 62.1 (NSD scores where" in md
+    old = {k: v for k, v in res.items() if "success" not in k}
+    assert "average 50.0 (NSD scores where" in results_markdown(old, cfg)
+    with pytest.raises(ValueError, match="stages, seeds, mazes"):
+        success_fields(np.zeros((3, 2)))
+    payload = write_table(tmp_path, {"sc": res, "de": {**old, "algo": "de"}})
+    row = lambda algo: next(r for r in (tmp_path / "table1.md").read_text().splitlines() if r.startswith(f"| {algo} (ours)"))
+    assert row("sc").split(" | ")[-3] == "50.0 ± 62.1" and row("de").split(" | ")[-3] == "50.0"
+    assert payload["models"]["sc"]["success_percent_per_seed"] == [75.0, 50.0, 25.0]
+    assert payload["models"]["de"]["success_percent_ci95"] is None
 
 
 def test_results_md_rebuilds_from_results_json(tmp_path):

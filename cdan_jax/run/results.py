@@ -86,6 +86,24 @@ def forgetting_fields(nsd_per_seed, maze_names) -> dict:
             "forgetting_per_maze_ci95": {n: ci95_or_none(c) for n, c in cols.items()}}
 
 
+def success_fields(success) -> dict:
+    """results.json's goal-cell keys from the success rate per stage [stages, S, mazes] (fractions
+    of evaluation episodes that entered the goal cell): ``success_matrix`` (seed mean per stage and
+    maze) and the final average over the mazes per seed, with its mean and 95% interval.
+
+    NSD scores where an episode ends, and entering the goal cell ends it half a cell short of the
+    centre, so a policy that stops near the goal without entering it scores about the same NSD
+    (README, "What the bonus costs"); the success rate tells the two apart."""
+    success = np.asarray(success, np.float64)
+    if success.ndim != 3:
+        raise ValueError(f"success: expected [stages, seeds, mazes], got shape {success.shape}")
+    per_seed = 100 * success[-1].mean(axis=-1)  # [S]
+    return {"success_matrix": success.mean(axis=1).tolist(),
+            "average_success_percent": float(per_seed.mean()),
+            "average_success_percent_per_seed": per_seed.tolist(),
+            "average_success_percent_ci95": ci95_or_none(per_seed)}
+
+
 def _f(x):
     return None if x is None or (isinstance(x, float) and np.isnan(x)) else float(x)
 
@@ -134,6 +152,7 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
     }
     res.update(forgetting_fields(nsd.transpose(1, 0, 2), maze_names))
+    res.update(success_fields(np.stack([e["success_rate"] for e in evals])))
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
         sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
         res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
@@ -160,7 +179,25 @@ def _with_derived_fields(res: dict) -> dict:
     res.setdefault("average_nsd_percent_ci95", ci95_or_none(res["average_nsd_percent_per_seed"]))
     for key, value in forgetting_fields(res["nsd_matrix_per_seed"], res["mazes"]).items():
         res.setdefault(key, value)  # per key: some files have the per-seed keys but not the per-maze ones
+    if "average_success_percent" not in res:
+        mean, _, _ = success_summary(res)
+        if mean is not None:
+            res["average_success_percent"] = mean
     return res
+
+
+def success_summary(res: dict) -> tuple[float | None, float | None, list | None]:
+    """A results.json dict's final goal-cell rate: (average % over the mazes, its 95% interval,
+    per seed). A file written before the success keys gives the average from its per-maze
+    ``final`` rates (seed means, so exact) with no interval and no per-seed values; one without
+    those gives Nones."""
+    if "average_success_percent" in res:
+        return (res["average_success_percent"], res.get("average_success_percent_ci95"),
+                res.get("average_success_percent_per_seed"))
+    rates = [res.get("final", {}).get(n, {}).get("success_rate") for n in res.get("mazes", ())]
+    if not rates or None in rates:
+        return None, None, None
+    return 100 * float(np.mean(rates)), None, None
 
 
 def results_markdown(res: dict, config: TrainConfig) -> str:
@@ -195,6 +232,13 @@ def results_markdown(res: dict, config: TrainConfig) -> str:
                   + ", ".join(f"{n} {res['forgetting_per_maze_seed_mean'][n]:.1f}"
                               + ("" if res["forgetting_per_maze_ci95"][n] is None else f" ± {res['forgetting_per_maze_ci95'][n]:.1f}")
                               for n in res["forgetting_per_maze_seed_mean"]) + "."]
+    if "average_success_percent" in res:
+        sci = res.get("average_success_percent_ci95")
+        lines += ["Goal cell reached at the final evaluation (% of episodes, mean over seeds): "
+                  + runfiles.named_percents(maze_names, [res["final"][n].get("success_rate") for n in maze_names])
+                  + f"; average {res['average_success_percent']:.1f}" + ("" if sci is None else f" ± {sci:.1f}")
+                  + " (NSD scores where an episode ends, so it does not tell a policy that stops near the goal "
+                  "from one that enters it)."]
     lines += ["Zero-shot transfer (NSD on maze i just before stage i, %): "
               + runfiles.named_percents(maze_names, [res["zero_shot_transfer"][n] for n in maze_names],
                                         skip_undefined=True), ""]

@@ -30,7 +30,7 @@ import numpy as np
 from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
-from cdan_jax.run.results import ci95_or_none, forgetting_percent_per_seed
+from cdan_jax.run.results import ci95_or_none, forgetting_percent_per_seed, success_summary
 
 
 def resolve(preset: str, **overrides):
@@ -107,11 +107,14 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
              "Shortened distance (SD) per maze in 2 m units, % NSD and mean episode return; "
              "ours: mean over seeds, ± the 95% Student-t interval of the per-seed average NSD "
              "(no interval for one seed); % NSD with sampled actions "
-             "(the authors' evaluation) and average forgetting beside it: the mean over seeds of each "
+             "(the authors' evaluation), % success (evaluation episodes that entered the goal cell, mean "
+             "action, averaged over the mazes, ± its 95% interval where the results have it per seed: NSD "
+             "scores where an episode ends and does not tell stopping near the goal from entering it) "
+             "and average forgetting beside it: the mean over seeds of each "
              "seed's forgetting (a maze's best NSD from its own stage to the one before the last, minus "
              "its final NSD, averaged over the mazes trained before the last stage) ± its 95% interval. "
              "Paper rows from Table 1.", "",
-             *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "forgetting", "reward"])]
+             *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "% success", "forgetting", "reward"])]
     dist = None
     try:
         from cdan_jax.env import mazes as mazes_lib
@@ -121,7 +124,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
     except Exception:
         pass
     if dist and all(d is not None for d in dist):
-        lines.append(runfiles.sd_row_markdown("distance", dist, "-", "-", "-", "-"))
+        lines.append(runfiles.sd_row_markdown("distance", dist, "-", "-", "-", "-", "-"))
     table = {}
     for algo, res in results.items():
         sds = [res["final"][n]["sd_units"] for n in names]
@@ -136,12 +139,16 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         fg = None if fps is None else float(np.mean(fps))
         fci = None if fps is None else ci95_or_none(fps)
         fg_cell = runfiles.fmt(fg, 2) + ("" if fci is None else f" ± {fci:.2f}")
+        succ, sci, succ_seeds = success_summary(res)
+        succ_cell = runfiles.fmt(succ, 1) + ("" if sci is None else f" ± {sci:.1f}")
         lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
-                                            runfiles.fmt(samp, 2), fg_cell, f"{res['mean_return']:.2f}"))
+                                            runfiles.fmt(samp, 2), succ_cell, fg_cell, f"{res['mean_return']:.2f}"))
         table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
                        "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
                        "nsd_percent_std": res["average_nsd_percent_std"], "nsd_percent_ci95": ci,
-                       "nsd_sampled_percent": samp, "forgetting_percent_per_seed": fps,
+                       "nsd_sampled_percent": samp, "success_percent": succ, "success_percent_ci95": sci,
+                       "success_percent_per_seed": succ_seeds,
+                       "forgetting_percent_per_seed": fps,
                        "forgetting_percent": fg, "forgetting_percent_ci95": fci,
                        "average_forgetting_percent_of_mean_matrix": res.get("average_forgetting_percent"),
                        "reward": res["mean_return"], "nsd_matrix": res["nsd_matrix"]}
@@ -150,7 +157,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
             if algo in TABLE1:
                 row = TABLE1[algo]
                 lines.append(runfiles.sd_row_markdown(f"{algo} (paper)", row.sd_units, f"{row.nsd_percent:.2f}",
-                                                    "-", "-", f"{row.reward:.2f}"))
+                                                    "-", "-", "-", f"{row.reward:.2f}"))
     paired = paired_by_seed(results)
     if paired:
         lines += paired_section("Paired against the baseline: each model's per-seed average % NSD minus the "

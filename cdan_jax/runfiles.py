@@ -24,7 +24,7 @@ from cdan_jax.provenance import environment_stamp
 
 __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_rows", "EPISODE_KEYS",
            "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
-           "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "nsd_matrix_markdown",
+           "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "fmt_interval", "nsd_matrix_markdown",
            "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic", "ENVIRONMENT_FILE",
            "append_environment"]
 
@@ -161,6 +161,12 @@ def fmt(value, digits: int, scale: float = 1.0) -> str:
     if value is None or not math.isfinite(float(value)):
         return "-"
     return f"{float(value) * scale:.{digits}f}"
+
+
+def fmt_interval(value, ci, digits: int) -> str:
+    """``"12.34 ± 5.67"``: `fmt` of the value, then its 95% interval where there is one (None: one
+    seed, or no per-seed values)."""
+    return fmt(value, digits) + ("" if ci is None or fmt(value, digits) == "-" else f" ± {float(ci):.{digits}f}")
 
 
 def nsd_matrix_markdown(nsd_matrix, maze_names: Sequence[str], stages: Sequence[int] | None = None) -> list[str]:

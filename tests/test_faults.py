@@ -64,6 +64,9 @@ def full(args, tmp_path_factory) -> Path:
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert "compiling the training step" in r.stdout and re.search(r"compiled in [\d.]+ s", r.stdout)
     assert "nan%" not in r.stdout and "Failed to import warp" not in r.stdout + r.stderr
+    # the console's stage line gives the goal-cell rate results.json keeps
+    res = json.loads((run / "results.json").read_text())
+    assert f"; goal cell reached (mean action) in {res['average_success_percent']:.1f}% of episodes\n" in r.stdout
     return run
 
 
@@ -113,6 +116,7 @@ def test_uninterrupted_run_writes_every_output(full):
     # the sampled-action evaluation beside the mean action's, per stage and maze
     assert np.array(res["nsd_sampled_matrix"]).shape == (2, 2)
     assert np.isfinite(res["average_nsd_sampled_percent"])
+    assert np.array(res["success_matrix"]).shape == (2, 2) and len(res["average_success_percent_per_seed"]) == 1
     rows = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 6  # 3 iterations x 2 stages
     # a maze not in the stage yet is NaN in the log, not 0

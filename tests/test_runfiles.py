@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cdan_jax import paper
-from cdan_jax.run.results import ZERO_SHOT_NOTE, success_fields, write_results
+from cdan_jax.run.results import ZERO_SHOT_NOTE, seed_average_fields, write_results
 from cdan_jax.runfiles import maze_curve_names, metrics_path, parse_metrics_rows, read_metrics_text
 from cdan_jax.runfiles import fmt, md_header, named_percents, nsd_matrix_markdown, sd_row_markdown
 
@@ -150,36 +150,40 @@ def test_results_md_exact(tmp_path):
 
 
 def test_success_rate_per_seed_in_results_and_table1(tmp_path):
-    """The goal-cell rate beside NSD, hand-derived: final success per seed [[1, .5], [.5, .5], [0, .5]]
-    averages 75, 50, 25 over the mazes: mean 50, std 25, t(2) 4.302653 * 25 / sqrt(3) = 62.10. A
-    results.json from before the success keys shows the seed mean of its per-maze `final` rates with
-    no interval, in results.md as in table1.md."""
+    """The goal-cell rate beside NSD, hand-derived: final success per seed (line, corner1) [1, .2],
+    [.5, .5], [0, .5] averages 60, 50, 25 over the mazes: mean 45, std 18.028, t(2) 4.302653 *
+    18.028 / sqrt(3) = 44.78; per maze line 50, corner1 40. A results.json from before the success
+    keys: table1.md shows the seed mean of its per-maze `final` rates with no interval, and its
+    results.md stays as the older formatter wrote it (no success line)."""
     import dataclasses
 
     from cdan_jax.config import apply_preset
-    from cdan_jax.run.results import results_markdown
+    from cdan_jax.run.results import SUCCESS_NOTE, results_markdown
     from cdan_jax.run.table1 import write_table
 
     cfg = dataclasses.replace(apply_preset("smoke"), algo="sc", seeds=(0, 1, 2))
     names = ("line", "corner1")
-    succ = [np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]), np.array([[1.0, 0.5], [0.5, 0.5], [0.0, 0.5]])]
+    succ = [np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]), np.array([[1.0, 0.2], [0.5, 0.5], [0.0, 0.5]])]
     ev = lambda st: {"nsd": np.full((3, 2), 0.5), "sd_m": np.ones((3, 2)), "sd_units": np.ones((3, 2)),
                      "success_rate": succ[st], "mean_return": np.ones((3, 2)), "mean_length": np.ones((3, 2))}
     res = write_results(tmp_path, names, [ev(0), ev(1)], cfg)
-    assert res["success_matrix"] == [[0.5, 0.0], [0.5, 0.5]]
-    assert res["average_success_percent_per_seed"] == [75.0, 50.0, 25.0] and res["average_success_percent"] == 50.0
-    assert math.isclose(res["average_success_percent_ci95"], 62.10, abs_tol=5e-3)
+    np.testing.assert_allclose(res["success_matrix"], [[0.5, 0.0], [0.5, 0.4]])
+    np.testing.assert_allclose(res["average_success_percent_per_seed"], [60.0, 50.0, 25.0])
+    assert math.isclose(res["average_success_percent"], 45.0)
+    assert math.isclose(res["average_success_percent_ci95"], 44.78, abs_tol=5e-3)
     md = (tmp_path / "results.md").read_text()
-    assert "Goal cell reached at the final evaluation (% of episodes, mean over seeds): line 50.0, corner1 50.0; " \
-           "average 50.0 ± 62.1 (NSD scores where" in md
+    assert "Goal cell reached at the final evaluation (mean action, % of episodes, mean over seeds): line 50.0, " \
+           f"corner1 40.0; average 45.0 ± 44.8. {SUCCESS_NOTE}" in md
     old = {k: v for k, v in res.items() if "success" not in k}
-    assert "average 50.0 (NSD scores where" in results_markdown(old, cfg)
-    with pytest.raises(ValueError, match="stages, seeds, mazes"):
-        success_fields(np.zeros((3, 2)))
+    assert "Goal cell" not in results_markdown(old, cfg)
+    with pytest.raises(ValueError, match="success: expected"):
+        seed_average_fields("success", np.zeros((3, 2)))
     payload = write_table(tmp_path, {"sc": res, "de": {**old, "algo": "de"}})
-    row = lambda algo: next(r for r in (tmp_path / "table1.md").read_text().splitlines() if r.startswith(f"| {algo} (ours)"))
-    assert row("sc").split(" | ")[-3] == "50.0 ± 62.1" and row("de").split(" | ")[-3] == "50.0"
-    assert payload["models"]["sc"]["success_percent_per_seed"] == [75.0, 50.0, 25.0]
+    table = (tmp_path / "table1.md").read_text()
+    row = lambda algo: next(r for r in table.splitlines() if r.startswith(f"| {algo} (ours)"))
+    assert row("sc").split(" | ")[-3] == "45.0 ± 44.8" and row("de").split(" | ")[-3] == "45.0"
+    assert SUCCESS_NOTE in table
+    np.testing.assert_allclose(payload["models"]["sc"]["success_percent_per_seed"], [60.0, 50.0, 25.0])
     assert payload["models"]["de"]["success_percent_ci95"] is None
 
 

@@ -393,7 +393,7 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
                 log(f"stage {stage + 1} ({names[stage]}) done: NSD per maze "
                     + runfiles.named_percents(names, ev_d["nsd"].mean(0)) + f"; average {last_nsd:.1f}%"
                     + (f" (sampled actions {100 * ev_d['nsd_sampled'].mean():.1f}%)" if "nsd_sampled" in ev_d else "")
-                    + f"; goal cell reached in {100 * ev_d['success_rate'].mean():.1f}% of episodes")
+                    + f"; goal cell reached (mean action) in {100 * ev_d['success_rate'].mean():.1f}% of episodes")
                 progress = {"stage": stage + 1, "stage_iteration": 0, "iteration": progress["iteration"],
                             "evals": [{k: v.tolist() for k, v in e.items()} for e in evals]}
                 if main_process:

@@ -1,7 +1,7 @@
 """A run's result files from its per-stage evaluations: results.json / results.csv / results.md.
 
 NSD[stage, maze], the final per-maze numbers, average NSD (with a 95% interval over seeds),
-forgetting and zero-shot transfer, in Table 1's layout.
+the goal-cell success rate, forgetting and zero-shot transfer, in Table 1's layout.
 """
 
 from __future__ import annotations
@@ -22,6 +22,11 @@ from cdan_jax.paper import BASELINE_NSD_PERCENT
 ZERO_SHOT_NOTE = ("The context was normalised with the observation (--normalize-context true): a maze not "
                   "trained yet shows the policy its one-hot entry at 1e6, which saturates the policy, so its "
                   "zero-shot NSD is that of one fixed action (README, 'The context and the observation statistics').")
+
+
+# why results.md and table1.md show the goal-cell rate beside NSD
+SUCCESS_NOTE = ("NSD scores where an episode ends, so it does not tell a policy that stops near the goal cell "
+                "from one that enters it; the success rate does (README, \"% success beside NSD\").")
 
 
 # a stage's evaluation as the trainer keeps it (progress, eval/stage_<i>.npz) and write_results reads it:
@@ -86,22 +91,20 @@ def forgetting_fields(nsd_per_seed, maze_names) -> dict:
             "forgetting_per_maze_ci95": {n: ci95_or_none(c) for n, c in cols.items()}}
 
 
-def success_fields(success) -> dict:
-    """results.json's goal-cell keys from the success rate per stage [stages, S, mazes] (fractions
-    of evaluation episodes that entered the goal cell): ``success_matrix`` (seed mean per stage and
-    maze) and the final average over the mazes per seed, with its mean and 95% interval.
-
-    NSD scores where an episode ends, and entering the goal cell ends it half a cell short of the
-    centre, so a policy that stops near the goal without entering it scores about the same NSD
-    (README, "What the bonus costs"); the success rate tells the two apart."""
-    success = np.asarray(success, np.float64)
-    if success.ndim != 3:
-        raise ValueError(f"success: expected [stages, seeds, mazes], got shape {success.shape}")
-    per_seed = 100 * success[-1].mean(axis=-1)  # [S]
-    return {"success_matrix": success.mean(axis=1).tolist(),
-            "average_success_percent": float(per_seed.mean()),
-            "average_success_percent_per_seed": per_seed.tolist(),
-            "average_success_percent_ci95": ci95_or_none(per_seed)}
+def seed_average_fields(name: str, per_stage) -> dict:
+    """results.json's keys for one evaluation quantity from its values per stage [stages, S, mazes]
+    (fractions): ``<name>_matrix`` (the seed mean per stage and maze) and the final stage's average
+    over the mazes per seed, ``average_<name>_percent`` with ``_per_seed`` and ``_ci95``. For
+    ``nsd_sampled`` (the sampled-action NSD) and ``success`` (the share of episodes that entered the
+    goal cell: `SUCCESS_NOTE` says why it stands beside NSD)."""
+    per_stage = np.asarray(per_stage)
+    if per_stage.ndim != 3:
+        raise ValueError(f"{name}: expected [stages, seeds, mazes], got shape {per_stage.shape}")
+    seed_avg = per_stage[-1].mean(axis=-1)  # [S]
+    return {f"average_{name}_percent": float(100 * seed_avg.mean()),
+            f"average_{name}_percent_per_seed": (100 * seed_avg).tolist(),
+            f"average_{name}_percent_ci95": ci95_or_none(100 * seed_avg),
+            f"{name}_matrix": per_stage.mean(axis=1).tolist()}
 
 
 def _f(x):
@@ -152,13 +155,9 @@ def write_results(run_dir: Path, maze_names, evals: list[dict], config: TrainCon
         "paper_baseline_nsd_percent": BASELINE_NSD_PERCENT,
     }
     res.update(forgetting_fields(nsd.transpose(1, 0, 2), maze_names))
-    res.update(success_fields(np.stack([e["success_rate"] for e in evals])))
+    res.update(seed_average_fields("success", np.stack([e["success_rate"] for e in evals])))
     if "nsd_sampled" in last:  # the authors' evaluation: sampled actions
-        sampled_seed_avg = np.stack([e["nsd_sampled"] for e in evals])[-1].mean(axis=-1)  # [S]
-        res["average_nsd_sampled_percent"] = float(100 * sampled_seed_avg.mean())
-        res["average_nsd_sampled_percent_per_seed"] = (100 * sampled_seed_avg).tolist()
-        res["average_nsd_sampled_percent_ci95"] = ci95_or_none(100 * sampled_seed_avg)
-        res["nsd_sampled_matrix"] = np.stack([e["nsd_sampled"] for e in evals]).mean(axis=1).tolist()
+        res.update(seed_average_fields("nsd_sampled", np.stack([e["nsd_sampled"] for e in evals])))
     # each file replaced whole (runfiles.write_text_atomic): a kill mid-write keeps the last stage's
     runfiles.write_text_atomic(run_dir / "results.json", json.dumps(res, indent=2) + "\n")
     fh = io.StringIO(newline="")
@@ -179,18 +178,15 @@ def _with_derived_fields(res: dict) -> dict:
     res.setdefault("average_nsd_percent_ci95", ci95_or_none(res["average_nsd_percent_per_seed"]))
     for key, value in forgetting_fields(res["nsd_matrix_per_seed"], res["mazes"]).items():
         res.setdefault(key, value)  # per key: some files have the per-seed keys but not the per-maze ones
-    if "average_success_percent" not in res:
-        mean, _, _ = success_summary(res)
-        if mean is not None:
-            res["average_success_percent"] = mean
     return res
 
 
 def success_summary(res: dict) -> tuple[float | None, float | None, list | None]:
-    """A results.json dict's final goal-cell rate: (average % over the mazes, its 95% interval,
-    per seed). A file written before the success keys gives the average from its per-maze
-    ``final`` rates (seed means, so exact) with no interval and no per-seed values; one without
-    those gives Nones."""
+    """A results.json dict's final goal-cell rate for Table 1: (average % over the mazes, its 95%
+    interval, per seed). A file written before the success keys (10e7967) gives the average from
+    its per-maze ``final`` rates (seed means, so exact) with no interval and no per-seed values;
+    one without those gives Nones. (results.md shows the rate only where results.json has the
+    keys, so that the committed results.md files stay what `rebuild_results_md` writes.)"""
     if "average_success_percent" in res:
         return (res["average_success_percent"], res.get("average_success_percent_ci95"),
                 res.get("average_success_percent_per_seed"))
@@ -233,12 +229,10 @@ def results_markdown(res: dict, config: TrainConfig) -> str:
                               + ("" if res["forgetting_per_maze_ci95"][n] is None else f" ± {res['forgetting_per_maze_ci95'][n]:.1f}")
                               for n in res["forgetting_per_maze_seed_mean"]) + "."]
     if "average_success_percent" in res:
-        sci = res.get("average_success_percent_ci95")
-        lines += ["Goal cell reached at the final evaluation (% of episodes, mean over seeds): "
+        lines += ["Goal cell reached at the final evaluation (mean action, % of episodes, mean over seeds): "
                   + runfiles.named_percents(maze_names, [res["final"][n].get("success_rate") for n in maze_names])
-                  + f"; average {res['average_success_percent']:.1f}" + ("" if sci is None else f" ± {sci:.1f}")
-                  + " (NSD scores where an episode ends, so it does not tell a policy that stops near the goal "
-                  "from one that enters it)."]
+                  + "; average " + runfiles.fmt_interval(res["average_success_percent"], res.get("average_success_percent_ci95"), 1)
+                  + f". {SUCCESS_NOTE}"]
     lines += ["Zero-shot transfer (NSD on maze i just before stage i, %): "
               + runfiles.named_percents(maze_names, [res["zero_shot_transfer"][n] for n in maze_names],
                                         skip_undefined=True), ""]

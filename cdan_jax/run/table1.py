@@ -30,7 +30,7 @@ import numpy as np
 from cdan_jax import runfiles
 from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
-from cdan_jax.run.results import ci95_or_none, forgetting_percent_per_seed, success_summary
+from cdan_jax.run.results import SUCCESS_NOTE, ci95_or_none, forgetting_percent_per_seed, success_summary
 
 
 def resolve(preset: str, **overrides):
@@ -108,12 +108,11 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
              "ours: mean over seeds, ± the 95% Student-t interval of the per-seed average NSD "
              "(no interval for one seed); % NSD with sampled actions "
              "(the authors' evaluation), % success (evaluation episodes that entered the goal cell, mean "
-             "action, averaged over the mazes, ± its 95% interval where the results have it per seed: NSD "
-             "scores where an episode ends and does not tell stopping near the goal from entering it) "
+             "action, averaged over the mazes, ± its 95% interval where the results have it per seed) "
              "and average forgetting beside it: the mean over seeds of each "
              "seed's forgetting (a maze's best NSD from its own stage to the one before the last, minus "
              "its final NSD, averaged over the mazes trained before the last stage) ± its 95% interval. "
-             "Paper rows from Table 1.", "",
+             f"Paper rows from Table 1. {SUCCESS_NOTE}", "",
              *runfiles.md_header(["model", *names, "% NSD", "% NSD sampled", "% success", "forgetting", "reward"])]
     dist = None
     try:
@@ -138,11 +137,10 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         fps = seed_forgetting(res)
         fg = None if fps is None else float(np.mean(fps))
         fci = None if fps is None else ci95_or_none(fps)
-        fg_cell = runfiles.fmt(fg, 2) + ("" if fci is None else f" ± {fci:.2f}")
         succ, sci, succ_seeds = success_summary(res)
-        succ_cell = runfiles.fmt(succ, 1) + ("" if sci is None else f" ± {sci:.1f}")
         lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
-                                            runfiles.fmt(samp, 2), succ_cell, fg_cell, f"{res['mean_return']:.2f}"))
+                                            runfiles.fmt(samp, 2), runfiles.fmt_interval(succ, sci, 1),
+                                            runfiles.fmt_interval(fg, fci, 2), f"{res['mean_return']:.2f}"))
         table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
                        "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
                        "nsd_percent_std": res["average_nsd_percent_std"], "nsd_percent_ci95": ci,

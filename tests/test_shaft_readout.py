@@ -161,3 +161,38 @@ def test_metric_contrast_pairs_units_and_pools_joined_dirs(tmp_path):
     np.testing.assert_allclose(contrast(a, b, [1], ["x"], tail=1 / 3)[1]["x"]["per_pair"], [3.0, 1.0, 4.0])
     with pytest.raises(ValueError, match="pair by position"):
         contrast(a, b[:2], [1], ["x"])
+
+
+def test_goal_cell_rate_per_seed_from_either_results_layout(tmp_path):
+    """The success read-out: one-seed directories from their per-maze `final` rates, a vmapped one
+    from `success_matrix_per_seed`; paired by seed like NSD. Hand values: ref seed 100 (0.5, 0, 1)
+    -> 50%, seed 101 (1, 1, 0.1) -> 70%; new after stage 3 (0.6, 0.3, 0.9) -> 60% and (1, 1, 0.4)
+    -> 80%: +10 and +10."""
+    prog = {(1, "line"): [0.1], (2, "maze1"): [0.2], (3, "maze2"): [0.3]}
+
+    def one_seed(name, seed, rates):
+        d = _run_dir(tmp_path / name, [seed], _nsd(0.0), prog)
+        res = json.loads((d / "results.json").read_text())
+        res["final"] = {m: {"success_rate": r} for m, r in zip(MAZES, rates)}
+        (d / "results.json").write_text(json.dumps(res))
+        return d
+
+    a, b = one_seed("a", 100, [0.5, 0.0, 1.0]), one_seed("b", 101, [1.0, 1.0, 0.1])
+    c = _run_dir(tmp_path / "c", [101, 100], [_nsd(0.0)[0]] * 2, prog)
+    res = json.loads((c / "results.json").read_text())
+    zeros = [[0.0] * 3] * 2
+    res["success_matrix_per_seed"] = [zeros + [[1.0, 1.0, 0.4]], zeros + [[0.6, 0.3, 0.9]]]  # seeds 101, 100
+    (c / "results.json").write_text(json.dumps(res))
+    rows = {"ref": read_row([a, b], k=1), "new": read_row([c], k=1)}
+    assert rows["ref"]["final_success_average"] == pytest.approx([50.0, 70.0])
+    assert rows["new"]["final_success_average"] == pytest.approx([80.0, 60.0])
+    d = compare(rows)["new - ref"]["final_success_average"]
+    assert d["seeds"] == [101, 100] and d["per_seed"] == pytest.approx([10.0, 10.0])
+    # read over fewer stages than it evaluated, a one-seed run's `final` rates are not those stages'
+    assert read_row([a], k=1, stages=2)["final_success_average"] is None
+    assert read_row([c], k=1, stages=2)["final_success_average"] == pytest.approx([0.0, 0.0])
+    # a row without the rates is not compared
+    no_rates = {"ref": read_row([_run_dir(tmp_path / "e", [100], _nsd(0.0), prog)], k=1), "new": rows["new"]}
+    assert no_rates["ref"]["final_success_average"] is None
+    assert "final_success_average" not in compare(no_rates)["new - ref"]
+

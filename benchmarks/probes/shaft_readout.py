@@ -14,6 +14,10 @@ Read-outs, all in % NSD except the progress ones:
 - `zero_shot[maze]`: maze j's NSD after stage j-1, before it was ever trained (from stage 2 on).
 - `own_stage[maze]`: maze j's NSD after its own stage j (the diagonal).
 - `final_average`: the average over mazes after the last stage.
+- `final_success_average`: the share of evaluation episodes (mean action) that entered the goal cell
+  after the last stage, averaged over the mazes, in %: from results.json's `success_matrix_per_seed`
+  (runs written after c9490a9), or, for a one-seed directory read over all its stages, its
+  per-maze `final` rates. None for a row where a directory has neither; it is then not compared.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
@@ -55,12 +59,28 @@ def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, di
     return start, end
 
 
+def final_success_per_seed(res: dict, stages: int | None) -> np.ndarray | None:
+    """[S] % of evaluation episodes that entered the goal cell after the last stage read (the
+    first `stages`, or all), averaged over the mazes; None where results.json cannot give it per
+    seed (a several-seed run written before `success_matrix_per_seed`, or a one-seed run read over
+    fewer stages than it evaluated: its `final` rates are the last stage's)."""
+    if "success_matrix_per_seed" in res:
+        m = np.asarray(res["success_matrix_per_seed"], np.float64)  # [S, stages, mazes]
+        return 100 * m[:, (stages or m.shape[1]) - 1].mean(axis=-1)
+    n_done = len(res["nsd_matrix_per_seed"][0])
+    if len(res["seeds"]) == 1 and (stages is None or stages == n_done):
+        rates = [res.get("final", {}).get(mz, {}).get("success_rate") for mz in res["mazes"]]
+        if None not in rates:
+            return np.array([100 * float(np.mean(rates))])
+    return None
+
+
 def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
     """One row's read-outs over its run directories (seeds concatenated), over the first `stages`
     stages (None: all that every directory evaluated)."""
     if stages is not None and stages < 1:
         raise ValueError(f"--stages must be at least 1, got {stages}")
-    seeds, nsd, mazes = [], [], None
+    seeds, nsd, mazes, success = [], [], None, []
     start, end = [], []
     for rd in run_dirs:
         if not (rd / "results.json").is_file():
@@ -76,6 +96,7 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
                 raise ValueError(f"{rd}: {m.shape[1]} stage(s) evaluated, fewer than --stages {stages}")
             m = m[:, :stages]
         nsd.append(m)
+        success.append(final_success_per_seed(res, stages))
         s, e = stage_progress(read_metrics(rd), mazes, k)
         for maze in mazes[stages or len(mazes):]:  # a stage past --stages may be cut short: not read
             s[maze] = e[maze] = float("nan")
@@ -93,6 +114,8 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
         "run_dirs": [str(p) for p in run_dirs], "seeds": seeds, "mazes": mazes,
         "nsd_per_seed": np.round(m, 3).tolist(),
         "final_average": np.round([c["average_nsd"] for c in per_seed], 3).tolist(),
+        "final_success_average": (None if any(x is None for x in success)
+                                  else np.round(np.concatenate(success), 3).tolist()),
         "zero_shot": {mz: np.round(zero_shot[:, j], 3).tolist() for j, mz in enumerate(mazes)
                       if np.isfinite(zero_shot[:, j]).any()},
         "own_stage": {mazes[j]: np.round(m[:, j, j], 3).tolist() for j in range(min(m.shape[1], len(mazes)))},
@@ -135,6 +158,8 @@ def compare(rows: dict, all_pairs: bool = False) -> dict:
     for name, ref_name in pairs:
         r, ref = rows[name], rows[ref_name]
         d = {"final_average": _paired(r, ref, lambda x: x["final_average"])}
+        if r["final_success_average"] is not None and ref["final_success_average"] is not None:
+            d["final_success_average"] = _paired(r, ref, lambda x: x["final_success_average"])
         for j, maze in enumerate(ref["mazes"]):
             d[f"final/{maze}"] = _paired(r, ref, lambda x, j=j: [s[-1][j] for s in x["nsd_per_seed"]])
         for key in ("zero_shot", "own_stage"):
@@ -148,7 +173,9 @@ def compare(rows: dict, all_pairs: bool = False) -> dict:
 def format_readout(rows: dict, diffs: dict) -> str:
     lines = []
     for name, r in rows.items():
-        lines.append(f"== {name}: seeds {r['seeds']}, final average {r['final_average']}")
+        lines.append(f"== {name}: seeds {r['seeds']}, final average {r['final_average']}"
+                     + ("" if r["final_success_average"] is None
+                        else f", goal cell reached (% of episodes) {r['final_success_average']}"))
         for s, stage_rows in enumerate(np.asarray(r["nsd_per_seed"]).transpose(1, 0, 2), start=1):
             lines.append(f"  after stage {s}: " + "; ".join(
                 f"{mz} " + ",".join(f"{v:.1f}" for v in stage_rows[:, j]) for j, mz in enumerate(r["mazes"])))

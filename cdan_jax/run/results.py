@@ -93,8 +93,9 @@ def forgetting_fields(nsd_per_seed, maze_names) -> dict:
 
 def seed_average_fields(name: str, per_stage) -> dict:
     """results.json's keys for one evaluation quantity from its values per stage [stages, S, mazes]
-    (fractions): ``<name>_matrix`` (the seed mean per stage and maze) and the final stage's average
-    over the mazes per seed, ``average_<name>_percent`` with ``_per_seed`` and ``_ci95``. For
+    (fractions): ``<name>_matrix`` (the seed mean per stage and maze), ``<name>_matrix_per_seed``
+    ([S, stages, mazes], as ``nsd_matrix_per_seed``) and the final stage's average over the mazes
+    per seed, ``average_<name>_percent`` with ``_per_seed`` and ``_ci95``. For
     ``nsd_sampled`` (the sampled-action NSD) and ``success`` (the share of episodes that entered the
     goal cell: `SUCCESS_NOTE` says why it stands beside NSD)."""
     per_stage = np.asarray(per_stage)
@@ -104,7 +105,8 @@ def seed_average_fields(name: str, per_stage) -> dict:
     return {f"average_{name}_percent": float(100 * seed_avg.mean()),
             f"average_{name}_percent_per_seed": (100 * seed_avg).tolist(),
             f"average_{name}_percent_ci95": ci95_or_none(100 * seed_avg),
-            f"{name}_matrix": per_stage.mean(axis=1).tolist()}
+            f"{name}_matrix": per_stage.mean(axis=1).tolist(),
+            f"{name}_matrix_per_seed": per_stage.transpose(1, 0, 2).tolist()}
 
 
 def _f(x):

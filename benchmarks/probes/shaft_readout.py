@@ -16,8 +16,9 @@ Read-outs, all in % NSD except the progress ones:
 - `final_average`: the average over mazes after the last stage.
 - `final_success_average`: the share of evaluation episodes (mean action) that entered the goal cell
   after the last stage, averaged over the mazes, in %: from results.json's `success_matrix_per_seed`
-  (runs written after c9490a9), or, for a one-seed directory read over all its stages, its
-  per-maze `final` rates. None for a row where a directory has neither; it is then not compared.
+  (runs from 44c74d3 on); read over all its stages, from `average_success_percent_per_seed` (from
+  10e7967 on) or, for a one-seed directory, its per-maze `final` rates (`success_summary`). None
+  for a row where a directory has none of these; it is then not compared.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
@@ -41,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.probes.summarize_run import read_metrics
-from cdan_jax.run.results import ci95_half_width, continual_metrics
+from cdan_jax.run.results import ci95_half_width, continual_metrics, success_summary
 
 
 def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, dict]:
@@ -62,17 +63,18 @@ def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, di
 def final_success_per_seed(res: dict, stages: int | None) -> np.ndarray | None:
     """[S] % of evaluation episodes that entered the goal cell after the last stage read (the
     first `stages`, or all), averaged over the mazes; None where results.json cannot give it per
-    seed (a several-seed run written before `success_matrix_per_seed`, or a one-seed run read over
-    fewer stages than it evaluated: its `final` rates are the last stage's)."""
+    seed (a several-seed run written before the success keys, or a run without
+    `success_matrix_per_seed` read over fewer stages than it evaluated: its other keys are the last
+    stage's)."""
     if "success_matrix_per_seed" in res:
         m = np.asarray(res["success_matrix_per_seed"], np.float64)  # [S, stages, mazes]
         return 100 * m[:, (stages or m.shape[1]) - 1].mean(axis=-1)
-    n_done = len(res["nsd_matrix_per_seed"][0])
-    if len(res["seeds"]) == 1 and (stages is None or stages == n_done):
-        rates = [res.get("final", {}).get(mz, {}).get("success_rate") for mz in res["mazes"]]
-        if None not in rates:
-            return np.array([100 * float(np.mean(rates))])
-    return None
+    if stages not in (None, len(res["nsd_matrix_per_seed"][0])):
+        return None  # the other keys are the last stage's
+    mean, _, per_seed = success_summary(res)
+    if per_seed is not None:
+        return np.asarray(per_seed, np.float64)
+    return np.array([mean]) if mean is not None and len(res["seeds"]) == 1 else None
 
 
 def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:

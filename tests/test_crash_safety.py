@@ -144,3 +144,32 @@ def test_a_seeds_evaluation_keys_do_not_depend_on_the_run_it_is_in():
         old = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(10_000 + s), 3), 1)[0]
         np.testing.assert_array_equal(keys((s,), 3)[0], np.asarray(old))
     assert not np.array_equal(keys((0,), 3), keys((0,), 4))  # each stage (tag) its own draws
+
+
+def test_a_checkpoint_of_another_state_layout_is_refused_and_kept(tmp_path):
+    """A resume with a trainer whose state has other arrays than the saved one (another version
+    of the code) is refused in one line naming the first difference; the checkpoints stay where
+    they are. Before, orbax's mismatch read as a corrupt file: every checkpoint was moved to
+    checkpoints.corrupt/ and the run started over from scratch."""
+    import jax.numpy as jnp
+
+    from cdan_jax.run.checkpoints import CheckpointLayoutError, Checkpoints
+
+    ckpt = Checkpoints(tmp_path / "checkpoints")
+    state = {"a": jnp.ones((2, 3)), "b": jnp.zeros(4, jnp.int32), "c": jnp.arange(5.0)}
+    progress = {"stage": 0, "stage_iteration": 1, "iteration": 1, "evals": []}
+    ckpt.save(state, progress)
+    ckpt.save(state, dict(progress, stage_iteration=2, iteration=2))
+    with pytest.raises(CheckpointLayoutError, match=r"3 saved arrays, 2 in this trainer's state"):
+        ckpt.restore_newest_good({"a": state["a"], "c": state["c"]}, log=lambda s: None)
+    with pytest.raises(CheckpointLayoutError) as e:
+        ckpt.restore_newest_good(dict(state, c=jnp.arange(6.0)), log=lambda s: None)
+    assert str(e.value).startswith(f"checkpoint {ckpt.path(1)} holds a training state of another layout "
+                                   "(array leaf_00002, ['c']: saved [5] float32, this trainer's [6] float32)")
+    assert isinstance(e.value, ConfigError)  # train.py: "error: ..." and exit status 2
+    assert ckpt.steps() == [0, 1] and not (tmp_path / "checkpoints.corrupt").exists()
+    restored, prog, step = ckpt.restore_newest_good(state, log=lambda s: None)
+    assert step == 1 and prog["iteration"] == 2
+    np.testing.assert_array_equal(restored["c"], np.arange(5.0))
+    ckpt.close()
+

@@ -1,5 +1,6 @@
 """train.py end to end: an uninterrupted run's outputs, then faults: a kill during a checkpoint
-save, a corrupt newest checkpoint, Ctrl-C, and a resume of a finished run.
+save, a corrupt newest checkpoint, a checkpoint of another state layout, Ctrl-C, and a resume of
+a finished run.
 
 Each run is a train.py subprocess on the smoke preset (shrunk further) over two mazes,
 3 iterations per stage (6 in all), with the sampled-action evaluation and a diversity rollout of as
@@ -184,6 +185,28 @@ def test_corrupt_newest_checkpoint_falls_back_to_the_previous_one(args, full, tm
     assert "Traceback" not in r.stdout + r.stderr and len(r.stderr.splitlines()) <= 2, r.stderr[-3000:]
     assert (run / "checkpoints.corrupt" / str(steps[-1])).is_dir()
     _same_as_full(run, full)
+
+
+def test_resume_with_another_state_layout_stops_in_one_line_and_moves_nothing(args, full, tmp_path):
+    """A checkpoint another version of the trainer wrote (here: its config edited to narrower
+    layers, so the state's arrays differ): train.py names the difference and stops, with the
+    checkpoints, metrics.jsonl and results as they were."""
+    run = tmp_path / "layout"
+    shutil.copytree(full, run)
+    saved = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(dict(saved, hidden_sizes=[8])))
+    before = [(p.relative_to(run), p.read_bytes()) for p in sorted((run / "checkpoints").rglob("*")) if p.is_file()]
+    metrics, results = (run / "metrics.jsonl").read_bytes(), (run / "results.json").read_bytes()
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "Traceback" not in r.stderr and "compiling the training step" not in r.stdout
+    last = r.stderr.strip().splitlines()[-1]
+    assert re.match(rf"error: checkpoint {re.escape(str((run / 'checkpoints').resolve()))}/\d+ holds a training "
+                    r"state of another layout \(array leaf_\d+, \.params\['policy'\]\['params'\]\['\w+'\]\['kernel'\]: "
+                    r"saved \[1, 16, 8\] float32, this trainer's \[1, 8, 8\] float32\)", last), last
+    assert [(p.relative_to(run), p.read_bytes()) for p in sorted((run / "checkpoints").rglob("*")) if p.is_file()] == before
+    assert not (run / "checkpoints.corrupt").exists()
+    assert (run / "metrics.jsonl").read_bytes() == metrics and (run / "results.json").read_bytes() == results
 
 
 def test_sigint_saves_and_leaves_a_resumable_directory(args, full, tmp_path):

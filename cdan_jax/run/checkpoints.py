@@ -1,7 +1,8 @@
 """A run's checkpoints (orbax): save, restore into a template, fall back past unreadable ones.
 
 The run directory's ``checkpoints/`` holds them (every `checkpoint_every` iterations and each stage
-end); a checkpoint that does not restore is moved to ``checkpoints.corrupt/``. The log filters here
+end); a checkpoint that does not restore is moved to ``checkpoints.corrupt/``, and one of another
+state layout (another version of the trainer) is refused with `CheckpointLayoutError`. The log filters here
 keep a failed restore's noise (absl / orbax logs, asyncio's unraisable closed-loop errors and
 never-retrieved futures) off the console, and nothing else.
 """
@@ -17,9 +18,16 @@ from typing import Callable
 import jax
 import numpy as np
 
+from cdan_jax.config import ConfigError
+
 
 class CheckpointError(RuntimeError):
     """No checkpoint of a run directory could be restored."""
+
+
+class CheckpointLayoutError(ConfigError):
+    """A checkpoint that reads fine but holds a training state of another layout (another version
+    of the trainer wrote it): refused in one line, with nothing moved or cut back."""
 
 
 def first_line(e: BaseException) -> str:
@@ -193,15 +201,45 @@ class Checkpoints:
             restored.append(_weak_like(x, y))
         return jax.tree.unflatten(treedef, restored), progress
 
+    def layout_difference(self, step: int, template) -> str | None:
+        """How the saved state's arrays differ from `template`'s (their number, or the first
+        array whose shape or dtype differs), from the checkpoint's metadata alone; None where they
+        agree, or where the metadata does not read (a corrupt checkpoint: `restore` then fails)."""
+        try:
+            with _QuietLogs(), self._ocp.StandardCheckpointer() as c:
+                meta = c.metadata(self.path(step) / "state")
+            tree = getattr(meta, "item_metadata", meta)  # orbax 0.11+: StepMetadata; before: the tree
+            saved = {k: (tuple(v.shape), np.dtype(v.dtype)) for k, v in tree.items()}
+        except Exception:
+            return None
+        want = {k: (tuple(x.shape), np.dtype(x.dtype)) for k, x in self._flat(template).items()}
+        if saved == want:
+            return None
+        if saved.keys() != want.keys():
+            return f"{len(saved)} saved arrays, {len(want)} in this trainer's state"
+        k = next(k for k in sorted(want) if saved[k] != want[k])
+        where = jax.tree_util.keystr(jax.tree_util.tree_flatten_with_path(template)[0][int(k[len("leaf_"):])][0])
+        return (f"array {k}, {where}: saved {list(saved[k][0])} {saved[k][1]}, "
+                f"this trainer's {list(want[k][0])} {want[k][1]}")
+
     def restore_newest_good(self, template, log: Callable[[str], None] = print, set_aside: bool = True):
         """(state, progress, step) of the newest checkpoint that restores, or None if there is none.
 
         A checkpoint that fails to restore (truncated or corrupt files) is named in one line and
         moved to ``checkpoints.corrupt/`` next to the checkpoint directory (so that it neither
         shadows nor, through max_to_keep, deletes the good ones), and the previous one is tried.
+        A readable checkpoint of another state layout raises `CheckpointLayoutError` instead:
+        its older siblings have that layout too, and setting them all aside would start the run
+        over from scratch.
         """
         _drop_closed_loop_errors()
         for step in reversed(self.steps()):
+            diff = self.layout_difference(step, template)
+            if diff is not None:
+                raise CheckpointLayoutError(
+                    f"checkpoint {self.path(step)} holds a training state of another layout ({diff}): another "
+                    "version of cdan_jax wrote it (environment.jsonl names each start's commit). Resume it with "
+                    "that version, or start over with --overwrite; nothing in the run directory was moved")
             try:
                 with _QuietLogs():
                     state, progress = self.restore(step, template)

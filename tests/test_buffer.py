@@ -20,8 +20,7 @@ NQ, NV, C, L, S, A = 3, 2, 4, 6, 5, 2
 
 # Each field gets a distinct offset so a misrouted field (e.g. qvel written into qpos) shows.
 OFFSETS = dict(
-    qpos=0.1, qvel=0.2, maze_index=1, context=0.3, step_count=2, real_states=0.4,
-    pred_states=0.5, actions=0.6, rewards=0.7, mask=0.8, discounted_return=0.9, window_id=0,
+    qpos=0.1, qvel=0.2, maze_index=1, context=0.3, step_count=2, real_states=0.4, actions=0.6, rewards=0.7, mask=0.8, discounted_return=0.9, window_id=0,
 )
 
 
@@ -46,7 +45,6 @@ def make_windows(ids):
         context=full((C,), OFFSETS["context"]),
         step_count=ids * 10 + OFFSETS["step_count"],
         real_states=full((L, S), OFFSETS["real_states"]),
-        pred_states=full((L, S), OFFSETS["pred_states"]),
         actions=full((L, A), OFFSETS["actions"]),
         rewards=full((L,), OFFSETS["rewards"]),
         mask=full((L,), OFFSETS["mask"]),

@@ -21,8 +21,7 @@ def windows(ids) -> buffer_lib.Window:
     f = lambda *shape: jnp.broadcast_to(ids.reshape((-1,) + (1,) * len(shape)), (ids.shape[0],) + shape)
     i = ids.astype(jnp.int32)
     return buffer_lib.Window(
-        qpos=f(4), qvel=f(3), maze_index=i, context=f(2), step_count=i, real_states=f(L, S),
-        pred_states=f(L, S), actions=f(L, 1), rewards=f(L), mask=f(L), discounted_return=ids,
+        qpos=f(4), qvel=f(3), maze_index=i, context=f(2), step_count=i, real_states=f(L, S), actions=f(L, 1), rewards=f(L), mask=f(L), discounted_return=ids,
         window_id=i, qacc_warmstart=f(3))
 
 
@@ -76,7 +75,7 @@ def test_make_windows_cuts_mask_and_return_at_the_first_episode_end():
     np.testing.assert_array_equal(w.mask, [[1, 1, 0], [1, 1, 1]])
     np.testing.assert_allclose(w.discounted_return, [1 + gamma, 1 + gamma + gamma ** 2])
     np.testing.assert_array_equal(w.real_states, final_obs[..., :S])
-    np.testing.assert_array_equal(w.pred_states, 3.0)
+    assert not hasattr(w, "pred_states")  # predictions are made anew on replay, never stored
     np.testing.assert_array_equal(w.actions, 7.0)
     np.testing.assert_array_equal(w.window_id, [10, 11])
     np.testing.assert_array_equal(w.step_count, [5, 6])

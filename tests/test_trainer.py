@@ -107,7 +107,7 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     L = 3
     ex = buffer_lib.Window(
         qpos=jnp.zeros(2), qvel=jnp.zeros(2), maze_index=jnp.int32(0), context=jnp.zeros(2),
-        step_count=jnp.int32(0), real_states=jnp.zeros((L, 1)), pred_states=jnp.zeros((L, 1)),
+        step_count=jnp.int32(0), real_states=jnp.zeros((L, 1)),
         actions=jnp.zeros((L, 1)), rewards=jnp.zeros(L), mask=jnp.ones(L),
         discounted_return=jnp.zeros(()), window_id=jnp.int32(0), qacc_warmstart=jnp.zeros(2))
     buf = buffer_lib.buffer_init(ex, 4)
@@ -561,7 +561,7 @@ def _windows(mask, step_count, discounted_return, real_states, context):
     return buffer_lib.Window(
         qpos=z((R, 1)), qvel=z((R, 1)), maze_index=z(R, jnp.int32), context=jnp.asarray(context, jnp.float32),
         step_count=jnp.asarray(step_count, jnp.int32), real_states=jnp.asarray(real_states, jnp.float32),
-        pred_states=z((R, L, S)), actions=z((R, L, 1)), rewards=z((R, L)), mask=jnp.asarray(mask, jnp.float32),
+        actions=z((R, L, 1)), rewards=z((R, L)), mask=jnp.asarray(mask, jnp.float32),
         discounted_return=jnp.asarray(discounted_return, jnp.float32), window_id=z(R, jnp.int32))
 
 
@@ -611,7 +611,7 @@ def test_value_gate_in_the_trainer_reads_the_normalised_critic(sc_run):
     threshold = v_start - tr.config.gamma ** L * v_end  # every mask is full: bootstrap gamma^L
     delta = 1e-3 * (1.0 + jnp.abs(threshold))
     stored = _windows(np.ones((R, L)), np.zeros(R), threshold + delta * jnp.array([1, -1, 1, -1]), real, context)
-    stored = stored.replace(actions=jax.random.normal(k3, (R, L, A)), pred_states=jnp.zeros((R, L, S)),
+    stored = stored.replace(actions=jax.random.normal(k3, (R, L, A)),
                             qacc_warmstart=jnp.zeros((R, 1)))
     replay = sc_lib.Replay(slots=jnp.arange(R), stored=stored, valid=jnp.ones(R, bool), env_state=None)
     z = jnp.zeros((R, L))

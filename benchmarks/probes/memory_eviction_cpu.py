@@ -39,7 +39,7 @@ def id_windows(ids: jax.Array) -> buffer_lib.Window:
     z = jnp.zeros((ids.shape[0], 1), jnp.float32)
     zi = jnp.zeros(ids.shape, jnp.int32)
     return buffer_lib.Window(qpos=z, qvel=z, maze_index=zi, context=z, step_count=zi, real_states=z[:, None],
-                             pred_states=z[:, None], actions=z[:, None], rewards=z, mask=z,
+                             actions=z[:, None], rewards=z, mask=z,
                              discounted_return=z[:, 0], window_id=ids)
 
 

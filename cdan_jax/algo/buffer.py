@@ -32,8 +32,9 @@ class Window:
         step_count: ``[]`` int32, the env's episode step counter at the window start, so a
             replay from ``qpos/qvel`` sees the same time limit.
         real_states: ``[L, S]`` real states the discriminator may see (next state ``s_t``
-            after each action).
-        pred_states: ``[L, S]`` the policy's predicted states ``s_hat_t``.
+            after each action). The policy's predicted states are not kept: self-correction
+            replays the window and predicts them anew (a stored copy, never read, was removed
+            on 2026-12-25: 116 MB per seed at the default capacity).
         actions: ``[L, A]``.
         rewards: ``[L]``.
         mask: ``[L]`` float32, 1 for steps inside the episode the window started in (up to and
@@ -51,7 +52,6 @@ class Window:
     context: jax.Array
     step_count: jax.Array
     real_states: jax.Array
-    pred_states: jax.Array
     actions: jax.Array
     rewards: jax.Array
     mask: jax.Array

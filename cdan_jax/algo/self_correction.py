@@ -52,8 +52,7 @@ def make_windows(starts: dict[str, jax.Array], windows: Transition, state_size: 
     """
     mask = buffer_lib.window_mask(windows.done)
     return buffer_lib.Window(
-        **starts, real_states=windows.final_obs[..., :state_size], pred_states=windows.state_pred,
-        actions=windows.action, rewards=windows.reward, mask=mask,
+        **starts, real_states=windows.final_obs[..., :state_size], actions=windows.action, rewards=windows.reward, mask=mask,
         discounted_return=buffer_lib.discounted_return(windows.reward, mask, gamma), window_id=window_id)
 
 

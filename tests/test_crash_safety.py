@@ -173,3 +173,33 @@ def test_a_checkpoint_of_another_state_layout_is_refused_and_kept(tmp_path):
     np.testing.assert_array_equal(restored["c"], np.arange(5.0))
     ckpt.close()
 
+
+def test_overwrite_replaces_only_an_idle_run_directory(tmp_path):
+    """--overwrite empties a run's directory, and nothing else: a directory of other files (a
+    mistyped --run-dir), a symbolic link, or a run another process holds the lock of. Before, each
+    was deleted whole, the last under the running process."""
+    from cdan_jax.run.directory import LOCK_FILE, lock_run_dir, prepare_run_dir
+
+    home = tmp_path / "home"
+    (home / "docs").mkdir(parents=True)
+    (home / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"holds files but is not a run directory \(no config.json\)"):
+        prepare_run_dir(home, overwrite=True, resume=False)
+    assert (home / "notes.txt").read_text() == "mine" and (home / "docs").is_dir()
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    (run / "metrics.jsonl").write_text("row\n")
+    link = tmp_path / "link"
+    link.symlink_to(run)
+    with pytest.raises(ConfigError, match="is a symbolic link"):
+        prepare_run_dir(link, overwrite=True, resume=False)
+    busy = lock_run_dir(run)  # another process training here
+    with pytest.raises(ConfigError, match=f"is in use by another training process \\({LOCK_FILE} is held\\)"):
+        prepare_run_dir(run, overwrite=True, resume=False)
+    assert (run / "metrics.jsonl").read_text() == "row\n"
+    busy.close()
+    prepare_run_dir(run, overwrite=True, resume=False)  # idle: emptied and made again
+    assert run.is_dir() and not any(run.iterdir())
+

@@ -238,8 +238,9 @@ class Checkpoints:
             if diff is not None:
                 raise CheckpointLayoutError(
                     f"checkpoint {self.path(step)} holds a training state of another layout ({diff}): another "
-                    "version of cdan_jax wrote it (environment.jsonl names each start's commit). Resume it with "
-                    "that version, or start over with --overwrite; nothing in the run directory was moved")
+                    "version of cdan_jax wrote it (environment.jsonl names each start's commit), or the run's "
+                    "config.json was edited since. Resume it with that version and config; nothing in the run "
+                    "directory was moved")
             try:
                 with _QuietLogs():
                     state, progress = self.restore(step, template)

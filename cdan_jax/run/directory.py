@@ -23,7 +23,9 @@ def check_run_dir(run_dir: Path, *, overwrite: bool = False, resume: bool = Fals
     created or compiled: train.py, table1 and `prepare_run_dir` all ask here.
 
     A new run needs a missing or empty directory below a writable one; ``overwrite`` accepts a
-    used one (`prepare_run_dir` empties it); ``resume`` needs a run directory (its config.json).
+    used run directory (its config.json; `prepare_run_dir` empties it), and never another
+    directory with files in it, nor a symbolic link: a mistyped ``--run-dir . --overwrite`` must
+    not delete a repository or a home. ``resume`` needs a run directory.
     """
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
@@ -40,16 +42,31 @@ def check_run_dir(run_dir: Path, *, overwrite: bool = False, resume: bool = Fals
             raise ConfigError(f"--resume {run_dir}: no such run directory")
         if not (run_dir / "config.json").is_file():
             raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
-    elif run_dir.is_dir() and any(run_dir.iterdir()) and not overwrite:
-        raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it, or continue it "
-                          f"with: python train.py --resume {run_dir}")
+    elif run_dir.is_dir() and any(run_dir.iterdir()):
+        if not (run_dir / "config.json").is_file():
+            raise ConfigError(f"--run-dir {run_dir} holds files but is not a run directory (no config.json): "
+                              "choose another --run-dir (--overwrite replaces only a run's directory)")
+        if not overwrite:
+            raise ConfigError(f"run directory {run_dir} exists; pass --overwrite to replace it, or continue it "
+                              f"with: python train.py --resume {run_dir}")
+        if run_dir.is_symlink():
+            raise ConfigError(f"--run-dir {run_dir} is a symbolic link: --overwrite empties only a real "
+                              f"directory; pass its target, {run_dir.resolve()}")
 
 
 def prepare_run_dir(run_dir: Path, overwrite: bool, resume: bool) -> None:
-    """`check_run_dir`, then creates the directory (emptied first with ``overwrite``)."""
+    """`check_run_dir`, then creates the directory (emptied first with ``overwrite``).
+
+    The emptying holds the old directory's lock, so a run still training there is refused
+    (`lock_run_dir`) instead of having its files deleted under it while it goes on writing."""
     check_run_dir(run_dir, overwrite=overwrite, resume=resume)
     if overwrite and not resume and run_dir.is_dir():
-        shutil.rmtree(run_dir)
+        held = lock_run_dir(run_dir) if (run_dir / LOCK_FILE).exists() else None
+        try:
+            shutil.rmtree(run_dir)
+        finally:
+            if held is not None:
+                held.close()
     run_dir.mkdir(parents=True, exist_ok=True)
 
 

@@ -81,6 +81,16 @@ def test_merge_refuses_what_is_not_one_model(tmp_path):
         merge_seed_runs([a, fake_run(tmp_path / "d", [0, 3])], tmp_path / "m3")
     with pytest.raises(ConfigError, match="different numbers of stages"):
         merge_seed_runs([a, fake_run(tmp_path / "e", [4], stages=1)], tmp_path / "m4")
+    # two runs stopped after stage 1 of 2: the same count, but not finished
+    with pytest.raises(ConfigError, match=r"stopped after stage 1 of 2: --merge-seeds joins finished runs"):
+        merge_seed_runs([fake_run(tmp_path / "p1", [6], stages=1), fake_run(tmp_path / "p2", [7], stages=1)],
+                        tmp_path / "m6")
+    # a stage's file missing in between: paired by position, stage 2 of one run would meet stage 3 of the other
+    gap = fake_run(tmp_path / "g", [8], stages=3)
+    (gap / "eval" / "stage_2.npz").unlink()
+    with pytest.raises(ConfigError, match=r"g: eval/ lacks stage 2's evaluation \(stage_2.npz\)"):
+        merge_seed_runs([a, gap], tmp_path / "m7")
+    assert not (tmp_path / "m6").exists() and not (tmp_path / "m7").exists()
     ok = fake_run(tmp_path / "f", [5], stall_timeout_s=600.0)  # when a run gives up is not the model
     merge_seed_runs([a, ok], tmp_path / "m5")
     with pytest.raises(ConfigError, match="not empty"):

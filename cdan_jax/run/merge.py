@@ -38,7 +38,13 @@ SHARED_ARRAYS = ("mazes", "labels")
 
 
 def _stage_files(run_dir: Path) -> list[Path]:
-    return [p for _, p in rundir.stage_files(run_dir / "eval")]
+    """eval/stage_<i>.npz in stage order; refuses a run with a stage missing in between, which
+    the merge would otherwise pair with another run's stage by position."""
+    found = rundir.stage_files(run_dir / "eval")
+    for want, (i, _) in enumerate(found):
+        if i != want:
+            raise ConfigError(f"{run_dir}: eval/ lacks stage {want + 1}'s evaluation (stage_{want + 1}.npz)")
+    return [p for _, p in found]
 
 
 def _load(path: Path) -> dict[str, np.ndarray]:
@@ -68,7 +74,8 @@ def merge_seed_runs(run_dirs, out_dir) -> dict:
 
     Refuses (ConfigError, one line) runs whose configs differ in anything but PER_RUN_FIELDS
     (``seeds``, ``run_dir``, ``stall_timeout_s``), that share a seed, that finished different
-    numbers of stages, or an ``out_dir`` that already holds a run.
+    numbers of stages, that stopped before the last stage or lack a stage's evaluation in
+    between, or an ``out_dir`` that already holds a run.
     """
     dirs = [Path(d) for d in run_dirs]
     out = Path(out_dir)
@@ -92,6 +99,11 @@ def merge_seed_runs(run_dirs, out_dir) -> dict:
     if len(counts) != 1 or 0 in counts:
         raise ConfigError("the runs finished different numbers of stages (or none): "
                           + ", ".join(f"{d}: {len(f)}" for d, f in zip(dirs, files)))
+    with np.load(files[0][-1]) as last:
+        n_stages = len(last["mazes"])  # the curriculum's mazes: one stage each
+    if len(files[0]) != n_stages:
+        raise ConfigError(f"the runs stopped after stage {len(files[0])} of {n_stages}: --merge-seeds joins "
+                          "finished runs (resume them first: python train.py --resume RUN_DIR)")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out} is not empty")
     (out / "eval").mkdir(parents=True, exist_ok=True)

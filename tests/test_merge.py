@@ -114,3 +114,24 @@ def test_table1_merge_seeds_cli_builds_the_table(tmp_path, capsys):
     assert table1.main(["--merge-seeds", *map(str, runs), "--out", str(tmp_path / "y")]) == 2
     err = capsys.readouterr().err
     assert f"cannot read {runs[1] / 'eval' / 'stage_2.npz'}" in err and len(err.strip().splitlines()) == 1
+
+
+def test_table1_collect_refuses_another_models_run_and_other_mazes_and_marks_a_partial_one(tmp_path, capsys):
+    out = tmp_path / "t1"
+    fake_run(out / "baseline", [0], algo="baseline")
+    fake_run(out / "sc", [0], algo="baseline")  # a baseline run copied into sc/
+    assert table1.main(["--collect", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == f"error: --collect: {out / 'sc'} holds a baseline run, not sc\n"
+    import shutil
+
+    shutil.rmtree(out / "sc")
+    fake_run(out / "sc", [0], algo="sc", stages=1)  # stopped after stage 1 of 2
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    rows = [r for r in (out / "table1.md").read_text().splitlines() if "(ours" in r]
+    assert [r.split(" | ")[0] for r in rows] == ["| baseline (ours)", "| sc (ours; 1 of 2 stages)"]
+    capsys.readouterr()
+    res = json.loads((out / "sc" / "results.json").read_text())
+    (out / "sc" / "results.json").write_text(json.dumps(dict(res, mazes=["line", "square1"])))
+    assert table1.main(["--collect", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == ("error: --collect: sc was evaluated on ['line', 'square1'], "
+                                       "baseline on ['line', 'corner1']\n")

@@ -100,6 +100,27 @@ def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> li
     return lines
 
 
+def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
+    """Why the models' results.json under ``out`` cannot make one table (None: they can): a
+    directory whose run is another model's, or models evaluated on other mazes (their rows and
+    the pairing would mix them)."""
+    for algo, res in results.items():
+        if res.get("algo", algo) != algo:
+            return f"{out / algo.replace('+', '_')} holds a {res['algo']} run, not {algo}"
+    first, mazes = next(iter(results.items()))[0], next(iter(results.values()))["mazes"]
+    for algo, res in results.items():
+        if res["mazes"] != mazes:
+            return f"{algo} was evaluated on {res['mazes']}, {first} on {mazes}"
+    return None
+
+
+def _row_label(algo: str, res: dict) -> str:
+    """``de (ours)``, or ``de (ours; 3 of 7 stages)`` for a run that stopped before its last stage
+    (its "final" numbers are that stage's)."""
+    done, total = res.get("stages_done"), len(res["mazes"])
+    return f"{algo} (ours; {done} of {total} stages)" if done is not None and done < total else f"{algo} (ours)"
+
+
 def write_table(out: Path, results: dict[str, dict]) -> dict:
     """OUT/table1.md and OUT/table1.json from each model's results.json dict; returns the JSON."""
     names = next(iter(results.values()))["mazes"]
@@ -138,7 +159,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         fg = None if fps is None else float(np.mean(fps))
         fci = None if fps is None else ci95_or_none(fps)
         succ, sci, succ_seeds = success_summary(res)
-        lines.append(runfiles.sd_row_markdown(f"{algo} (ours)", sds, f"{res['average_nsd_percent']:.2f} {spread}",
+        lines.append(runfiles.sd_row_markdown(_row_label(algo, res), sds, f"{res['average_nsd_percent']:.2f} {spread}",
                                             runfiles.fmt(samp, 2), runfiles.fmt_interval(succ, sci, 1),
                                             runfiles.fmt_interval(fg, fci, 2), f"{res['mean_return']:.2f}"))
         table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
@@ -225,6 +246,10 @@ def main(argv=None) -> int:
                  for a in ALGOS if (out / a.replace("+", "_") / "results.json").is_file()}
         if not found:
             print(f"error: no <algo>/results.json under {out}", file=sys.stderr)
+            return 2
+        problem = collect_problem(out, found)
+        if problem:
+            print(f"error: --collect: {problem}", file=sys.stderr)
             return 2
         write_table(out, found)
         print_table(out)

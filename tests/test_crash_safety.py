@@ -203,3 +203,21 @@ def test_overwrite_replaces_only_an_idle_run_directory(tmp_path):
     prepare_run_dir(run, overwrite=True, resume=False)  # idle: emptied and made again
     assert run.is_dir() and not any(run.iterdir())
 
+
+def test_a_resume_drops_the_outputs_written_after_its_checkpoint(tmp_path):
+    """A resume from an older checkpoint than the newest outputs (the newest checkpoint corrupt,
+    or none left): the evaluation and results files of the abandoned attempt go, as its
+    metrics.jsonl rows do; the stages the checkpoint has done keep theirs."""
+    from cdan_jax.run.loop import _drop_outputs_after
+
+    (tmp_path / "eval").mkdir()
+    for name in ("stage_1.npz", "stage_2.npz", "stage_3.npz", "diversity.npz"):
+        (tmp_path / "eval" / name).write_bytes(b"x")
+    for ext in ("json", "csv", "md"):
+        (tmp_path / f"results.{ext}").write_text(json.dumps({"stages_done": 3}) if ext == "json" else "r")
+    assert _drop_outputs_after(tmp_path, 3, 3) == []  # a finished run: all stand
+    assert _drop_outputs_after(tmp_path, 1, 3) == ["eval/stage_2.npz", "eval/stage_3.npz", "eval/diversity.npz",
+                                                   "results.json", "results.csv", "results.md"]
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["stage_1.npz"]
+    assert _drop_outputs_after(tmp_path, 0, 3) == ["eval/stage_1.npz"]  # from scratch
+

@@ -187,6 +187,22 @@ def test_corrupt_newest_checkpoint_falls_back_to_the_previous_one(args, full, tm
     _same_as_full(run, full)
 
 
+def test_resuming_a_finished_run_without_its_results_writes_them_again(args, full, tmp_path):
+    """results.json / .csv / .md deleted (or unreadable) after the run: the last checkpoint holds
+    every stage's evaluation, so a resume writes them again, byte for byte, and trains nothing."""
+    run = tmp_path / "noresults"
+    shutil.copytree(full, run)
+    (run / "results.json").write_text("{ cut")
+    for ext in ("csv", "md"):
+        (run / f"results.{ext}").unlink()
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "removed results.json: not of the checkpoint this resume goes on from" in r.stdout
+    assert "compiling" not in r.stdout
+    for ext in ("json", "csv", "md"):
+        assert (run / f"results.{ext}").read_bytes() == (full / f"results.{ext}").read_bytes(), ext
+
+
 def test_resume_with_another_state_layout_stops_in_one_line_and_moves_nothing(args, full, tmp_path):
     """A checkpoint another version of the trainer wrote (here: its config edited to narrower
     layers, so the state's arrays differ): train.py names the difference and stops, with the

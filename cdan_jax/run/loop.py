@@ -111,6 +111,32 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
     return dropped
 
 
+def _drop_outputs_after(run_dir: Path, stages_done: int, num_stages: int) -> list[str]:
+    """On resume: removes the evaluation files a later point of the run wrote than the checkpoint
+    it goes on from (``eval/stage_<i>.npz`` for i > `stages_done`, ``eval/diversity.npz`` unless
+    every stage is done) and the results files if they count other stages; the resumed run writes
+    them again. Without this, a resume from an older checkpoint (the newest corrupt) or from
+    scratch (none left) kept the abandoned attempt's files: the report read them as stages done,
+    and the diversity rollout, skipped where its file exists, was never redone. Returns the
+    names removed."""
+    from cdan_jax.analysis.rundir import stage_files
+
+    eval_dir = run_dir / "eval"
+    gone = [p for i, p in stage_files(eval_dir) if i >= stages_done] if eval_dir.is_dir() else []
+    if stages_done < num_stages and (eval_dir / "diversity.npz").is_file():
+        gone.append(eval_dir / "diversity.npz")
+    results = run_dir / "results.json"
+    try:
+        stale = results.is_file() and json.loads(results.read_text()).get("stages_done") != stages_done
+    except ValueError:  # unreadable: the next stage end rewrites it
+        stale = True
+    if stale:
+        gone += [run_dir / f"results.{ext}" for ext in ("json", "csv", "md") if (run_dir / f"results.{ext}").is_file()]
+    for p in gone:
+        p.unlink()
+    return [str(p.relative_to(run_dir)) for p in gone]
+
+
 # EX_TEMPFAIL: a stalled run ended by the watchdog; the checkpoints stand, `--resume` goes on
 STALL_EXIT_CODE = 75
 
@@ -260,6 +286,11 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
+            gone = _drop_outputs_after(run_dir, progress["stage"], trainer.num_stages)
+            if gone:
+                log(f"removed {', '.join(gone)}: not of the checkpoint this resume goes on from (redone now)")
+            if progress["evals"] and not (run_dir / "results.json").is_file():
+                write_results(run_dir, names, restore_evals(progress["evals"]), config)
     if state is None:
         state = trainer.init()
     tb = None

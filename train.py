@@ -177,7 +177,8 @@ def main(argv=None) -> int:
     if note:
         print(note)
     print(f"run directory: {run_dir}  algo {cfg.algo}  seeds {list(cfg.seeds)}  "
-          f"{cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_stage} iterations per stage",
+          f"{cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_stage} iterations per stage "
+          f"({cfg.stage_steps_text()})",
           flush=True)
     try:
         res = run_training(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,

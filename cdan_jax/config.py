@@ -355,6 +355,20 @@ class TrainConfig:
         return self.stage_steps // self.steps_per_iteration
 
     @property
+    def trained_steps_per_stage(self) -> int:
+        """The env steps a stage trains: whole iterations, so up to one iteration under
+        ``stage_steps`` (paper-gpu: 9 x 102,400 = 921,600 of its 1e6)."""
+        return self.iterations_per_stage * self.steps_per_iteration
+
+    def stage_steps_text(self) -> str:
+        """``"20,480,000 env steps per stage"``, with the requested budget beside it where whole
+        iterations fall short of it."""
+        done = self.trained_steps_per_stage
+        return f"{done:,} env steps per stage" + (
+            f" (of --stage-steps {self.stage_steps:,}: whole iterations of {self.steps_per_iteration:,})"
+            if done != self.stage_steps else "")
+
+    @property
     def minibatch_windows(self) -> int:
         """Envs (whole unrolls) per PPO minibatch: minibatches split the env axis."""
         return self.num_envs // self.num_minibatches

@@ -210,3 +210,16 @@ def test_a_saved_config_without_later_fields_keeps_its_behaviour():
     assert cfg.replace(memory_eviction="random", sc_imitation_scope="past_stages",
                        normalize_context=False, normalize_position=False) == fresh
     assert TrainConfig.from_dict(fresh.to_dict()) == fresh  # written today: read back as written
+
+
+def test_a_stage_trains_whole_iterations_and_says_so():
+    """stage_steps is a budget: a stage trains whole iterations, so paper-gpu's 1e6 is 9 x 1024 x 100
+    = 921,600 env steps, and the console, table1 and the report say both numbers."""
+    cfg = table1.resolve("paper-gpu", algo="baseline", seeds=(0,))
+    assert (cfg.iterations_per_stage, cfg.trained_steps_per_stage) == (9, 921_600)
+    assert cfg.stage_steps_text() == "921,600 env steps per stage (of --stage-steps 1,000,000: whole iterations of 102,400)"
+    assert apply_preset("gpu").stage_steps_text() == "20,480,000 env steps per stage"
+    from cdan_jax.analysis.report import _stage_steps_cell
+
+    assert _stage_steps_cell(cfg.to_dict()).startswith("921,600 (of --stage-steps 1,000,000")
+    assert _stage_steps_cell({"stage_steps": 5, "no_such_field": 1}) == "5"

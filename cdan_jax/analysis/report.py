@@ -78,6 +78,17 @@ def _img(path: Path, out: Path, alt: str) -> str:
     return f"![{alt}]({os.path.relpath(path, out)})"
 
 
+
+def _stage_steps_cell(cfg: dict) -> str:
+    """The env steps a stage trained (`TrainConfig.stage_steps_text`), from the run's config.json
+    dict; what it holds as it is where that does not read as a config."""
+    from cdan_jax.config import TrainConfig
+
+    try:
+        return TrainConfig.from_dict(cfg).stage_steps_text().replace(" env steps per stage", "", 1)
+    except Exception:  # noqa: BLE001 - a config.json of another version: show its field
+        return f"{cfg.get('stage_steps', '?')}"
+
 def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
     """The run's part of report.md (its figures are drawn on the way)."""
     traj_paths = plot_trajectories(run, out)
@@ -98,8 +109,7 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
              "| | |", "|---|---|",
              f"| algorithm | {run.algo} |", f"| seeds | {', '.join(map(str, run.seeds))} |",
              f"| mazes (curriculum order) | {', '.join(run.maze_names)} |",
-             f"| env steps per stage | {cfg.get('stage_steps', '?'):,} |" if isinstance(cfg.get("stage_steps"), int)
-             else f"| env steps per stage | {cfg.get('stage_steps', '?')} |",
+             f"| env steps per stage | {_stage_steps_cell(cfg)} |",
              f"| envs x unroll | {cfg.get('num_envs', '?')} x {cfg.get('unroll_length', '?')} |",
              f"| evaluation episodes per maze | {np.asarray(ev['trajectories']).shape[2]} |",
              f"| average NSD (final) | {avg:.2f}% (paper baseline {paper.BASELINE_NSD_PERCENT:.2f}%, "

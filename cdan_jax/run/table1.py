@@ -274,7 +274,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results = {}
     for a in algos:
-        print(f"=== {a}: {cfgs[a].num_envs} envs x {len(seeds)} seeds, {cfgs[a].stage_steps:,} steps per stage", flush=True)
+        print(f"=== {a}: {cfgs[a].num_envs} envs x {len(seeds)} seeds, {cfgs[a].stage_steps_text()}", flush=True)
         try:
             results[a] = run_training(cfgs[a], Path(cfgs[a].run_dir), overwrite=args.overwrite)
         except TrainingInterrupted as e:

@@ -203,6 +203,26 @@ def test_resuming_a_finished_run_without_its_results_writes_them_again(args, ful
         assert (run / f"results.{ext}").read_bytes() == (full / f"results.{ext}").read_bytes(), ext
 
 
+def test_resume_after_config_json_was_edited_stops_in_one_line(args, full, tmp_path):
+    """config.json edited after training (here the learning rate: the state's layout is the same):
+    a resume names what changed and stops, rather than train on and label the run with the new
+    value. Moving the directory is fine: run_dir is not part of the record."""
+    run = tmp_path / "moved" / "edited"
+    shutil.copytree(full, run)
+    saved = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(dict(saved, learning_rate=0.0123)))
+    r = _run(args[:2] + ["--resume", str(run)])
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-3000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(rf"error: --resume {re.escape(str(run))}: checkpoint \d+ was trained with another config or "
+                        rf"curriculum than the run's config.json and curriculum file now \(learning_rate "
+                        rf"{saved['learning_rate']!r} -> 0.0123\): put them back as they were, or start a new run in "
+                        r"another --run-dir", last), last
+    (run / "config.json").write_text(json.dumps(saved))
+    r = _run(args[:2] + ["--resume", str(run)])  # put back: the finished run resumes (trains nothing)
+    assert r.returncode == 0 and "nothing to train" in r.stdout, r.stdout[-2000:] + r.stderr[-3000:]
+
+
 def test_resume_with_another_state_layout_stops_in_one_line_and_moves_nothing(args, full, tmp_path):
     """A checkpoint another version of the trainer wrote (here: its config edited to narrower
     layers, so the state's arrays differ): train.py names the difference and stops, with the

@@ -132,10 +132,13 @@ class Checkpoints:
     `restore_newest_good` tries them newest first.
     """
 
-    def __init__(self, directory: Path, max_to_keep: int = 2):
+    def __init__(self, directory: Path, max_to_keep: int = 2, meta: dict | None = None):
+        """``meta``: JSON saved with every checkpoint's progress under ``"run"`` (the trainer's
+        what-was-trained record: `run.loop` checks it on resume)."""
         import orbax.checkpoint as ocp
 
         self._ocp = ocp
+        self._meta = meta
         self.directory = Path(directory).resolve()
         self._saves = 0
         with _QuietLogs():
@@ -158,7 +161,8 @@ class Checkpoints:
         step = 0 if latest is None else latest + 1
         self._saves += 1
         self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(self._flat(state)), progress=ocp.args.JsonSave(progress)), force=True)
+            state=ocp.args.StandardSave(self._flat(state)),
+            progress=ocp.args.JsonSave(progress if self._meta is None else {**progress, "run": self._meta})), force=True)
         # fault injection for the tests: SIGKILL while this save is still being written
         if os.environ.get("CDAN_FAULT_KILL_IN_SAVE") == str(self._saves):
             import signal

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from cdan_jax import runfiles
-from cdan_jax.config import RESUME_MAY_CHANGE, TrainConfig
+from cdan_jax.config import RESUME_MAY_CHANGE, ConfigError, TrainConfig
 from cdan_jax.paper import BASELINE_NSD_PERCENT
 from cdan_jax.run.checkpoints import Checkpoints, first_line
 from cdan_jax.run.directory import lock_run_dir, prepare_run_dir
@@ -109,6 +109,18 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
             dropped += 1
     runfiles.write_text_atomic(path, "".join(k + "\n" for k in kept))
     return dropped
+
+
+def _edited_since(trained: dict, now: dict, step: int) -> str:
+    """One line naming what differs between the config and mazes a checkpoint was trained with
+    and the run directory's config.json and curriculum now."""
+    a, b = trained.get("config", {}), now["config"]
+    diffs = [f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    if trained.get("mazes") != now["mazes"]:
+        diffs.append(f"mazes {trained.get('mazes')} -> {now['mazes']}")
+    return (f"checkpoint {step} was trained with another config or curriculum than the run's config.json and "
+            f"curriculum file now ({'; '.join(diffs)}): put them back as they were, or start a new run "
+            "in another --run-dir")
 
 
 def _drop_outputs_after(run_dir: Path, stages_done: int, num_stages: int) -> list[str]:
@@ -264,7 +276,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
         # where this process runs: a resume may land on another card, versions or XLA flags, and on a
         # GPU the flags decide whether the run is bit-repeatable (benchmarks/results/determinism/)
         runfiles.append_environment(run_dir, "resume" if resume else "fresh")
-    ckpt = Checkpoints(run_dir / "checkpoints")
+    # what a checkpoint was trained with: a resume refuses a config.json or curriculum edited since
+    run_meta = json.loads(json.dumps({"config": {k: v for k, v in config.to_dict().items()
+                                                 if k not in RESUME_MAY_CHANGE + ("run_dir",)}, "mazes": names}))
+    ckpt = Checkpoints(run_dir / "checkpoints", meta=run_meta)
 
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
     state = None
@@ -274,6 +289,9 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             log(f"no checkpoint in {run_dir / 'checkpoints'} to resume from: starting from scratch")
         else:
             state, progress, step = found
+            trained = progress.pop("run", None)  # None: a checkpoint from before this record
+            if trained is not None and trained != run_meta:
+                raise ConfigError(f"--resume {run_dir}: " + _edited_since(trained, run_meta, step))
             if trainer.num_devices > 1:
                 state = jax.device_put(state, trainer.state_shardings(state))
             if progress["stage"] >= trainer.num_stages:  # the last checkpoint is the finished run's

@@ -73,6 +73,8 @@ def test_run_dir_that_is_a_file(capsys, tmp_path):
     assert capsys.readouterr().err == f"error: --run-dir {f} is a file, not a directory\n"
     assert train_cli.main(["--preset", "smoke", "--run-dir", str(f / "sub")]) == 2
     assert capsys.readouterr().err == f"error: --run-dir {f / 'sub'}: {f} is a file, not a directory\n"
+    assert train_cli.main(["--resume", str(f)]) == 2  # the flag the user gave is the one named
+    assert capsys.readouterr().err == f"error: --resume {f} is a file, not a directory\n"
     assert f.read_text() == "x"
 
 

@@ -28,15 +28,16 @@ def check_run_dir(run_dir: Path, *, overwrite: bool = False, resume: bool = Fals
     not delete a repository or a home. ``resume`` needs a run directory.
     """
     run_dir = Path(run_dir)
+    flag = "--resume" if resume else "--run-dir"  # the flag that named this directory
     if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+        raise ConfigError(f"{flag} {run_dir} is a file, not a directory")
     parent = run_dir
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if parent.exists() and not parent.is_dir():
-        raise ConfigError(f"--run-dir {run_dir}: {parent} is a file, not a directory")
+        raise ConfigError(f"{flag} {run_dir}: {parent} is a file, not a directory")
     if parent.exists() and not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(f"--run-dir {run_dir}: {parent} is not writable")
+        raise ConfigError(f"{flag} {run_dir}: {parent} is not writable")
     if resume:
         if not run_dir.is_dir():
             raise ConfigError(f"--resume {run_dir}: no such run directory")

@@ -360,11 +360,11 @@ class TrainConfig:
         ``stage_steps`` (paper-gpu: 9 x 102,400 = 921,600 of its 1e6)."""
         return self.iterations_per_stage * self.steps_per_iteration
 
-    def stage_steps_text(self) -> str:
-        """``"20,480,000 env steps per stage"``, with the requested budget beside it where whole
-        iterations fall short of it."""
+    def stage_steps_text(self, unit: str = " env steps per stage") -> str:
+        """``"20,480,000 env steps per stage"`` (``unit`` after the number), with the requested
+        budget beside it where whole iterations fall short of it."""
         done = self.trained_steps_per_stage
-        return f"{done:,} env steps per stage" + (
+        return f"{done:,}{unit}" + (
             f" (of --stage-steps {self.stage_steps:,}: whole iterations of {self.steps_per_iteration:,})"
             if done != self.stage_steps else "")
 

@@ -78,16 +78,16 @@ def _img(path: Path, out: Path, alt: str) -> str:
     return f"![{alt}]({os.path.relpath(path, out)})"
 
 
-
 def _stage_steps_cell(cfg: dict) -> str:
     """The env steps a stage trained (`TrainConfig.stage_steps_text`), from the run's config.json
     dict; what it holds as it is where that does not read as a config."""
     from cdan_jax.config import TrainConfig
 
     try:
-        return TrainConfig.from_dict(cfg).stage_steps_text().replace(" env steps per stage", "", 1)
+        return TrainConfig.from_dict(cfg).stage_steps_text(unit="")
     except Exception:  # noqa: BLE001 - a config.json of another version: show its field
         return f"{cfg.get('stage_steps', '?')}"
+
 
 def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
     """The run's part of report.md (its figures are drawn on the way)."""

@@ -211,8 +211,8 @@ class Checkpoints:
         agree, or where the metadata does not read (a corrupt checkpoint: `restore` then fails)."""
         try:
             with _QuietLogs(), self._ocp.StandardCheckpointer() as c:
-                meta = c.metadata(self.path(step) / "state")
-            tree = getattr(meta, "item_metadata", meta)  # orbax 0.11+: StepMetadata; before: the tree
+                saved_meta = c.metadata(self.path(step) / "state")
+            tree = getattr(saved_meta, "item_metadata", saved_meta)  # orbax 0.11+: StepMetadata; before: the tree
             saved = {k: (tuple(v.shape), np.dtype(v.dtype)) for k, v in tree.items()}
         except Exception:
             return None

@@ -107,10 +107,10 @@ def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
     for algo, res in results.items():
         if res.get("algo", algo) != algo:
             return f"{out / algo.replace('+', '_')} holds a {res['algo']} run, not {algo}"
-    first, mazes = next(iter(results.items()))[0], next(iter(results.values()))["mazes"]
+    first, ref = next(iter(results.items()))
     for algo, res in results.items():
-        if res["mazes"] != mazes:
-            return f"{algo} was evaluated on {res['mazes']}, {first} on {mazes}"
+        if res["mazes"] != ref["mazes"]:
+            return f"{algo} was evaluated on {res['mazes']}, {first} on {ref['mazes']}"
     return None
 
 

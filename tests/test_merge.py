@@ -129,6 +129,17 @@ def test_table1_collect_refuses_another_models_run_and_other_mazes_and_marks_a_p
     assert table1.main(["--collect", "--out", str(out)]) == 0
     rows = [r for r in (out / "table1.md").read_text().splitlines() if "(ours" in r]
     assert [r.split(" | ")[0] for r in rows] == ["| baseline (ours)", "| sc (ours; 1 of 2 stages)"]
+    # its "final" is stage 1's: paired with the baseline's stage 2 it would read as a cost
+    md = (out / "table1.md").read_text()
+    t = json.loads((out / "table1.json").read_text())
+    assert t["paired_vs_baseline"] == {} and t["forgetting_paired_vs_baseline"] == {}
+    assert t["not_paired_stages"] == {"sc": "1 of 2 stages, baseline 2"}
+    assert "Paired against the baseline" not in md and "earlier stage: sc (1 of 2 stages, baseline 2)." in md
+    fake_run(out / "de", [0], algo="de", stages=1)  # two partial runs of one length pair with each other
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    t = json.loads((out / "table1.json").read_text())
+    assert set(t["not_paired_stages"]) == {"de", "sc"} and list(t["paired_other_pairs"]) == ["sc - de"]
+    shutil.rmtree(out / "de")
     capsys.readouterr()
     res = json.loads((out / "sc" / "results.json").read_text())
     (out / "sc" / "results.json").write_text(json.dumps(dict(res, mazes=["line", "square1"])))

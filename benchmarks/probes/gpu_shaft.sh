@@ -31,7 +31,7 @@
 #     descdivr     --diversity-reward 0.3 (the discriminator's log q(c | real states) paid to the actor)
 # SEEDS (default 100,101,102) and TMO (per-row seconds, default 530) set the rest; PROBE_PRESET=smoke
 # runs it at toy size on a CPU. OUT_DIR/runs.tgz (the run directories without checkpoints, eval
-# files or events) is rewritten every 20 s, so a call cut off by its time limit still returns them.
+# files or events) is rewritten every 5 s, so a call cut off by its time limit still returns them.
 # Read the rows: the first read-out is maze2's zero-shot NSD after stage 2 (0.0 in every committed
 # normalised run: benchmarks/results/cdan_probes/README.md, seventh session of 2026-12-16).
 set -u
@@ -47,7 +47,7 @@ snap() { tar czf "$out/runs.tmp" --exclude=checkpoints --exclude=eval --exclude=
     -C "$(dirname "$PROBE_RUN_ROOT")" "$(basename "$PROBE_RUN_ROOT")" 2>/dev/null \
     && mv "$out/runs.tmp" "$out/runs.tgz"; }
 source "$(dirname "$0")/snapshots.sh"
-snapshots_start 20
+snapshots_start 5
 pids=()
 for row in ${rows//,/ }; do
   case $row in

@@ -8,7 +8,7 @@
 #      a trained gait meets the walls: its metrics.jsonl logs env/missed_contact (spheres per step
 #      on a box no slot held) and env/missed_depth_max (the deepest such overlap, metres), and its
 #      results give NSD beside Table 1's same-seed baseline. OUT_DIR/walls_run.tgz (config,
-#      results, metrics.jsonl; no checkpoints, eval files or events) is rewritten every 20 s.
+#      results, metrics.jsonl; no checkpoints, eval files or events) is rewritten every 5 s.
 #   bash benchmarks/probes/gpu_walls.sh OUT_DIR
 # T_PROFILE (default 120) and T_TRAIN (default 400) bound the two parts, in seconds. PARTS (default
 # profile,train) picks the parts, so the two can go into separate device calls.
@@ -32,7 +32,7 @@ run=/tmp/walls_run; rm -rf "$run"
 snap() { tar czf "$out/walls_run.tmp" --exclude=checkpoints --exclude=eval --exclude='events*' \
     -C "$(dirname "$run")" "$(basename "$run")" 2>/dev/null && mv "$out/walls_run.tmp" "$out/walls_run.tgz"; }
 source "$(dirname "$0")/snapshots.sh"
-snapshots_start 20
+snapshots_start 5
 timeout "${T_TRAIN:-400}" python train.py --preset "${PRESET:-gpu}" --seeds "${SEED:-0}" --foot-slots 1 \
     --wall-collider analytic --wall-condim 1 --run-dir "$run" > "$out/walls_run.log" 2>&1
 echo "train rc=$?" >> "$out/walls_run.log"

@@ -61,6 +61,9 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
     seed removes what a seed does to every model alike (its initial parameters and states and its
     maze draws; its evaluation's draws too since evaluation keys are per seed, `Trainer.seed_keys`),
     so the paired interval is the test of "beats the baseline", not the overlap of two intervals.
+
+    A model evaluated over another number of stages than the reference is left out too: a
+    partial run's "final" numbers are an earlier stage's (`unpaired_stages` says which).
     """
     per_seed = per_seed or (lambda res: res["average_nsd_percent_per_seed"])
     base = results.get(reference)
@@ -72,7 +75,7 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
     b = dict(zip(base["seeds"], values[reference]))
     paired = {}
     for algo, res in results.items():
-        if algo == reference or values[algo] is None:
+        if algo == reference or values[algo] is None or stages_done(res) != stages_done(base):
             continue
         mine = dict(zip(res.get("seeds") or [], values[algo]))
         common = [seed for seed in base["seeds"] if seed in mine]
@@ -84,6 +87,23 @@ def paired_by_seed(results: dict[str, dict], per_seed=None, reference: str = "ba
                         "difference_mean": float(d.mean()), "difference_ci95": hw,
                         "excludes_zero": None if hw is None else bool(abs(d.mean()) > hw)}
     return paired
+
+
+def stages_done(res: dict) -> int:
+    """How many stages a results.json evaluated (the rows of its NSD matrix; ``stages_done`` where
+    it says so)."""
+    return res.get("stages_done") or len(res["nsd_matrix"])
+
+
+def unpaired_stages(results: dict[str, dict], reference: str = "baseline") -> dict[str, str]:
+    """The models that ``paired_by_seed`` leaves out of the reference's pairing because they were
+    evaluated over another number of stages, each with why: ``{"sc": "5 of 7 stages, baseline 7"}``."""
+    base = results.get(reference)
+    if base is None:
+        return {}
+    total, ref = len(base["mazes"]), stages_done(base)
+    return {algo: f"{stages_done(res)} of {total} stages, {reference} {ref}" for algo, res in results.items()
+            if algo != reference and stages_done(res) != ref}
 
 
 def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> list[str]:
@@ -182,6 +202,10 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         lines += paired_section("Paired against the baseline: each model's per-seed average % NSD minus the "
                                 "baseline's on the same seed; mean ± the 95% Student-t interval of the differences:",
                                 "model", paired)
+    unpaired = unpaired_stages(results)
+    if unpaired:  # a partial run's "final" is an earlier stage: pair it with benchmarks/probes/shaft_readout.py --stages N
+        lines += ["", "Left out of every pairing with a model evaluated over another number of stages, since their final "
+                  "numbers come from an earlier stage: " + "; ".join(f"{algo} ({why})" for algo, why in unpaired.items()) + "."]
     order = list(results)  # each other pair once: the later model minus the earlier
     pairs = {f"{algo} - {ref}": p for i, ref in enumerate(order) if ref != "baseline"
              for algo, p in paired_by_seed(results, reference=ref).items() if order.index(algo) > i}
@@ -200,7 +224,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     payload = {"mazes": names, "models": table, "paired_vs_baseline": paired, "paired_other_pairs": pairs,
-               "forgetting_paired_vs_baseline": paired_fg, "paper": table1_json()}
+               "forgetting_paired_vs_baseline": paired_fg, "not_paired_stages": unpaired, "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload
 

@@ -146,3 +146,34 @@ def test_table1_collect_refuses_another_models_run_and_other_mazes_and_marks_a_p
     assert table1.main(["--collect", "--out", str(out)]) == 2
     assert capsys.readouterr().err == ("error: --collect: sc was evaluated on ['line', 'square1'], "
                                        "baseline on ['line', 'corner1']\n")
+
+
+def test_table1_of_one_model_keeps_the_models_an_earlier_call_left(tmp_path, monkeypatch, capsys):
+    """Table 1 may land model by model: `table1 --algos sc` into a directory that holds an earlier
+    call's baseline tables both and pairs them (it wrote sc alone, and the pairing was lost); an
+    earlier model evaluated on other mazes is left out of the table, not mixed in."""
+    from cdan_jax.run import loop
+
+    out = tmp_path / "t1"
+    fake_run(out / "baseline", [0, 1], algo="baseline")
+
+    def fake_training(cfg, run_dir, overwrite=False):  # what run_training leaves: results.json, returned
+        if overwrite:
+            import shutil
+
+            shutil.rmtree(run_dir)
+        fake_run(Path(run_dir), cfg.seeds, algo=cfg.algo)
+        return json.loads((Path(run_dir) / "results.json").read_text())
+
+    monkeypatch.setattr(loop, "run_training", fake_training)
+    assert table1.main(["--preset", "smoke", "--algos", "sc", "--seeds", "0,1", "--out", str(out)]) == 0
+    t = json.loads((out / "table1.json").read_text())
+    assert list(t["models"]) == ["baseline", "sc"]
+    assert t["paired_vs_baseline"]["sc"]["seeds"] == [0, 1]  # fake_run's sc and baseline are equal per seed
+    assert t["paired_vs_baseline"]["sc"]["difference_per_seed"] == [0.0, 0.0]
+    assert f"the table also holds baseline from {out}, trained by an earlier call" in capsys.readouterr().out
+    res = json.loads((out / "baseline" / "results.json").read_text())
+    (out / "baseline" / "results.json").write_text(json.dumps(dict(res, mazes=["line", "square1"])))
+    assert table1.main(["--preset", "smoke", "--algos", "sc", "--seeds", "0,1", "--out", str(out), "--overwrite"]) == 0
+    assert list(json.loads((out / "table1.json").read_text())["models"]) == ["sc"]
+    assert "also holds" not in capsys.readouterr().out

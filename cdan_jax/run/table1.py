@@ -134,6 +134,24 @@ def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
     return None
 
 
+def read_results(out: Path, algos=ALGOS) -> dict[str, dict]:
+    """Each model's results.json under ``out`` (``out/<algo>/``, '+' as '_'), in ALGOS' order."""
+    return {a: json.loads((out / a.replace("+", "_") / "results.json").read_text())
+            for a in ALGOS if a in algos and (out / a.replace("+", "_") / "results.json").is_file()}
+
+
+def table_with_earlier_models(out: Path, results: dict[str, dict]) -> tuple[dict[str, dict], list[str]]:
+    """The models to table after this call trained ``results``: those, and every other model an
+    earlier call left in ``out`` (Table 1 may land model by model, one call each), in ALGOS' order.
+    Returns them and the earlier ones' names; only this call's models where an earlier one cannot
+    share the table (``collect_problem``: another model's run or other mazes)."""
+    earlier = read_results(out, [a for a in ALGOS if a not in results])
+    merged = {a: results.get(a) or earlier[a] for a in ALGOS if a in results or a in earlier}
+    if earlier and collect_problem(out, merged) is None:
+        return merged, list(earlier)
+    return results, []
+
+
 def _row_label(algo: str, res: dict) -> str:
     """``de (ours)``, or ``de (ours; 3 of 7 stages)`` for a run that stopped before its last stage
     (its "final" numbers are that stage's)."""
@@ -266,8 +284,7 @@ def main(argv=None) -> int:
         args.collect = True
     if args.collect:
         out = Path(args.out)
-        found = {a: json.loads((out / a.replace("+", "_") / "results.json").read_text())
-                 for a in ALGOS if (out / a.replace("+", "_") / "results.json").is_file()}
+        found = read_results(out)
         if not found:
             print(f"error: no <algo>/results.json under {out}", file=sys.stderr)
             return 2
@@ -296,7 +313,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    results = {}
+    results, earlier = {}, []
     for a in algos:
         print(f"=== {a}: {cfgs[a].num_envs} envs x {len(seeds)} seeds, {cfgs[a].stage_steps_text()}", flush=True)
         try:
@@ -304,7 +321,10 @@ def main(argv=None) -> int:
         except TrainingInterrupted as e:
             print(str(e), file=sys.stderr)
             return 130
-        write_table(out, results)
+        table, earlier = table_with_earlier_models(out, results)
+        write_table(out, table)
+    if earlier:  # this call's model(s) beside those an earlier call left here (as --collect tables them)
+        print(f"the table also holds {', '.join(earlier)} from {out}, trained by an earlier call")
     print_table(out)
     return 0
 

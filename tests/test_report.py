@@ -48,15 +48,19 @@ def reward_term_of(iteration: int, term: int) -> float:
 
 
 def write_run(d: Path, algo: str = "de+sc", stages: int = 2, rows_per_stage: int = 5,
-              steps_per_second: bool = True, maze_metrics: bool = True, reward_terms: bool = True) -> Path:
-    """A fake run directory with `stages` finished stages; without ``steps_per_second`` (or
+              steps_per_second: bool = True, maze_metrics: bool = True, reward_terms: bool = True,
+              seeds: tuple[int, ...] = (0, 1)) -> Path:
+    """A fake run directory with `stages` finished stages of `seeds` (the eval arrays' [S] axis in
+    that order; default 0, 1: S of them); without ``steps_per_second`` (or
     ``maze_metrics``, ``reward_terms``) its metrics.jsonl is that of a run written before steps/s (or
     the per-maze curves, the reward terms) were logged there. A maze's curves are NaN before its
     stage, as the trainer logs them."""
     d.mkdir(parents=True)
+    S = len(seeds)  # noqa: N806 - the module's S for this run
     cur = d.parent / f"{d.name}.curriculum"
     cur.write_text("; test curriculum\n" + "".join(f"{mazes_lib.MAZES_DIR / n}.maze\n" for n in MAZES))
-    cfg = dataclasses.replace(apply_preset("smoke"), algo=algo, seeds=(0, 1), curriculum=str(cur), run_dir=str(d))
+    cfg = dataclasses.replace(apply_preset("smoke"), algo=algo, seeds=tuple(seeds), curriculum=str(cur),
+                              run_dir=str(d))
     (d / "config.json").write_text(cfg.to_json() + "\n")
     mazes = mazes_lib.load_curriculum(cur)
     rng = np.random.default_rng(0)
@@ -459,6 +463,33 @@ def test_plot_fixes_labels_titles_and_no_return_before_an_episode(tmp_path, monk
     fig = figs["trajectories_stage_1.png"]
     box = fig._suptitle.get_window_extent()
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height
+
+
+@pytest.mark.parametrize("seeds", [(3,), (5, 7)])
+def test_labels_name_the_runs_seed_ids(tmp_path, monkeypatch, seeds):
+    """A run of ``--seeds 3`` (or 5,7) labels its trajectories with seed 3 (5), the id of row 0 of the
+    eval arrays, never "seed 0" (its index); the per-seed return curves are labelled by id too."""
+    d = write_run(tmp_path / "run", seeds=seeds)
+    assert rundir.load_run(d).seeds == list(seeds)
+    figs = _capture_figures(monkeypatch)
+    md = report.make_report(d).read_text()
+    assert "seed 0" not in md
+    final = md.split("## Trajectories of the final policy", 1)[1].split("##", 1)[0]
+    want = f"seed {seeds[0]}" if len(seeds) == 1 else "seed 5 (the first of seeds 5, 7)"
+    assert f"evaluation trajectories of {want} (torso" in final and f"seed {seeds[0]}'s NSD" in final
+    stages = md.split("## Trajectories after each stage", 1)[1].split("##", 1)[0]
+    assert f"the policy ({want}) is shown" in stages
+    for name in ("trajectories_final.png", "trajectories_stage_1.png", "trajectories_stage_2.png"):
+        title = figs[name]._suptitle.get_text().replace("\n", " ")
+        assert f"seed {seeds[0]}," in title and "seed 0" not in title, (name, title)
+    labels = [line.get_label() for line in figs["curves.png"].axes[0].lines]  # the return panel
+    per_seed = [f"seed {s}" for s in seeds] if len(seeds) > 1 else []  # one seed: no thin lines
+    assert [t for t in labels if t.startswith("seed ")] == per_seed
+    # config.json without seeds (hand-edited or older): results.json's seeds, not a made-up 0
+    cfg = json.loads((d / "config.json").read_text())
+    del cfg["seeds"]
+    (d / "config.json").write_text(json.dumps(cfg))
+    assert rundir.load_run(d).seeds == list(seeds)
 
 
 def test_run_dirs_with_0_based_stage_files_still_load(run_dir):

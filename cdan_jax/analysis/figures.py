@@ -105,7 +105,7 @@ def draw_maze(ax, maze: mazes_lib.Maze, cell: float = CELL_SIZE) -> None:
 
 
 def _trajectory_figure(run: RunData, ev: dict, maze_ids: Sequence[int], title: str, path: Path) -> Path:
-    """One panel per maze id: the maze and ev's N trajectories of seed 0."""
+    """One panel per maze id: the maze and ev's N trajectories of row 0 of [S] (run.shown_seed)."""
     from matplotlib import colormaps
 
     import textwrap
@@ -143,7 +143,7 @@ def _trajectory_figure(run: RunData, ev: dict, maze_ids: Sequence[int], title: s
 def plot_trajectories(run: RunData, out: Path) -> list[Path]:
     """trajectories_final.png (all mazes) and trajectories_stage_<i>.png (i = 1, 2, ...: mazes 1..i)."""
     n = len(run.maze_names)
-    seed = run.seeds[0] if run.seeds else 0
+    seed = run.shown_seed
     stage, ev = run.final
     n_eps = np.asarray(ev["trajectories"]).shape[2]
     paths = [_trajectory_figure(
@@ -173,7 +173,7 @@ def plot_diversity(run: RunData, out: Path) -> tuple[Path, str]:
             labels = [f"context {c}" for c in range(traj.shape[1])]
         source = ("Trajectories of the final policy rolled out in an empty square "
                   "(`eval/diversity.npz`), one colour per context, drawn relative to the start.")
-        title = f"{run.algo}: empty-square rollouts by context (seed {run.seeds[0] if run.seeds else 0})"
+        title = f"{run.algo}: empty-square rollouts by context (seed {run.shown_seed})"
     else:
         traj = np.asarray(run.final[1]["trajectories"], float)
         labels = [f"{m} ({i})" for i, m in enumerate(run.maze_names)]

@@ -8,7 +8,7 @@ Writes into RUN_DIR (or ``--out DIR``) PNG figures and ``report.md`` that shows 
 with relative links:
 
   trajectories_final.png     every maze top-down (walls, start, goal cell), the final
-                             policy's evaluation trajectories (seed 0), one panel per maze
+                             policy's evaluation trajectories (the run's first seed), one panel per maze
   trajectories_stage_<i>.png the same after stage i for the mazes trained so far (1..i);
                              stages count from 1 as in the console and eval/stage_<i>.npz
   diversity.png              trajectories relative to their start, coloured by context
@@ -103,6 +103,9 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
     if avg is None:
         avg = 100 * float(np.mean(np.asarray(ev["nsd"], float)))
     cfg = run.config
+    # the figures show row 0 of the eval arrays' [S] axis: name its seed id, not its index
+    shown = (f"seed {run.shown_seed}" if len(run.seeds) == 1
+             else f"seed {run.shown_seed} (the first of seeds {', '.join(map(str, run.seeds))})")
     lines = [f"# Report: {run.algo}, seeds {run.seeds}", "",
              f"Run directory `{run.run_dir}`; {len(run.stages)} of {n} stage evaluations "
              f"(last: after stage {stage + 1}, {run.maze_names[min(stage, n - 1)]}).", "",
@@ -122,11 +125,11 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
               "", _img(nsd_path, out, "NSD matrix"), "",
               "## Trajectories of the final policy", "",
               "Each maze top-down (4 m cells; walls grey, start blue dot, goal red star in the shaded goal "
-              "cell) with the evaluation trajectories of seed 0 (torso x-y, one colour per episode, dot = "
-              "where it ended). Panel titles: seed 0's NSD and success rate.", "",
+              f"cell) with the evaluation trajectories of {shown} (torso x-y, one colour per episode, dot = "
+              f"where it ended). Panel titles: seed {run.shown_seed}'s NSD and success rate.", "",
               _img(traj_paths[0], out, "final trajectories"), "",
               "## Trajectories after each stage", "",
-              "After stage i the policy is shown on the mazes trained so far (1..i).", ""]
+              f"After stage i the policy ({shown}) is shown on the mazes trained so far (1..i).", ""]
     for (i, _), p in zip(run.stages, traj_paths[1:]):  # i counts from 0, the stages a user sees from 1
         lines += [f"After stage {i + 1} ({run.maze_names[min(i, n - 1)]}):", "", _img(p, out, f"stage {i + 1}"), ""]
     lines += ["## Diversity", "", div_note, "", _img(div_path, out, "diversity"), "",
@@ -151,7 +154,7 @@ def _run_sections(run: RunData, out: Path, video: bool, log=print) -> list[str]:
         vids = make_videos(run, out, log=lambda m: (said.append(m), log(m)))
         lines += ["## Videos", ""]
         if vids:
-            lines += ["The final policy (seed 0, deterministic) for up to 200 control steps per maze, every 2nd "
+            lines += [f"The final policy ({shown}, deterministic) for up to 200 control steps per maze, every 2nd "
                       "step, MuJoCo's offscreen renderer.", ""]
             lines += [f"{p.stem[6:]}: {_img(p, out, p.stem)}" for p in vids] + [""]
         else:

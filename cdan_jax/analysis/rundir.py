@@ -54,7 +54,16 @@ class RunData:
 
     @property
     def seeds(self) -> list:
-        return list(self.config.get("seeds", [0]))
+        """The run's seed ids in the order of the eval arrays' [S] axis: config.json's ``seeds``, else
+        results.json's, else [0]."""
+        seeds = self.config.get("seeds") or (self.results or {}).get("seeds")
+        return list(seeds) if seeds else [0]
+
+    @property
+    def shown_seed(self):
+        """The seed id of row 0 of the [S] axis: the seed the trajectory figures and the video show
+        (a run of ``--seeds 3`` shows seed 3, not "seed 0")."""
+        return self.seeds[0]
 
     @property
     def final(self) -> tuple[int, dict]:

@@ -1,5 +1,7 @@
 """Tests for cdan_jax.agent.discriminator.TrajectoryDiscriminator."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -117,3 +119,19 @@ def test_learns_to_separate_two_classes():
     _, metrics = jax.jit(lambda p: diversity_loss(model.apply(p, x), y))(params)
     assert float(metrics["disc_accuracy"]) > 0.95, metrics
     assert float(losses[-20:].mean()) < 0.5 * float(losses[:20].mean())
+
+
+def test_param_tree_layout_and_no_dead_submodule_names():
+    """The params are the LSTM cell's at top level ("OptimizedLSTMCell_0", as checkpoints hold them)
+    and the head; every name the module gives a submodule is a key of that tree (an auto name,
+    ``<Class>_<n>``, aside): the RNN wrapper was named "lstm" but holds no params, so that name was
+    in no checkpoint."""
+    params = _init(MODEL)["params"]
+    shapes = jax.tree_util.tree_map(lambda a: tuple(a.shape), params)
+    h = 16
+    cell = {**{g: {"kernel": (S, h)} for g in ("ii", "if", "ig", "io")},  # input -> gate, no bias
+            **{g: {"kernel": (h, h), "bias": (h,)} for g in ("hi", "hf", "hg", "ho")}}  # hidden -> gate
+    assert shapes == {"OptimizedLSTMCell_0": cell, "head": {"kernel": (h, K), "bias": (K,)}}
+    _, state = MODEL.apply({"params": params}, _states(5), capture_intermediates=True, mutable=["intermediates"])
+    named = {k for k in state["intermediates"] if k != "__call__" and not re.fullmatch(r"[A-Za-z]+_\d+", k)}
+    assert named == {"head"} and named <= set(params), named

@@ -42,7 +42,9 @@ class TrajectoryDiscriminator(nn.Module):
 
         The LSTM outputs are what the authors' self-correction compares (their ``dec.h``).
         """
-        hidden = nn.RNN(nn.OptimizedLSTMCell(self.hidden_size), name="lstm")(states)  # [N, L, H]
+        # the cell's params sit where it is made, in this scope as "OptimizedLSTMCell_0" (the
+        # checkpoints' layout); nn.RNN holds none, so a name on it (it had "lstm") names nothing
+        hidden = nn.RNN(nn.OptimizedLSTMCell(self.hidden_size))(states)  # [N, L, H]
         return hidden, nn.Dense(self.num_classes, name="head")(hidden)  # [N, L, K]
 
     def __call__(self, states: jax.Array, mask: jax.Array | None = None) -> jax.Array:

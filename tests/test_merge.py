@@ -177,3 +177,24 @@ def test_table1_of_one_model_keeps_the_models_an_earlier_call_left(tmp_path, mon
     assert table1.main(["--preset", "smoke", "--algos", "sc", "--seeds", "0,1", "--out", str(out), "--overwrite"]) == 0
     assert list(json.loads((out / "table1.json").read_text())["models"]) == ["sc"]
     assert "also holds" not in capsys.readouterr().out
+
+
+def test_table1_names_the_settings_its_models_differ_in(tmp_path):
+    """A table assembled from several calls may mix settings (`--set` on one call): the table says
+    which, with each model's value; seeds and run directories are not settings of the comparison."""
+    out = tmp_path / "t1"
+    fake_run(out / "baseline", [0, 1], algo="baseline")
+    fake_run(out / "sc", [0, 1], algo="sc")
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    assert json.loads((out / "table1.json").read_text())["settings_differ"] == {}
+    assert "different settings" not in (out / "table1.md").read_text()
+    fake_run(out / "de", [2], algo="de", memory_eviction="ring", entropy_coef=0.01)
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    differ = json.loads((out / "table1.json").read_text())["settings_differ"]
+    base = json.loads((out / "baseline" / "config.json").read_text())
+    flat = table1._flat_settings(base)
+    keys = {k for k in flat if k.endswith((".memory_eviction", ".entropy_coef")) or k in ("memory_eviction", "entropy_coef")}
+    assert set(differ) == keys and len(keys) == 2
+    ev = next(k for k in keys if k.endswith("memory_eviction"))
+    assert differ[ev] == {"baseline": flat[ev], "de": "ring", "sc": flat[ev]} and flat[ev] != "ring"
+    assert f'`{ev}` baseline "{flat[ev]}", de "ring", sc "{flat[ev]}"' in (out / "table1.md").read_text()

@@ -152,6 +152,33 @@ def table_with_earlier_models(out: Path, results: dict[str, dict]) -> tuple[dict
     return results, []
 
 
+def _flat_settings(d: dict, prefix: str = "") -> dict:
+    """config.json's settings as one level, ``section.field`` for a nested one."""
+    out = {}
+    for k, v in d.items():
+        out.update(_flat_settings(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def setting_differences(out: Path, algos) -> dict[str, dict[str, object]]:
+    """The settings in which the models' config.json under ``out`` differ, beyond the model itself
+    (algo, run directory, seeds: the pairing matches seeds): ``{field: {algo: value}}``. A table
+    assembled from several calls (``--collect``, model by model, ``--set`` on one call) may mix
+    settings, and its rows would then not compare the models alone. A field that some configs
+    lack (written by an older version) is not counted."""
+    cfgs = {}
+    for a in algos:
+        f = out / a.replace("+", "_") / "config.json"
+        if f.is_file():
+            cfgs[a] = _flat_settings(json.loads(f.read_text()))
+    if len(cfgs) < 2:
+        return {}
+    ignore = {"algo", "run_dir", "seeds"}
+    shared = set.intersection(*(set(c) for c in cfgs.values()))
+    return {k: {a: c[k] for a, c in cfgs.items()} for k in sorted(shared)
+            if k.rsplit(".", 1)[-1] not in ignore and len({json.dumps(c[k]) for c in cfgs.values()}) > 1}
+
+
 def _row_label(algo: str, res: dict) -> str:
     """``de (ours)``, or ``de (ours; 3 of 7 stages)`` for a run that stopped before its last stage
     (its "final" numbers are that stage's)."""
@@ -215,6 +242,11 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                 row = TABLE1[algo]
                 lines.append(runfiles.sd_row_markdown(f"{algo} (paper)", row.sd_units, f"{row.nsd_percent:.2f}",
                                                     "-", "-", "-", f"{row.reward:.2f}"))
+    differ = setting_differences(out, list(results))
+    if differ:
+        lines += ["", "The models were trained with different settings, so a difference between two rows is not the "
+                  "models' alone: " + "; ".join(f"`{k}` " + ", ".join(f"{a} {json.dumps(v)}" for a, v in by.items())
+                                                 for k, by in differ.items()) + "."]
     paired = paired_by_seed(results)
     if paired:
         lines += paired_section("Paired against the baseline: each model's per-seed average % NSD minus the "
@@ -242,7 +274,8 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     payload = {"mazes": names, "models": table, "paired_vs_baseline": paired, "paired_other_pairs": pairs,
-               "forgetting_paired_vs_baseline": paired_fg, "not_paired_stages": unpaired, "paper": table1_json()}
+               "forgetting_paired_vs_baseline": paired_fg, "not_paired_stages": unpaired, "settings_differ": differ,
+               "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload
 

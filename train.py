@@ -111,7 +111,7 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     except (ValueError, TypeError) as e:
         raise ConfigError(f"--resume {run_dir}: cannot read {path} ({str(e).splitlines()[0]})") from None
     overrides = _overrides(args)
-    changed = [f"--{k.replace('_', '-')} {_show(v)} (saved: {_show(cfg.get(k))})"
+    changed = [f"--{k.replace('_', '-')} {_shown_flag(k, v)} (saved: {_shown_flag(k, cfg.get(k))})"
                for k, v in overrides.items() if k not in ("run_dir", *RESUME_MAY_CHANGE) and not _same(k, v, cfg.get(k))]
     if args.preset is not None and args.preset != cfg.preset:
         changed.insert(0, f"--preset {args.preset} (saved: {cfg.preset or 'none'})")
@@ -125,11 +125,36 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
 
 
 def _same(field: str, given, saved) -> bool:
-    """A flag's value equals the saved one; a curriculum file by where it is, not how it is spelled
-    (a relative path from another directory, or the absolute one)."""
-    if field == "curriculum" and given and saved:
-        return Path(given).resolve() == Path(saved).resolve()
-    return given == saved
+    """A flag's value equals the saved one. A curriculum is the file it names (``""``, the saved
+    value of a run that gave no --curriculum, is the default file): the same file however it is
+    spelled (a relative path from another directory, the absolute one), or another whose mazes
+    are the saved file's, in order (a copy): the run trains the same curriculum either way."""
+    if field != "curriculum":
+        return given == saved
+    from cdan_jax.env import mazes as mazes_lib
+
+    a, b = mazes_lib.curriculum_file(given), mazes_lib.curriculum_file(saved)
+    if a.resolve() == b.resolve():
+        return True
+    try:  # Maze equality is by content: name, walls, start, goal
+        return mazes_lib.load_curriculum(a) == mazes_lib.load_curriculum(b)
+    except ValueError:  # MazeError: a file that does not read is not shown to be the same
+        return False
+
+
+def _shown_flag(field: str, v) -> str:
+    """A flag's value in a resume's refusal; a curriculum as its file and mazes, so that neither
+    side is empty (the default curriculum is saved as "")."""
+    if field != "curriculum":
+        return _show(v)
+    from cdan_jax.env import mazes as mazes_lib
+
+    path = mazes_lib.curriculum_file(v)
+    try:
+        names = [m.name for m in mazes_lib.load_curriculum(path)]
+    except ValueError as e:  # MazeError: one line that begins with the file
+        return str(e)
+    return f"{path} (mazes {','.join(names)})"
 
 
 def _show(v) -> str:

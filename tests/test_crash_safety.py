@@ -127,6 +127,43 @@ def test_resume_accepts_the_saved_curriculum_however_it_is_spelled(tmp_path, mon
         train_cli.resume_config(args)
 
 
+def test_resume_of_a_default_curriculum_run_accepts_that_curriculum_named(tmp_path, monkeypatch):
+    """A run that gave no --curriculum saves "" (the default file). A resume naming that file, or a
+    copy with the same mazes, goes on; before, "" was compared with the path as text and the
+    refusal ended "(saved: )". One naming other mazes is refused with both sides' files and mazes."""
+    import re
+    from pathlib import Path
+
+    from cdan_jax.env.mazes import DEFAULT_CURRICULUM, MAZES_DIR
+
+    root = Path(train_cli.__file__).resolve().parent
+    run = tmp_path / "saved"
+    run.mkdir()
+    cfg = apply_preset("smoke")
+    assert cfg.curriculum == ""
+    (run / "config.json").write_text(json.dumps(dict(cfg.to_dict(), run_dir=str(run))))
+    monkeypatch.chdir(root)
+    copy = tmp_path / "copy.curriculum"  # the seven mazes again, by path from another folder
+    names = ["line", "corner1", "corner2", "square1", "square2", "maze1", "maze2"]
+    copy.write_text("".join(f"{MAZES_DIR / n}.maze\n" for n in names))
+    for given in ("mazes/cam.curriculum", str(DEFAULT_CURRICULUM), str(copy)):
+        args = train_cli.build_parser().parse_args(["--resume", str(run), "--curriculum", given])
+        assert train_cli.resume_config(args)[0].curriculum == "", given  # the saved value stays
+    two = tmp_path / "two.curriculum"
+    two.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--curriculum", str(two)])
+    with pytest.raises(ConfigError) as e:
+        train_cli.resume_config(args)
+    assert str(e.value).endswith(f"would change it: --curriculum {two} (mazes line,corner1) "
+                                 f"(saved: {DEFAULT_CURRICULUM} (mazes {','.join(names)}))")
+    # the other way round: a run of two mazes, resumed naming the default file
+    (run / "config.json").write_text(json.dumps(dict(cfg.to_dict(), run_dir=str(run), curriculum=str(two))))
+    args = train_cli.build_parser().parse_args(["--resume", str(run), "--curriculum", "mazes/cam.curriculum"])
+    with pytest.raises(ConfigError, match=re.escape(f"--curriculum mazes/cam.curriculum (mazes {','.join(names)}) "
+                                                    f"(saved: {two} (mazes line,corner1))")):
+        train_cli.resume_config(args)
+
+
 def test_a_seeds_evaluation_keys_do_not_depend_on_the_run_it_is_in():
     """Trainer.seed_keys: seed s gets the same keys alone and at any place in a vmapped run, and a
     one-seed run keeps the key it had before (the run's key split over a seed axis of 1)."""

@@ -258,3 +258,85 @@ def test_a_resume_drops_the_outputs_written_after_its_checkpoint(tmp_path):
     assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["stage_1.npz"]
     assert _drop_outputs_after(tmp_path, 0, 3) == ["eval/stage_1.npz"]  # from scratch
 
+
+
+# ------------------------------------------------- resumes of a run directory, in process, no compile
+def _two_maze_config(tmp_path, run):
+    """The fault tests' shrunk smoke run (two mazes, 3 iterations per stage), no diversity rollout."""
+    from cdan_jax.env.mazes import MAZES_DIR
+
+    cur = tmp_path / "two.curriculum"
+    cur.write_text(f"{MAZES_DIR / 'line.maze'}\n{MAZES_DIR / 'corner1.maze'}\n")
+    return apply_preset("smoke").replace(curriculum=str(cur), num_envs=8, unroll_length=10, num_minibatches=2,
+                                         stage_steps=240, hidden_sizes=(16,), seeds=(3,), diversity_episodes=0,
+                                         run_dir=str(run)).validate()
+
+
+def _finished_run(tmp_path, *, metrics_rows: int = 6, layout: str = "trainer", **trained_with):
+    """A run directory as a finished run leaves it, without training: config.json (compact, as no
+    version of train.py writes it: a rewrite shows), environment.jsonl, `metrics_rows` rows of
+    metrics.jsonl and one checkpoint after the last stage. Its state is the trainer's layout in
+    zeros (``layout="other"``: two arrays of another trainer), and its record of what was trained
+    is the config with `trained_with` changed. Returns (config, run directory)."""
+    import jax.numpy as jnp
+
+    from cdan_jax.algo.trainer import Trainer
+    from cdan_jax.config import RESUME_MAY_CHANGE
+    from cdan_jax.run.checkpoints import Checkpoints
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = _two_maze_config(tmp_path, run)
+    (run / "config.json").write_text(json.dumps(cfg.to_dict()))
+    runfiles.append_environment(run, "fresh")
+    (run / "metrics.jsonl").write_text("".join(json.dumps({"iteration": g}) + "\n" for g in range(1, metrics_rows + 1)))
+    trainer = Trainer(cfg)
+    state = (jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(trainer.init))
+             if layout == "trainer" else {"a": jnp.ones(3), "b": jnp.zeros(2)})
+    trained = {k: v for k, v in cfg.to_dict().items() if k not in RESUME_MAY_CHANGE + ("run_dir",)}
+    meta = json.loads(json.dumps({"config": dict(trained, **trained_with), "mazes": ["line", "corner1"]}))
+    rng = np.random.default_rng(0)
+    evals = [{k: rng.uniform(0, 1, (1, 2)).astype(np.float32).tolist() for k in STAGE_RESULT_KEYS + SAMPLED_RESULT_KEYS}
+             for _ in range(2)]
+    ckpt = Checkpoints(run / "checkpoints", meta=meta)
+    ckpt.save(state, {"stage": 2, "stage_iteration": 0, "iteration": 6, "evals": evals})
+    ckpt.close()
+    write_results(run, ["line", "corner1"], restore_evals(evals), cfg)
+    return cfg, run
+
+
+@pytest.mark.parametrize("refusal", ["layout", "edited"])
+def test_a_refused_resume_leaves_config_json_and_environment_jsonl_as_they_were(tmp_path, refusal):
+    """A resume refused at its checkpoint (another state layout; a config edited since it was
+    trained) did not run: environment.jsonl, the log of the run's starts, gains no line, and
+    config.json is not rewritten. Before, both were written before the checks."""
+    from cdan_jax.run.checkpoints import CheckpointLayoutError
+    from cdan_jax.run.loop import run_training
+
+    if refusal == "layout":
+        cfg, run = _finished_run(tmp_path, layout="other")
+        expected, match = CheckpointLayoutError, r"holds a training state of another layout \(2 saved arrays, \d+ in"
+    else:
+        cfg, run = _finished_run(tmp_path, learning_rate=0.0123)
+        expected, match = ConfigError, rf"was trained with another config .*\(learning_rate 0.0123 -> {cfg.learning_rate!r}\)"
+    before = {f: (run / f).read_bytes() for f in ("config.json", "environment.jsonl", "metrics.jsonl")}
+    assert before["environment.jsonl"].count(b"\n") == 1
+    lines = []
+    with pytest.raises(expected, match=match):
+        run_training(cfg, run, resume=True, log=lines.append)
+    assert {f: (run / f).read_bytes() for f in before} == before
+    assert not any("resumed" in ln for ln in lines), lines
+
+
+def test_a_resume_that_goes_on_appends_its_start(tmp_path):
+    """The control of the refusals' test: a resume whose checkpoint passes its checks appends its
+    line to environment.jsonl and rewrites config.json (train.py's own format)."""
+    from cdan_jax.run.loop import run_training
+
+    cfg, run = _finished_run(tmp_path)
+    lines = []
+    assert run_training(cfg, run, resume=True, log=lines.append) is not None
+    assert any("all 2 stages are done; nothing to train" in ln for ln in lines), lines
+    starts = [json.loads(x)["start"] for x in (run / "environment.jsonl").read_text().splitlines()]
+    assert starts == ["fresh", "resume"]
+    assert (run / "config.json").read_text() == cfg.to_json() + "\n"

@@ -211,8 +211,10 @@ def test_resume_after_config_json_was_edited_stops_in_one_line(args, full, tmp_p
     shutil.copytree(full, run)
     saved = json.loads((run / "config.json").read_text())
     (run / "config.json").write_text(json.dumps(dict(saved, learning_rate=0.0123)))
+    before = [(run / f).read_bytes() for f in ("config.json", "environment.jsonl")]
     r = _run(args[:2] + ["--resume", str(run)])
     assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-3000:]
+    assert [(run / f).read_bytes() for f in ("config.json", "environment.jsonl")] == before  # a refused start ran nothing
     last = r.stderr.strip().splitlines()[-1]
     assert re.fullmatch(rf"error: --resume {re.escape(str(run))}: checkpoint \d+ was trained with another config or "
                         rf"curriculum than the run's config.json and curriculum file now \(learning_rate "
@@ -233,6 +235,7 @@ def test_resume_with_another_state_layout_stops_in_one_line_and_moves_nothing(ar
     (run / "config.json").write_text(json.dumps(dict(saved, hidden_sizes=[8])))
     before = [(p.relative_to(run), p.read_bytes()) for p in sorted((run / "checkpoints").rglob("*")) if p.is_file()]
     metrics, results = (run / "metrics.jsonl").read_bytes(), (run / "results.json").read_bytes()
+    started = [(run / f).read_bytes() for f in ("config.json", "environment.jsonl")]
     r = _run(args[:2] + ["--resume", str(run)])
     assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-3000:]
     assert "Traceback" not in r.stderr and "compiling the training step" not in r.stdout
@@ -243,6 +246,7 @@ def test_resume_with_another_state_layout_stops_in_one_line_and_moves_nothing(ar
     assert [(p.relative_to(run), p.read_bytes()) for p in sorted((run / "checkpoints").rglob("*")) if p.is_file()] == before
     assert not (run / "checkpoints.corrupt").exists()
     assert (run / "metrics.jsonl").read_bytes() == metrics and (run / "results.json").read_bytes() == results
+    assert [(run / f).read_bytes() for f in ("config.json", "environment.jsonl")] == started  # no start recorded
 
 
 def test_sigint_saves_and_leaves_a_resumable_directory(args, full, tmp_path):

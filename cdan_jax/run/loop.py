@@ -111,6 +111,15 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
     return dropped
 
 
+def _record_start(run_dir: Path, config: TrainConfig, start: str) -> None:
+    """Writes the run's config.json and appends this start ("fresh" or "resume") to environment.jsonl."""
+    # replaced whole: a kill in a resume's rewrite must not leave the directory without its config
+    runfiles.write_text_atomic(run_dir / "config.json", config.to_json() + "\n")
+    # where this process runs: a resume may land on another card, versions or XLA flags, and on a
+    # GPU the flags decide whether the run is bit-repeatable (benchmarks/results/determinism/)
+    runfiles.append_environment(run_dir, start)
+
+
 def _edited_since(trained: dict, now: dict, step: int) -> str:
     """One line naming what differs between the config and mazes a checkpoint was trained with
     and the run directory's config.json and curriculum now."""
@@ -271,11 +280,8 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
     if main_process:
         prepare_run_dir(run_dir, overwrite=overwrite, resume=resume)
         held.append(lock_run_dir(run_dir))  # before anything in it is written or cut back
-        # replaced whole: a kill in a resume's rewrite must not leave the directory without its config
-        runfiles.write_text_atomic(run_dir / "config.json", config.to_json() + "\n")
-        # where this process runs: a resume may land on another card, versions or XLA flags, and on a
-        # GPU the flags decide whether the run is bit-repeatable (benchmarks/results/determinism/)
-        runfiles.append_environment(run_dir, "resume" if resume else "fresh")
+        if not resume:  # a resume records its start once its checkpoint checks pass (below)
+            _record_start(run_dir, config, "fresh")
     # what a checkpoint was trained with: a resume refuses a config.json or curriculum edited since
     run_meta = json.loads(json.dumps({"config": {k: v for k, v in config.to_dict().items()
                                                  if k not in RESUME_MAY_CHANGE + ("run_dir",)}, "mazes": names}))
@@ -301,6 +307,9 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
                 log(f"resumed {run_dir} from checkpoint {step}: stage {progress['stage'] + 1}/{trainer.num_stages} "
                     f"iteration {progress['stage_iteration']}/{config.iterations_per_stage}")
         if main_process:
+            # after the refusals above (another state layout, a config or curriculum edited since):
+            # a start that is refused did not run, and leaves config.json and environment.jsonl as they were
+            _record_start(run_dir, config, "resume")
             dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")

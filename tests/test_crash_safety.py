@@ -272,10 +272,10 @@ def _two_maze_config(tmp_path, run):
                                          run_dir=str(run)).validate()
 
 
-def _finished_run(tmp_path, *, metrics_rows: int = 6, layout: str = "trainer", **trained_with):
+def _finished_run(tmp_path, *, metrics_rows: int | None = 6, layout: str = "trainer", **trained_with):
     """A run directory as a finished run leaves it, without training: config.json (compact, as no
     version of train.py writes it: a rewrite shows), environment.jsonl, `metrics_rows` rows of
-    metrics.jsonl and one checkpoint after the last stage. Its state is the trainer's layout in
+    metrics.jsonl (None: no file) and one checkpoint after the last stage. Its state is the trainer's layout in
     zeros (``layout="other"``: two arrays of another trainer), and its record of what was trained
     is the config with `trained_with` changed. Returns (config, run directory)."""
     import jax.numpy as jnp
@@ -289,7 +289,9 @@ def _finished_run(tmp_path, *, metrics_rows: int = 6, layout: str = "trainer", *
     cfg = _two_maze_config(tmp_path, run)
     (run / "config.json").write_text(json.dumps(cfg.to_dict()))
     runfiles.append_environment(run, "fresh")
-    (run / "metrics.jsonl").write_text("".join(json.dumps({"iteration": g}) + "\n" for g in range(1, metrics_rows + 1)))
+    if metrics_rows is not None:
+        (run / "metrics.jsonl").write_text("".join(json.dumps({"iteration": g}) + "\n"
+                                                   for g in range(1, metrics_rows + 1)))
     trainer = Trainer(cfg)
     state = (jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(trainer.init))
              if layout == "trainer" else {"a": jnp.ones(3), "b": jnp.zeros(2)})
@@ -337,6 +339,49 @@ def test_a_resume_that_goes_on_appends_its_start(tmp_path):
     lines = []
     assert run_training(cfg, run, resume=True, log=lines.append) is not None
     assert any("all 2 stages are done; nothing to train" in ln for ln in lines), lines
+    assert not any(ln.startswith("warning:") for ln in lines), lines  # metrics.jsonl has all 6 rows
     starts = [json.loads(x)["start"] for x in (run / "environment.jsonl").read_text().splitlines()]
     assert starts == ["fresh", "resume"]
     assert (run / "config.json").read_text() == cfg.to_json() + "\n"
+
+
+def test_a_resume_names_the_metrics_rows_the_log_lacks(tmp_path):
+    """metrics.jsonl deleted, or without some of the iterations the checkpoint has trained: the
+    resume goes on (the checkpoints are the run) but says so in one line; a whole log says nothing."""
+    from cdan_jax.run.loop import _metrics_gap
+
+    path = tmp_path / "metrics.jsonl"
+    assert _metrics_gap(path, 0) is None  # nothing trained yet: nothing missing
+    assert _metrics_gap(path, 6) == ("warning: metrics.jsonl is missing: iterations 1-6 of this run are not in it "
+                                     "(its checkpoint has trained 6); the run goes on from the checkpoint without them")
+
+    def gap(iterations, trained):
+        path.write_text("".join(json.dumps({"iteration": g, "loss": 0.5}) + "\n" for g in iterations))
+        return _metrics_gap(path, trained)
+
+    assert gap(range(1, 7), 6) is None
+    assert gap([1, 2, 3], 6) == ("warning: metrics.jsonl lacks iterations 4-6 of this run (3 of the 6 its "
+                                 "checkpoint has trained); the run goes on from the checkpoint without them")
+    assert gap([1, 3, 6], 6).startswith("warning: metrics.jsonl lacks iterations 2, 4-5 of this run (3 of the 6 ")
+    assert gap(range(2, 21, 2), 20).startswith("warning: metrics.jsonl lacks iterations 1, 3, 5, 7, ... of this "
+                                              "run (10 of the 20 ")
+
+
+@pytest.mark.parametrize("rows", [None, 3])
+def test_a_resume_without_its_metrics_rows_warns_and_goes_on(tmp_path, rows):
+    """run_training's resume logs `_metrics_gap`'s line, and goes on (here: a finished run,
+    nothing to train). Before, a deleted metrics.jsonl was recreated without a word."""
+    from cdan_jax.run.loop import run_training
+
+    cfg, run = _finished_run(tmp_path, metrics_rows=rows)
+    lines = []
+    assert run_training(cfg, run, resume=True, log=lines.append) is not None
+    warned = [ln for ln in lines if ln.startswith("warning: metrics.jsonl")]
+    if rows is None:
+        assert warned == ["warning: metrics.jsonl is missing: iterations 1-6 of this run are not in it (its checkpoint "
+                          "has trained 6); the run goes on from the checkpoint without them"], lines
+    else:
+        assert warned == ["warning: metrics.jsonl lacks iterations 4-6 of this run (3 of the 6 its checkpoint has "
+                          "trained); the run goes on from the checkpoint without them"], lines
+    assert any("all 2 stages are done; nothing to train" in ln for ln in lines), lines
+    assert [json.loads(x)["start"] for x in (run / "environment.jsonl").read_text().splitlines()] == ["fresh", "resume"]

@@ -111,6 +111,35 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
     return dropped
 
 
+def _metrics_gap(path: Path, iteration: int) -> str | None:
+    """On resume, after `_truncate_metrics`: the warning line when metrics.jsonl lacks rows of the
+    `iteration` iterations the checkpoint has trained (the file deleted, or cut short), else None.
+    The resume goes on: the checkpoints are the run, and the log may have been deleted on purpose;
+    but the history is lost, and the run's curves would start late without a word."""
+    if iteration <= 0:
+        return None
+    if not path.is_file():
+        return (f"warning: {path.name} is missing: iterations 1-{iteration} of this run are not in it (its "
+                f"checkpoint has trained {iteration}); the run goes on from the checkpoint without them")
+    have = set()
+    for line in path.read_text().splitlines():
+        try:
+            have.add(int(json.loads(line)["iteration"]))
+        except (ValueError, TypeError, KeyError):  # not a row (`_truncate_metrics` kept only rows)
+            pass
+    missing = [g for g in range(1, iteration + 1) if g not in have]
+    if not missing:
+        return None
+    spans, start = [], missing[0]  # runs of consecutive iterations: "1-3, 5"
+    for a, b in zip(missing, missing[1:] + [None]):
+        if b != a + 1:
+            spans.append(f"{start}-{a}" if a > start else str(a))
+            start = b
+    shown = ", ".join(spans[:4]) + (", ..." if len(spans) > 4 else "")
+    return (f"warning: {path.name} lacks iterations {shown} of this run ({len(missing)} of the {iteration} its "
+            "checkpoint has trained); the run goes on from the checkpoint without them")
+
+
 def _record_start(run_dir: Path, config: TrainConfig, start: str) -> None:
     """Writes the run's config.json and appends this start ("fresh" or "resume") to environment.jsonl."""
     # replaced whole: a kill in a resume's rewrite must not leave the directory without its config
@@ -313,6 +342,9 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
+            gap = _metrics_gap(run_dir / runfiles.METRICS_FILE, progress["iteration"])
+            if gap:
+                log(gap)
             gone = _drop_outputs_after(run_dir, progress["stage"], trainer.num_stages)
             if gone:
                 log(f"removed {', '.join(gone)}: not of the checkpoint this resume goes on from (redone now)")

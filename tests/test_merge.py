@@ -33,7 +33,7 @@ def stage_eval(seeds, stage: int) -> dict[str, np.ndarray]:
 
 def fake_run(d: Path, seeds, algo="de", stages=STAGES, **changes) -> Path:
     d.mkdir(parents=True)
-    cfg = dataclasses.replace(apply_preset("smoke"), algo=algo, seeds=tuple(seeds), run_dir=str(d), **changes)
+    cfg = apply_preset("smoke").replace(algo=algo, seeds=tuple(seeds), run_dir=str(d), **changes)  # env fields flat too
     (d / "config.json").write_text(cfg.to_json() + "\n")
     (d / "eval").mkdir()
     evals = []
@@ -133,13 +133,22 @@ def test_table1_collect_refuses_another_models_run_and_other_mazes_and_marks_a_p
     md = (out / "table1.md").read_text()
     t = json.loads((out / "table1.json").read_text())
     assert t["paired_vs_baseline"] == {} and t["forgetting_paired_vs_baseline"] == {}
-    assert t["not_paired_stages"] == {"sc": "1 of 2 stages, baseline 2"}
-    assert "Paired against the baseline" not in md and "earlier stage: sc (1 of 2 stages, baseline 2)." in md
+    assert t["stages_evaluated"] == {"baseline": 2, "sc": 1}
+    assert "Paired against the baseline" not in md
+    assert "from an earlier stage): baseline 2 of 2 stages; sc 1 of 2 stages." in md
     fake_run(out / "de", [0], algo="de", stages=1)  # two partial runs of one length pair with each other
     assert table1.main(["--collect", "--out", str(out)]) == 0
     t = json.loads((out / "table1.json").read_text())
-    assert set(t["not_paired_stages"]) == {"de", "sc"} and list(t["paired_other_pairs"]) == ["sc - de"]
-    shutil.rmtree(out / "de")
+    assert t["stages_evaluated"] == {"baseline": 2, "de": 1, "sc": 1} and list(t["paired_other_pairs"]) == ["sc - de"]
+    shutil.rmtree(out / "baseline")  # no baseline: a pair of other models left out is named all the same
+    fake_run(out / "de_sc", [0], algo="de+sc")
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    t = json.loads((out / "table1.json").read_text())
+    assert list(t["paired_other_pairs"]) == ["sc - de"] and t["paired_vs_baseline"] == {}
+    assert "de 1 of 2 stages; sc 1 of 2 stages; de+sc 2 of 2 stages." in (out / "table1.md").read_text()
+    for a in ("de", "de_sc"):
+        shutil.rmtree(out / a)
+    fake_run(out / "baseline", [0], algo="baseline")
     capsys.readouterr()
     res = json.loads((out / "sc" / "results.json").read_text())
     (out / "sc" / "results.json").write_text(json.dumps(dict(res, mazes=["line", "square1"])))
@@ -172,29 +181,74 @@ def test_table1_of_one_model_keeps_the_models_an_earlier_call_left(tmp_path, mon
     assert t["paired_vs_baseline"]["sc"]["seeds"] == [0, 1]  # fake_run's sc and baseline are equal per seed
     assert t["paired_vs_baseline"]["sc"]["difference_per_seed"] == [0.0, 0.0]
     assert f"the table also holds baseline from {out}, trained by an earlier call" in capsys.readouterr().out
+    # an earlier model on other mazes is left out, and said so; a compatible one still shares the table
+    fake_run(out / "de", [0, 1], algo="de")
     res = json.loads((out / "baseline" / "results.json").read_text())
     (out / "baseline" / "results.json").write_text(json.dumps(dict(res, mazes=["line", "square1"])))
     assert table1.main(["--preset", "smoke", "--algos", "sc", "--seeds", "0,1", "--out", str(out), "--overwrite"]) == 0
-    assert list(json.loads((out / "table1.json").read_text())["models"]) == ["sc"]
-    assert "also holds" not in capsys.readouterr().out
+    assert list(json.loads((out / "table1.json").read_text())["models"]) == ["de", "sc"]
+    said = capsys.readouterr().out
+    assert ("left out baseline, from an earlier call: baseline was evaluated on ['line', 'square1'], sc on "
+            "['line', 'corner1']") in said and f"the table also holds de from {out}" in said
+    # one cut by hand: skipped with a line, not a traceback after the training
+    (out / "baseline" / "results.json").write_text('{"algo": "base')
+    assert table1.main(["--preset", "smoke", "--algos", "sc", "--seeds", "0,1", "--out", str(out), "--overwrite"]) == 0
+    assert f"cannot read {out / 'baseline' / 'results.json'}" in capsys.readouterr().out
+    assert table1.main(["--collect", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --collect: cannot read {out / 'baseline' / 'results.json'} (")
+    # --overwrite of two models: the second's old run is not tabled beside the first's new one
+    import shutil
+
+    shutil.rmtree(out / "baseline")
+    fake_run(out / "baseline", [0, 1], algo="baseline")
+    seen = []
+
+    def training_that_records_the_table(cfg, run_dir, overwrite=False):
+        if (out / "table1.json").is_file():
+            seen.append(list(json.loads((out / "table1.json").read_text())["models"]))
+        return fake_training(cfg, run_dir, overwrite)
+
+    monkeypatch.setattr(loop, "run_training", training_that_records_the_table)
+    (out / "table1.json").unlink()
+    assert table1.main(["--preset", "smoke", "--algos", "baseline,sc", "--seeds", "0,1", "--out", str(out),
+                        "--overwrite"]) == 0
+    assert seen == [["baseline", "de"]]  # after baseline: de (earlier call) beside it, not sc's old run
+    assert list(json.loads((out / "table1.json").read_text())["models"]) == ["baseline", "de", "sc"]
 
 
 def test_table1_names_the_settings_its_models_differ_in(tmp_path):
     """A table assembled from several calls may mix settings (`--set` on one call): the table says
-    which, with each model's value; seeds and run directories are not settings of the comparison."""
+    which, with each model's value. Seeds, run directories and how a run executed are not
+    settings of the comparison. A config.json of an older version (flat env fields, a field it
+    lacks) is read as a resume reads it, so it compares by what it trained."""
+    from cdan_jax.config import LEGACY_DEFAULTS
+
     out = tmp_path / "t1"
     fake_run(out / "baseline", [0, 1], algo="baseline")
-    fake_run(out / "sc", [0, 1], algo="sc")
+    fake_run(out / "sc", [0, 1], algo="sc", stall_timeout_s=1234.0, checkpoint_every=7)
     assert table1.main(["--collect", "--out", str(out)]) == 0
-    assert json.loads((out / "table1.json").read_text())["settings_differ"] == {}
+    t = json.loads((out / "table1.json").read_text())
+    assert t["settings_differ"] == {} and t["settings_not_compared"] == []
     assert "different settings" not in (out / "table1.md").read_text()
-    fake_run(out / "de", [2], algo="de", memory_eviction="ring", entropy_coef=0.01)
+    fake_run(out / "de", [2], algo="de", memory_eviction="ring", entropy_coef=0.01, episode_length=123)
+    # de's config.json as an older version wrote it: env fields flat, one field it did not have yet
+    cfg = json.loads((out / "de" / "config.json").read_text())
+    legacy_field, legacy_value = next(iter(LEGACY_DEFAULTS.items()))
+    flat = {**{k: v for k, v in cfg.items() if k not in ("env", legacy_field)}, **cfg["env"]}
+    (out / "de" / "config.json").write_text(json.dumps(flat))
     assert table1.main(["--collect", "--out", str(out)]) == 0
     differ = json.loads((out / "table1.json").read_text())["settings_differ"]
     base = json.loads((out / "baseline" / "config.json").read_text())
-    flat = table1._flat_settings(base)
-    keys = {k for k in flat if k.endswith((".memory_eviction", ".entropy_coef")) or k in ("memory_eviction", "entropy_coef")}
-    assert set(differ) == keys and len(keys) == 2
-    ev = next(k for k in keys if k.endswith("memory_eviction"))
-    assert differ[ev] == {"baseline": flat[ev], "de": "ring", "sc": flat[ev]} and flat[ev] != "ring"
-    assert f'`{ev}` baseline "{flat[ev]}", de "ring", sc "{flat[ev]}"' in (out / "table1.md").read_text()
+    expect = {"memory_eviction": {"baseline": base["memory_eviction"], "de": "ring", "sc": base["memory_eviction"]},
+              "entropy_coef": {"baseline": base["entropy_coef"], "de": 0.01, "sc": base["entropy_coef"]},
+              "episode_length": {"baseline": base["env"]["episode_length"], "de": 123, "sc": base["env"]["episode_length"]}}
+    if base[legacy_field] != legacy_value:  # the older run trained with the value it had then
+        expect[legacy_field] = {"baseline": base[legacy_field], "de": legacy_value, "sc": base[legacy_field]}
+    assert differ == expect
+    md = (out / "table1.md").read_text()
+    assert f'`memory_eviction` baseline "{base["memory_eviction"]}", de "ring", sc "{base["memory_eviction"]}"' in md
+    (out / "sc" / "config.json").unlink()
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    t = json.loads((out / "table1.json").read_text())
+    assert t["settings_not_compared"] == ["sc (no config.json)"] and "sc" not in t["settings_differ"]["memory_eviction"]
+    assert "Settings not compared for sc (no config.json)." in (out / "table1.md").read_text()

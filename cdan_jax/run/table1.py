@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from cdan_jax import runfiles
-from cdan_jax.config import ALGOS, PRESETS, ConfigError, apply_preset, parse_override
+from cdan_jax.config import (ALGOS, PRESETS, RESUME_MAY_CHANGE, ConfigError, TrainConfig, apply_preset, flag_fields,
+                             parse_override)
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
 from cdan_jax.run.results import SUCCESS_NOTE, ci95_or_none, forgetting_percent_per_seed, success_summary
 
@@ -95,15 +96,14 @@ def stages_done(res: dict) -> int:
     return res.get("stages_done") or len(res["nsd_matrix"])
 
 
-def unpaired_stages(results: dict[str, dict], reference: str = "baseline") -> dict[str, str]:
-    """The models that ``paired_by_seed`` leaves out of the reference's pairing because they were
-    evaluated over another number of stages, each with why: ``{"sc": "5 of 7 stages, baseline 7"}``."""
-    base = results.get(reference)
-    if base is None:
+def unpaired_stages(results: dict[str, dict]) -> dict[str, str]:
+    """Where the models were evaluated over different numbers of stages (a run cut short beside
+    finished ones), every model's count, ``{"baseline": "7 of 7 stages", "sc": "5 of 7 stages"}``:
+    ``paired_by_seed`` pairs only models of the same count, in every table. Empty where all agree."""
+    counts = {algo: stages_done(res) for algo, res in results.items()}
+    if len(set(counts.values())) < 2:
         return {}
-    total, ref = len(base["mazes"]), stages_done(base)
-    return {algo: f"{stages_done(res)} of {total} stages, {reference} {ref}" for algo, res in results.items()
-            if algo != reference and stages_done(res) != ref}
+    return {algo: f"{n} of {len(results[algo]['mazes'])} stages" for algo, n in counts.items()}
 
 
 def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> list[str]:
@@ -120,63 +120,98 @@ def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> li
     return lines
 
 
-def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
-    """Why the models' results.json under ``out`` cannot make one table (None: they can): a
-    directory whose run is another model's, or models evaluated on other mazes (their rows and
-    the pairing would mix them)."""
-    for algo, res in results.items():
-        if res.get("algo", algo) != algo:
-            return f"{out / algo.replace('+', '_')} holds a {res['algo']} run, not {algo}"
-    first, ref = next(iter(results.items()))
-    for algo, res in results.items():
-        if res["mazes"] != ref["mazes"]:
-            return f"{algo} was evaluated on {res['mazes']}, {first} on {ref['mazes']}"
+def model_problem(out: Path, algo: str, res: dict, ref: tuple[str, dict] | None) -> str | None:
+    """Why one model's results.json under ``out`` cannot share a table with the ``ref`` model
+    (name, results; None for the first): its directory holds another model's run, or it was
+    evaluated on other mazes (its row and its pairing would mix them). None: it can."""
+    if res.get("algo", algo) != algo:
+        return f"{out / algo.replace('+', '_')} holds a {res['algo']} run, not {algo}"
+    if "mazes" not in res:
+        return f"{out / algo.replace('+', '_') / 'results.json'} names no mazes"
+    if ref is not None and res["mazes"] != ref[1]["mazes"]:
+        return f"{algo} was evaluated on {res['mazes']}, {ref[0]} on {ref[1]['mazes']}"
     return None
 
 
-def read_results(out: Path, algos=ALGOS) -> dict[str, dict]:
-    """Each model's results.json under ``out`` (``out/<algo>/``, '+' as '_'), in ALGOS' order."""
-    return {a: json.loads((out / a.replace("+", "_") / "results.json").read_text())
-            for a in ALGOS if a in algos and (out / a.replace("+", "_") / "results.json").is_file()}
+def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
+    """Why the models' results.json under ``out`` cannot make one table (None: they can): the
+    first `model_problem` of any model against the first."""
+    ref = None
+    for algo, res in results.items():
+        problem = model_problem(out, algo, res, ref)
+        if problem:
+            return problem
+        ref = ref or (algo, res)
+    return None
 
 
-def table_with_earlier_models(out: Path, results: dict[str, dict]) -> tuple[dict[str, dict], list[str]]:
-    """The models to table after this call trained ``results``: those, and every other model an
+def read_results(out: Path, algos=ALGOS) -> tuple[dict[str, dict], list[str]]:
+    """Each model's results.json under ``out`` (``out/<algo>/``, '+' as '_'), in ALGOS' order, and a
+    line for each that exists but cannot be read (a file cut or edited by hand)."""
+    found, unreadable = {}, []
+    for a in ALGOS:
+        f = out / a.replace("+", "_") / "results.json"
+        if a in algos and f.is_file():
+            try:
+                res = json.loads(f.read_text())
+                if not isinstance(res, dict):
+                    raise ValueError("not a JSON object")
+                found[a] = res
+            except (ValueError, OSError) as e:
+                unreadable.append(f"cannot read {f} ({str(e).splitlines()[0]})")
+    return found, unreadable
+
+
+def table_with_earlier_models(out: Path, results: dict[str, dict], this_call=()) -> tuple[dict[str, dict], list[str]]:
+    """The models to table after this call trained ``results``: those, and each other model an
     earlier call left in ``out`` (Table 1 may land model by model, one call each), in ALGOS' order.
-    Returns them and the earlier ones' names; only this call's models where an earlier one cannot
-    share the table (``collect_problem``: another model's run or other mazes)."""
-    earlier = read_results(out, [a for a in ALGOS if a not in results])
-    merged = {a: results.get(a) or earlier[a] for a in ALGOS if a in results or a in earlier}
-    if earlier and collect_problem(out, merged) is None:
-        return merged, list(earlier)
-    return results, []
+    ``this_call``: every model this call trains; one it has not reached yet is not tabled from
+    its old directory (``--overwrite`` is about to replace it). Returns the models, and one line
+    per earlier model: tabled, or left out and why (unreadable, another model's run, other mazes)."""
+    earlier, said = read_results(out, [a for a in ALGOS if a not in results and a not in this_call])
+    ref = next(iter(results.items()))
+    table = dict(results)
+    for a, res in earlier.items():
+        problem = model_problem(out, a, res, ref)
+        if problem:
+            said.append(f"left out {a}, from an earlier call: {problem}")
+        else:
+            table[a] = res
+            said.append(f"the table also holds {a} from {out}, trained by an earlier call")
+    return {a: table[a] for a in ALGOS if a in table}, said
 
 
-def _flat_settings(d: dict, prefix: str = "") -> dict:
-    """config.json's settings as one level, ``section.field`` for a nested one."""
-    out = {}
-    for k, v in d.items():
-        out.update(_flat_settings(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
+# not compared between a table's models: the model and its seeds (the pairing matches seeds), where
+# and how the run executed (the curriculum's mazes are compared as results.json's maze list)
+SETTINGS_NOT_COMPARED = ("algo", "seeds", "run_dir", "preset", "curriculum", "checkpoint_every",
+                         "iterations_per_call", *RESUME_MAY_CHANGE)
 
 
-def setting_differences(out: Path, algos) -> dict[str, dict[str, object]]:
-    """The settings in which the models' config.json under ``out`` differ, beyond the model itself
-    (algo, run directory, seeds: the pairing matches seeds): ``{field: {algo: value}}``. A table
-    assembled from several calls (``--collect``, model by model, ``--set`` on one call) may mix
-    settings, and its rows would then not compare the models alone. A field that some configs
-    lack (written by an older version) is not counted."""
-    cfgs = {}
+def setting_differences(out: Path, algos) -> tuple[dict[str, dict[str, object]], list[str]]:
+    """The settings in which the models' config.json under ``out`` differ (``{field: {algo:
+    value}}``, flat names), and a line per model whose settings could not be compared (no or an
+    unreadable config.json). A table assembled from several calls (``--collect``, model by model,
+    ``--set`` on one call) may mix settings, and its rows then compare more than the models. Each
+    config is read as a resume reads it (``TrainConfig.from_dict``: an older flat file, and a field
+    it lacks at the value that run had), so files of two versions compare by what they trained."""
+    if len(algos) < 2:
+        return {}, []
+    cfgs, unchecked = {}, []
     for a in algos:
         f = out / a.replace("+", "_") / "config.json"
-        if f.is_file():
-            cfgs[a] = _flat_settings(json.loads(f.read_text()))
+        if not f.is_file():
+            unchecked.append(f"{a} (no config.json)")
+            continue
+        try:
+            cfgs[a] = TrainConfig.from_dict(json.loads(f.read_text()))
+        except (ValueError, TypeError) as e:  # ConfigError is a ValueError
+            unchecked.append(f"{a} (cannot read {f.name}: {str(e).splitlines()[0]})")
     if len(cfgs) < 2:
-        return {}
-    ignore = {"algo", "run_dir", "seeds"}
-    shared = set.intersection(*(set(c) for c in cfgs.values()))
-    return {k: {a: c[k] for a, c in cfgs.items()} for k in sorted(shared)
-            if k.rsplit(".", 1)[-1] not in ignore and len({json.dumps(c[k]) for c in cfgs.values()}) > 1}
+        return {}, unchecked
+    values = {a: {n: c.get(n) for n in flag_fields() if n not in SETTINGS_NOT_COMPARED} for a, c in cfgs.items()}
+    names = next(iter(values.values()))
+    return ({n: {a: v[n] for a, v in values.items()} for n in names
+             if len({json.dumps(v[n]) for v in values.values()}) > 1}, unchecked)
 
 
 def _row_label(algo: str, res: dict) -> str:
@@ -242,11 +277,13 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                 row = TABLE1[algo]
                 lines.append(runfiles.sd_row_markdown(f"{algo} (paper)", row.sd_units, f"{row.nsd_percent:.2f}",
                                                     "-", "-", "-", f"{row.reward:.2f}"))
-    differ = setting_differences(out, list(results))
+    differ, unchecked = setting_differences(out, list(results))
     if differ:
         lines += ["", "The models were trained with different settings, so a difference between two rows is not the "
                   "models' alone: " + "; ".join(f"`{k}` " + ", ".join(f"{a} {json.dumps(v)}" for a, v in by.items())
                                                  for k, by in differ.items()) + "."]
+    if unchecked:
+        lines += ["", "Settings not compared for " + ", ".join(unchecked) + "."]
     paired = paired_by_seed(results)
     if paired:
         lines += paired_section("Paired against the baseline: each model's per-seed average % NSD minus the "
@@ -254,8 +291,9 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                                 "model", paired)
     unpaired = unpaired_stages(results)
     if unpaired:  # a partial run's "final" is an earlier stage: pair it with benchmarks/probes/shaft_readout.py --stages N
-        lines += ["", "Left out of every pairing with a model evaluated over another number of stages, since their final "
-                  "numbers come from an earlier stage: " + "; ".join(f"{algo} ({why})" for algo, why in unpaired.items()) + "."]
+        lines += ["", "The models were evaluated over different numbers of stages, and only models of the same number are "
+                  "paired, in every table here (a run cut short has its final numbers from an earlier stage): "
+                  + "; ".join(f"{algo} {why}" for algo, why in unpaired.items()) + "."]
     order = list(results)  # each other pair once: the later model minus the earlier
     pairs = {f"{algo} - {ref}": p for i, ref in enumerate(order) if ref != "baseline"
              for algo, p in paired_by_seed(results, reference=ref).items() if order.index(algo) > i}
@@ -274,7 +312,9 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
                   *runfiles.nsd_matrix_markdown(res["nsd_matrix"], names)]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     payload = {"mazes": names, "models": table, "paired_vs_baseline": paired, "paired_other_pairs": pairs,
-               "forgetting_paired_vs_baseline": paired_fg, "not_paired_stages": unpaired, "settings_differ": differ,
+               "forgetting_paired_vs_baseline": paired_fg, "stages_evaluated": {algo: stages_done(res) for algo, res in results.items()},
+               "settings_differ": differ,
+               "settings_not_compared": unchecked,
                "paper": table1_json()}
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return payload
@@ -317,7 +357,10 @@ def main(argv=None) -> int:
         args.collect = True
     if args.collect:
         out = Path(args.out)
-        found = read_results(out)
+        found, unreadable = read_results(out)
+        if unreadable:
+            print(f"error: --collect: {unreadable[0]}", file=sys.stderr)
+            return 2
         if not found:
             print(f"error: no <algo>/results.json under {out}", file=sys.stderr)
             return 2
@@ -346,7 +389,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    results, earlier = {}, []
+    results, said = {}, []
     for a in algos:
         print(f"=== {a}: {cfgs[a].num_envs} envs x {len(seeds)} seeds, {cfgs[a].stage_steps_text()}", flush=True)
         try:
@@ -354,10 +397,10 @@ def main(argv=None) -> int:
         except TrainingInterrupted as e:
             print(str(e), file=sys.stderr)
             return 130
-        table, earlier = table_with_earlier_models(out, results)
+        table, said = table_with_earlier_models(out, results, this_call=algos)
         write_table(out, table)
-    if earlier:  # this call's model(s) beside those an earlier call left here (as --collect tables them)
-        print(f"the table also holds {', '.join(earlier)} from {out}, trained by an earlier call")
+    for line in said:  # the models an earlier call left here: tabled beside this call's (as --collect does), or why not
+        print(line)
     print_table(out)
     return 0
 

@@ -93,7 +93,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, str]:
         preset = "gpu" if on_gpu else "smoke"
         note = f"no --preset given: using '{preset}' ({'a GPU is present' if on_gpu else 'no GPU found, CPU smoke size'})"
     cfg = apply_preset(preset)
-    return cfg.replace(**_overrides(args)).validate(), note
+    return cfg.replace(**_overrides(args)).validate().with_absolute_curriculum(), note
 
 
 def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
@@ -110,6 +110,14 @@ def resume_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         cfg = TrainConfig.from_dict(json.loads(path.read_text()))
     except (ValueError, TypeError) as e:
         raise ConfigError(f"--resume {run_dir}: cannot read {path} ({str(e).splitlines()[0]})") from None
+    from cdan_jax.env import mazes as mazes_lib
+
+    saved_file = mazes_lib.curriculum_file(cfg.curriculum)
+    if not saved_file.is_file():  # else validate() names a --curriculum flag the user did not give
+        where = ("" if saved_file.is_absolute() else  # a run started before the path was kept absolute
+                 f": a path relative to the directory the run started in, not found from {Path.cwd()}; resume "
+                 "from that directory")
+        raise ConfigError(f"--resume {run_dir}: the run's curriculum file {saved_file} is not there{where}")
     overrides = _overrides(args)
     changed = [f"--{k.replace('_', '-')} {_shown_flag(k, v)} (saved: {_shown_flag(k, cfg.get(k))})"
                for k, v in overrides.items() if k not in ("run_dir", *RESUME_MAY_CHANGE) and not _same(k, v, cfg.get(k))]

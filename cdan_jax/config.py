@@ -386,6 +386,14 @@ class TrainConfig:
             changes["env"] = dataclasses.replace(changes.get("env", self.env), **env)
         return dataclasses.replace(self, **changes)
 
+    def with_absolute_curriculum(self) -> "TrainConfig":
+        """The config of a new run, its ``--curriculum`` file as an absolute path: config.json keeps
+        it so, and a resume from another working directory finds the same file (a relative path
+        was resolved against wherever the resume ran). ``""`` (the default file) stays ``""``."""
+        if not self.curriculum:
+            return self
+        return dataclasses.replace(self, curriculum=str(Path(self.curriculum).resolve()))
+
     def validate(self) -> "TrainConfig":
         """Raises ConfigError (one line naming the option) for a configuration that cannot run.
 

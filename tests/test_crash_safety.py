@@ -164,6 +164,41 @@ def test_resume_of_a_default_curriculum_run_accepts_that_curriculum_named(tmp_pa
         train_cli.resume_config(args)
 
 
+def test_a_new_runs_curriculum_is_kept_absolute_and_a_relative_one_resumes_only_where_it_started(tmp_path, monkeypatch):
+    """A relative --curriculum was saved as typed, so a resume from another working directory
+    failed with "--curriculum: no such file", a flag the user had not given, and no flag could
+    fix it. A new run now keeps the absolute path; an older run's relative path is refused in one
+    line that says where to resume from."""
+    from pathlib import Path
+
+    from cdan_jax.env.mazes import DEFAULT_CURRICULUM
+    from cdan_jax.run import table1
+
+    root = Path(train_cli.__file__).resolve().parent
+    monkeypatch.chdir(root)
+    args = train_cli.build_parser().parse_args(["--preset", "smoke", "--curriculum", "mazes/cam.curriculum"])
+    assert train_cli.config_from_args(args)[0].curriculum == str(DEFAULT_CURRICULUM)
+    assert train_cli.config_from_args(train_cli.build_parser().parse_args(["--preset", "smoke"]))[0].curriculum == ""
+    assert table1.resolve("smoke", curriculum="mazes/cam.curriculum").curriculum == str(DEFAULT_CURRICULUM)
+    run = tmp_path / "old"
+    run.mkdir()
+    cfg = apply_preset("smoke")
+    (run / "config.json").write_text(json.dumps(dict(cfg.to_dict(), run_dir=str(run), curriculum="mazes/cam.curriculum")))
+    assert train_cli.resume_config(train_cli.build_parser().parse_args(["--resume", str(run)]))[0].curriculum == \
+        "mazes/cam.curriculum"  # from where it started: goes on as before
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as e:
+        train_cli.resume_config(train_cli.build_parser().parse_args(["--resume", str(run)]))
+    assert str(e.value) == (f"--resume {run}: the run's curriculum file mazes/cam.curriculum is not there: a path "
+                            f"relative to the directory the run started in, not found from {tmp_path}; resume from "
+                            "that directory")
+    gone = tmp_path / "moved.curriculum"
+    (run / "config.json").write_text(json.dumps(dict(cfg.to_dict(), run_dir=str(run), curriculum=str(gone))))
+    with pytest.raises(ConfigError) as e:
+        train_cli.resume_config(train_cli.build_parser().parse_args(["--resume", str(run)]))
+    assert str(e.value) == f"--resume {run}: the run's curriculum file {gone} is not there"
+
+
 def test_a_seeds_evaluation_keys_do_not_depend_on_the_run_it_is_in():
     """Trainer.seed_keys: seed s gets the same keys alone and at any place in a vmapped run, and a
     one-seed run keeps the key it had before (the run's key split over a seed axis of 1)."""

@@ -36,7 +36,8 @@ from cdan_jax.run.results import SUCCESS_NOTE, ci95_or_none, forgetting_percent_
 
 def resolve(preset: str, **overrides):
     """The preset (config.PRESETS, train.py's table) with the given settings (flat names) on top."""
-    return apply_preset(preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
+    cfg = apply_preset(preset).replace(**{k: v for k, v in overrides.items() if v is not None}).validate()
+    return cfg.with_absolute_curriculum()
 
 
 def seed_forgetting(res: dict) -> list[float] | None:

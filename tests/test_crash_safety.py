@@ -365,6 +365,26 @@ def test_a_refused_resume_leaves_config_json_and_environment_jsonl_as_they_were(
     assert not any("resumed" in ln for ln in lines), lines
 
 
+def test_a_resume_of_results_without_checkpoints_is_refused_and_keeps_them(tmp_path):
+    """A merged run (`table1 --merge-seeds` copies no checkpoints) or one copied without them:
+    a resume found no checkpoint, started from scratch and removed the results and evaluations
+    as outputs of "a later point" than the checkpoint. Refused now, with every file as it was."""
+    import shutil
+
+    from cdan_jax.run.loop import run_training
+
+    cfg, run = _finished_run(tmp_path)
+    shutil.rmtree(run / "checkpoints")
+    (run / "results.json").write_text('{"stages_done": 2}')
+    (run / "eval").mkdir()
+    (run / "eval" / "stage_1.npz").write_bytes(b"evals")
+    before = {f: (run / f).read_bytes() for f in ("config.json", "environment.jsonl", "metrics.jsonl",
+                                                   "results.json", "eval/stage_1.npz")}
+    with pytest.raises(ConfigError, match=r"holds results but no checkpoint to resume from \(a merged run"):
+        run_training(cfg, run, resume=True, log=lambda s: None)
+    assert {f: (run / f).read_bytes() for f in before} == before
+
+
 def test_a_resume_that_goes_on_appends_its_start(tmp_path):
     """The control of the refusals' test: a resume whose checkpoint passes its checks appends its
     line to environment.jsonl and rewrites config.json (train.py's own format)."""

@@ -115,6 +115,8 @@ def test_table1_paired_by_seed_exact(tmp_path):
     assert "| de | 0, 1, 2 | +3.00, +4.00, +1.00 | +2.67 ± 3.79 | no |" in md
     assert "| de+sc | 0, 1, 2 | +5.00, +6.00, +7.00 | +6.00 ± 2.48 | yes |" in md
     assert not any(r.startswith("| sc |") for r in md)
+    assert ("The models ran on different seeds, and each pair below uses the seeds both have: baseline 0, 1, 2; "
+            "de 0, 1, 2; de+sc 0, 1, 2; sc 3, 4, 5.") in md
     # the other pairs, the later model minus the earlier: de+sc - de = [2, 2, 6], mean 10/3, std
     # sqrt(16/3), half-width 4.302653 * 2.309401 / sqrt(3) = 5.7369; sc ran on other seeds
     assert "| de+sc − de | 0, 1, 2 | +2.00, +2.00, +6.00 | +3.33 ± 5.74 | no |" in md

@@ -290,6 +290,10 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         lines += paired_section("Paired against the baseline: each model's per-seed average % NSD minus the "
                                 "baseline's on the same seed; mean ± the 95% Student-t interval of the differences:",
                                 "model", paired)
+    seed_sets = {algo: tuple(res.get("seeds") or ()) for algo, res in results.items()}
+    if len(set(seed_sets.values())) > 1:  # pairs use the seeds both models have; say which each has
+        lines += ["", "The models ran on different seeds, and each pair below uses the seeds both have: "
+                  + "; ".join(f"{algo} {', '.join(map(str, seeds)) or '?'}" for algo, seeds in seed_sets.items()) + "."]
     unpaired = unpaired_stages(results)
     if unpaired:  # a partial run's "final" is an earlier stage: pair it with benchmarks/probes/shaft_readout.py --stages N
         lines += ["", "The models were evaluated over different numbers of stages, and only models of the same number are "

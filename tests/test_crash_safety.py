@@ -307,12 +307,13 @@ def _two_maze_config(tmp_path, run):
                                          run_dir=str(run)).validate()
 
 
-def _finished_run(tmp_path, *, metrics_rows: int | None = 6, layout: str = "trainer", **trained_with):
+def _finished_run(tmp_path, *, metrics_rows: int | None = 6, layout: str = "trainer", layouts=None, **trained_with):
     """A run directory as a finished run leaves it, without training: config.json (compact, as no
     version of train.py writes it: a rewrite shows), environment.jsonl, `metrics_rows` rows of
     metrics.jsonl (None: no file) and one checkpoint after the last stage. Its state is the trainer's layout in
     zeros (``layout="other"``: two arrays of another trainer), and its record of what was trained
-    is the config with `trained_with` changed. Returns (config, run directory)."""
+    is the config with `trained_with` changed, and with `layouts` (the mazes' texts) where given: a
+    checkpoint from before that record has none. Returns (config, run directory)."""
     import jax.numpy as jnp
 
     from cdan_jax.algo.trainer import Trainer
@@ -331,7 +332,8 @@ def _finished_run(tmp_path, *, metrics_rows: int | None = 6, layout: str = "trai
     state = (jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(trainer.init))
              if layout == "trainer" else {"a": jnp.ones(3), "b": jnp.zeros(2)})
     trained = {k: v for k, v in cfg.to_dict().items() if k not in RESUME_MAY_CHANGE + ("run_dir",)}
-    meta = json.loads(json.dumps({"config": dict(trained, **trained_with), "mazes": ["line", "corner1"]}))
+    meta = json.loads(json.dumps({"config": dict(trained, **trained_with), "mazes": ["line", "corner1"],
+                                  **({} if layouts is None else {"layouts": layouts})}))
     rng = np.random.default_rng(0)
     evals = [{k: rng.uniform(0, 1, (1, 2)).astype(np.float32).tolist() for k in STAGE_RESULT_KEYS + SAMPLED_RESULT_KEYS}
              for _ in range(2)]
@@ -383,6 +385,25 @@ def test_a_resume_of_results_without_checkpoints_is_refused_and_keeps_them(tmp_p
     with pytest.raises(ConfigError, match=r"holds results but no checkpoint to resume from \(a merged run"):
         run_training(cfg, run, resume=True, log=lambda s: None)
     assert {f: (run / f).read_bytes() for f in before} == before
+
+
+def test_a_resume_after_a_maze_file_was_edited_in_place_is_refused(tmp_path):
+    """Each checkpoint records the mazes' layouts beside their names: a maze file edited since,
+    under the same name, is refused naming the maze (the record of names alone let it pass); the
+    same layouts go on, and so does a checkpoint from before the record (names only, the test
+    above)."""
+    from cdan_jax.env.mazes import MAZES_DIR, load_maze
+    from cdan_jax.run.loop import run_training
+
+    texts = [load_maze(MAZES_DIR / f"{n}.maze").to_text() for n in ("line", "corner1")]
+    cfg, run = _finished_run(tmp_path, layouts=texts)
+    assert run_training(cfg, run, resume=True, log=lambda s: None) is not None
+    edited = tmp_path / "edited"
+    edited.mkdir()
+    grown = texts[1] + "#" * len(texts[1].splitlines()[0]) + "\n"  # corner1 trained with one more wall row
+    cfg, run = _finished_run(edited, layouts=[texts[0], grown])
+    with pytest.raises(ConfigError, match=r"another config or curriculum .*\(maze corner1's layout\)"):
+        run_training(cfg, run, resume=True, log=lambda s: None)
 
 
 def test_a_resume_that_goes_on_appends_its_start(tmp_path):

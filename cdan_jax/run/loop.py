@@ -169,6 +169,8 @@ def _edited_since(trained: dict, now: dict, step: int) -> str:
     diffs = [f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
     if trained.get("mazes") != now["mazes"]:
         diffs.append(f"mazes {trained.get('mazes')} -> {now['mazes']}")
+    elif "layouts" in trained and trained["layouts"] != now["layouts"]:  # same names, a file edited in place
+        diffs += [f"maze {name}'s layout" for name, x, y in zip(now["mazes"], trained["layouts"], now["layouts"]) if x != y]
     return (f"checkpoint {step} was trained with another config or curriculum than the run's config.json and "
             f"curriculum file now ({'; '.join(diffs)}): put them back as they were, or start a new run "
             "in another --run-dir")
@@ -325,8 +327,11 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
         if not resume:  # a resume records its start once its checkpoint checks pass (below)
             _record_start(run_dir, config, "fresh")
     # what a checkpoint was trained with: a resume refuses a config.json or curriculum edited since
+    # the layouts too: a maze file edited in place keeps its name (checkpoints before 2026-12-25's
+    # second record have names only, and are compared by what they recorded)
     run_meta = json.loads(json.dumps({"config": {k: v for k, v in config.to_dict().items()
-                                                 if k not in RESUME_MAY_CHANGE + ("run_dir",)}, "mazes": names}))
+                                                 if k not in RESUME_MAY_CHANGE + ("run_dir",)}, "mazes": names,
+                                      "layouts": [m.to_text() for m in trainer.maze_list]}))
     ckpt = Checkpoints(run_dir / "checkpoints", meta=run_meta)
 
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
@@ -339,7 +344,7 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
         else:
             state, progress, step = found
             trained = progress.pop("run", None)  # None: a checkpoint from before this record
-            if trained is not None and trained != run_meta:
+            if trained is not None and trained != {k: v for k, v in run_meta.items() if k in trained}:
                 raise ConfigError(f"--resume {run_dir}: " + _edited_since(trained, run_meta, step))
             if trainer.num_devices > 1:
                 state = jax.device_put(state, trainer.state_shardings(state))

@@ -140,14 +140,13 @@ def _metrics_gap(path: Path, iteration: int) -> str | None:
             "checkpoint has trained); the run goes on from the checkpoint without them")
 
 
-def _refuse_a_resume_without_checkpoints(run_dir: Path) -> None:
+def _refuse_a_resume_without_checkpoints(run_dir: Path, steps: list[int]) -> None:
     """A resume of a directory that holds results but no checkpoint at all (a `table1
     --merge-seeds` run, or one copied without its checkpoints, as the committed runs are) would
     start from scratch and replace them: ConfigError. A run killed before its first checkpoint has
     no results, and one whose checkpoints are all corrupt still has the files, so both go on as
-    before (from scratch)."""
-    ckpt_dir = run_dir / "checkpoints"
-    if (run_dir / "results.json").is_file() and not (ckpt_dir.is_dir() and any(ckpt_dir.iterdir())):
+    before (from scratch). ``steps``: the run's checkpoints (`Checkpoints.steps`)."""
+    if (run_dir / "results.json").is_file() and not steps:
         raise ConfigError(f"--resume {run_dir}: it holds results but no checkpoint to resume from (a merged run, or "
                           "one copied without its checkpoints); resuming would start from scratch and replace "
                           "them: train anew in another --run-dir, or with --overwrite")
@@ -337,7 +336,7 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
     progress = {"stage": 0, "stage_iteration": 0, "iteration": 0, "evals": []}
     state = None
     if resume:
-        _refuse_a_resume_without_checkpoints(run_dir)
+        _refuse_a_resume_without_checkpoints(run_dir, ckpt.steps())
         found = ckpt.restore_newest_good(jax.eval_shape(trainer.init), log=log)
         if found is None:
             log(f"no checkpoint in {run_dir / 'checkpoints'} to resume from: starting from scratch")

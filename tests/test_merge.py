@@ -136,6 +136,14 @@ def test_table1_collect_refuses_another_models_run_and_other_mazes_and_marks_a_p
     assert t["stages_evaluated"] == {"baseline": 2, "sc": 1}
     assert "Paired against the baseline" not in md
     assert "from an earlier stage): baseline 2 of 2 stages; sc 1 of 2 stages." in md
+    # a results.json from before the "stages_done" key: its NSD matrix's rows count, in the label too
+    res = json.loads((out / "sc" / "results.json").read_text())
+    assert res.pop("stages_done") == 1 and len(res["nsd_matrix"]) == 1
+    (out / "sc" / "results.json").write_text(json.dumps(res))
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    rows = [r for r in (out / "table1.md").read_text().splitlines() if "(ours" in r]
+    assert [r.split(" | ")[0] for r in rows] == ["| baseline (ours)", "| sc (ours; 1 of 2 stages)"]
+    assert json.loads((out / "table1.json").read_text())["stages_evaluated"] == {"baseline": 2, "sc": 1}
     fake_run(out / "de", [0], algo="de", stages=1)  # two partial runs of one length pair with each other
     assert table1.main(["--collect", "--out", str(out)]) == 0
     t = json.loads((out / "table1.json").read_text())

@@ -65,7 +65,7 @@ def test_table1_md_exact(tmp_path):
     from cdan_jax.run.table1 import write_table
 
     names = paper.TABLE1_MAZES
-    nsd = [[0.5] * 7, [0.25] * 7]
+    nsd = [[0.5] * 7] + [[0.25] * 7] * 6  # all seven stages: a finished run's row label
     payload = write_table(tmp_path, {"baseline": _results(names, nsd, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.125])})
     md = (tmp_path / "table1.md").read_text().splitlines()
     assert "| model | line | corner1 | corner2 | square1 | square2 | maze1 | maze2 | % NSD | % NSD sampled | " \

@@ -217,9 +217,9 @@ def setting_differences(out: Path, algos) -> tuple[dict[str, dict[str, object]],
 
 def _row_label(algo: str, res: dict) -> str:
     """``de (ours)``, or ``de (ours; 3 of 7 stages)`` for a run that stopped before its last stage
-    (its "final" numbers are that stage's)."""
-    done, total = res.get("stages_done"), len(res["mazes"])
-    return f"{algo} (ours; {done} of {total} stages)" if done is not None and done < total else f"{algo} (ours)"
+    (its "final" numbers are that stage's). The count is `stages_done`'s, the one the pairing uses."""
+    done, total = stages_done(res), len(res["mazes"])
+    return f"{algo} (ours; {done} of {total} stages)" if done < total else f"{algo} (ours)"
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:

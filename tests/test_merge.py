@@ -260,3 +260,68 @@ def test_table1_names_the_settings_its_models_differ_in(tmp_path):
     t = json.loads((out / "table1.json").read_text())
     assert t["settings_not_compared"] == ["sc (no config.json)"] and "sc" not in t["settings_differ"]["memory_eviction"]
     assert "Settings not compared for sc (no config.json)." in (out / "table1.md").read_text()
+
+
+def _gpu_call_files(src: Path, run: Path, algo: str, rc: str) -> None:
+    """What one `gpu_table1.sh` call leaves in the device tool's files_at: t1_<algo>.tgz (t1/<algo>/...),
+    its log and device.txt."""
+    import tarfile
+
+    f = algo.replace("+", "_")
+    (run / "metrics.jsonl").write_text('{"iteration": 1}\n{"iteration": 2}\n')
+    (run / "environment.jsonl").write_text('{"start": "fresh"}\n')
+    src.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(src / f"t1_{f}.tgz", "w:gz") as tf:
+        tf.add(run, arcname=f"t1/{f}")
+    (src / f"t1_{f}.log").write_text(f"training...\n{rc}\n")
+    (src / "device.txt").write_text("NVIDIA H100\n")
+
+
+def test_unpack_table1_lays_a_gpu_call_out_refuses_to_overwrite_and_warns_on_a_partial_run(tmp_path):
+    import lzma
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "probes" / "unpack_table1.sh"
+    # the script's python3 is this interpreter (it imports cdan_jax by the script's own path)
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "python3").symlink_to(sys.executable)
+    env = {"PATH": f"{tmp_path / 'bin'}:/usr/bin:/bin"}
+    run = fake_run(tmp_path / "run" / "de_sc", [0, 1], algo="de+sc")
+    _gpu_call_files(tmp_path / "files", run, "de+sc", "rc=0 wall=12s")
+    dest = tmp_path / "dest"
+    out = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], env=env,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert f"{STAGES} of {STAGES} stages evaluated; log: rc=0 wall=12s" in out.stdout and "warning" not in out.stdout
+    row = dest / "de_sc"
+    assert sorted(p.name for p in row.iterdir()) == ["config.json", "environment.jsonl", "metrics.jsonl.xz",
+                                                      "results.csv", "results.json", "results.md"]
+    assert lzma.decompress((row / "metrics.jsonl.xz").read_bytes()).decode() == (run / "metrics.jsonl").read_text()
+    assert (row / "results.json").read_text() == (run / "results.json").read_text()
+    assert (dest / "run_de_sc.log").read_text().endswith("rc=0 wall=12s\n")
+    assert (dest / "device_de_sc.txt").read_text() == "NVIDIA H100\n"
+    # a second unpack into the same place is refused, and leaves what is there as it was
+    again = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], env=env,
+                           capture_output=True, text=True)
+    assert again.returncode == 2 and "exists: move it first" in again.stderr
+    assert (row / "results.json").read_text() == (run / "results.json").read_text()
+    # another row name; a run cut after stage 1 of 2 (a results.json from before the "stages_done" key
+    # counts its NSD matrix's rows, as table1 counts them) and a log whose rc is not 0: warned
+    res = json.loads((run / "results.json").read_text())
+    res.pop("stages_done", None)
+    res["nsd_matrix"] = res["nsd_matrix"][:1]
+    (run / "results.json").write_text(json.dumps(res))
+    _gpu_call_files(tmp_path / "files2", run, "de+sc", "rc=124 wall=590s")
+    cut = subprocess.run(["bash", str(script), str(tmp_path / "files2"), "de+sc", str(dest), "de_sc_cut"], env=env,
+                         capture_output=True, text=True)
+    assert cut.returncode == 0, cut.stderr
+    assert f"1 of {STAGES} stages evaluated; log: rc=124 wall=590s" in cut.stdout and "warning: the run did not" in cut.stdout
+    assert (dest / "de_sc_cut" / "results.json").is_file() and (dest / "run_de_sc_cut.log").is_file()
+    # a tarball without results files (killed before its first evaluation): nothing is written
+    (run / "results.json").unlink()
+    _gpu_call_files(tmp_path / "files3", run, "de+sc", "rc=137")
+    none = subprocess.run(["bash", str(script), str(tmp_path / "files3"), "de+sc", str(dest), "de_sc_none"], env=env,
+                          capture_output=True, text=True)
+    assert none.returncode == 2 and "has no t1/de_sc/results.json" in none.stderr
+    assert not (dest / "de_sc_none").exists() and not (dest / "run_de_sc_none.log").exists()

@@ -30,10 +30,13 @@ xz -9 -c "$run/metrics.jsonl" > "$tmp/out/metrics.jsonl.xz"
 mv "$tmp/out" "$dest/$row"  # whole or not at all
 cp "$src/t1_$f.log" "$dest/run_$row.log"
 cp "$src/device.txt" "$dest/device_$row.txt"
+# the stages are counted by table1.stages_done, the rule the pairing and the row labels use
+PYTHONPATH="$(cd "$(dirname "$0")/../.." && pwd)${PYTHONPATH:+:$PYTHONPATH}" \
 python3 - "$dest/$row/results.json" "$dest/run_$row.log" <<'PY'
 import json, sys
+from cdan_jax.run.table1 import stages_done
 res = json.load(open(sys.argv[1]))
-done, total = res.get("stages_done", len(res["nsd_matrix"])), len(res["mazes"])
+done, total = stages_done(res), len(res["mazes"])
 rc = [line.strip() for line in open(sys.argv[2]) if line.startswith("rc=")]
 print(f"{sys.argv[1]}: {done} of {total} stages evaluated; log: {rc[-1] if rc else 'no rc line'}")
 if done < total or not rc or not rc[-1].startswith("rc=0 "):

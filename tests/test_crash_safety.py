@@ -443,6 +443,35 @@ def test_a_resume_names_the_metrics_rows_the_log_lacks(tmp_path):
                                               "run (10 of the 20 ")
 
 
+@pytest.mark.parametrize("suffix", [".xz", ".gz"])
+def test_a_resume_of_a_run_with_only_its_compressed_metrics_continues_that_history(tmp_path, suffix):
+    """A run directory as it is committed keeps metrics.jsonl compressed. Its resume restores the
+    plain log from it, with every row, and says so, where before it started an empty plain log
+    that hid the history from every reader (and warned that the rows were missing)."""
+    import gzip
+    import lzma
+
+    from cdan_jax.run.loop import run_training
+
+    cfg, run = _finished_run(tmp_path, metrics_rows=6)
+    text = (run / "metrics.jsonl").read_text()
+    packed = (lzma if suffix == ".xz" else gzip).compress(text.encode())
+    (run / f"metrics.jsonl{suffix}").write_bytes(packed)
+    (run / "metrics.jsonl").unlink()
+    lines = []
+    assert run_training(cfg, run, resume=True, log=lines.append) is not None
+    assert f"metrics.jsonl: restored from metrics.jsonl{suffix} (this resume appends to it; metrics.jsonl{suffix} " \
+           "is left as it was)" in lines, lines
+    assert not [ln for ln in lines if ln.startswith("warning: metrics.jsonl")], lines
+    assert (run / "metrics.jsonl").read_text() == text
+    assert (run / f"metrics.jsonl{suffix}").read_bytes() == packed
+    # a second resume finds the plain log and leaves it alone
+    lines = []
+    assert run_training(cfg, run, resume=True, log=lines.append) is not None
+    assert not [ln for ln in lines if "restored from" in ln or ln.startswith("warning: metrics.jsonl")], lines
+    assert (run / "metrics.jsonl").read_text() == text
+
+
 @pytest.mark.parametrize("rows", [None, 3])
 def test_a_resume_without_its_metrics_rows_warns_and_goes_on(tmp_path, rows):
     """run_training's resume logs `_metrics_gap`'s line, and goes on (here: a finished run,

@@ -91,6 +91,19 @@ def _mask_episode_metrics(m: dict) -> dict:
     return m
 
 
+def _restore_compressed_metrics(run_dir: Path) -> str | None:
+    """On resume: where metrics.jsonl is missing but a compressed copy is there (a run directory as
+    it is committed, `runfiles.METRICS_FILE`'s note), its text becomes metrics.jsonl again, so that
+    the resumed rows follow the history instead of starting a plain log that every reader would
+    prefer to it. The compressed file is left as it was. Returns its name, None where nothing was done."""
+    plain = Path(run_dir) / runfiles.METRICS_FILE
+    found = runfiles.metrics_path(run_dir)
+    if plain.is_file() or found is None:
+        return None
+    runfiles.write_text_atomic(plain, runfiles.read_metrics_text(run_dir))
+    return found.name
+
+
 def _truncate_metrics(path: Path, iteration: int) -> int:
     """Keeps the metrics.jsonl rows up to `iteration` (a resumed run redoes the rest); returns how many
     rows were dropped. Unreadable lines (a half-written last line) are dropped too."""
@@ -357,6 +370,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             # after the refusals above (another state layout, a config or curriculum edited since):
             # a start that is refused did not run, and leaves config.json and environment.jsonl as they were
             _record_start(run_dir, config, "resume")
+            restored = _restore_compressed_metrics(run_dir)
+            if restored:
+                log(f"{runfiles.METRICS_FILE}: restored from {restored} (this resume appends to it; "
+                    f"{restored} is left as it was)")
             dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")

@@ -18,23 +18,27 @@ from cdan_jax.runfiles import write_text_atomic
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
-def cpu_probe_args(doc: str, argv=None, num_envs: int = 64):
-    """The CPU mechanism probes' command line: --num-envs (default ``num_envs``), --iterations, --out."""
+def cpu_probe_args(doc: str, argv=None, num_envs: int = 64, add=None):
+    """The CPU mechanism probes' command line: --num-envs (default ``num_envs``), --iterations, --out,
+    and what ``add`` (a function of the ArgumentParser) adds."""
     import argparse
 
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--num-envs", type=int, default=num_envs)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None)
+    if add is not None:
+        add(ap)
     return ap.parse_args(argv)
 
 
-def write_probe(a, script: str, rows: list, **extra) -> dict:
-    """A CPU probe's JSON (device, jax, size, ``extra``, rows, the command), written to ``a.out``
-    when given (``a``: `cpu_probe_args`'s namespace); returns it."""
+def write_probe(a, script: str, rows: list, flags: str = "", **extra) -> dict:
+    """A CPU probe's JSON (device, jax, size, ``extra``, rows, the command with ``flags`` beyond
+    the size), written to ``a.out`` when given (``a``: `cpu_probe_args`'s namespace); returns it."""
     out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "num_envs": a.num_envs,
            "iterations": a.iterations, **extra, "rows": rows,
-           "command": f"python benchmarks/probes/{script} --num-envs {a.num_envs} --iterations {a.iterations}"}
+           "command": f"python benchmarks/probes/{script} --num-envs {a.num_envs} --iterations {a.iterations}"
+                      + (f" {flags}" if flags else "")}
     if a.out:
         a.out.write_text(json.dumps(out, indent=2) + "\n")
     return out

@@ -333,16 +333,18 @@ def print_table(out: Path) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
+    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS),
+                   help="the settings every model starts from (default: smoke, on any device)")
     p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated subset of " + ", ".join(ALGOS))
-    p.add_argument("--seeds", default="0,1", help="comma-separated seeds (vmapped within each model)")
+    p.add_argument("--seeds", default="0,1", help="comma-separated seeds (vmapped within each model; default: 0,1)")
     p.add_argument("--stage-steps", type=int, default=None, help="env steps per stage (a larger budget)")
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override any setting (a train.py flag's name) for every model (repeatable), "
-                        "e.g. --set healthy_reward=0")
-    p.add_argument("--out", default="runs/table1", help="output directory (one subdirectory per model)")
+                   help="override any setting for every model (repeatable): its field name, train.py's "
+                        "flag without the dashes, '-' or '_' alike, e.g. --set healthy_reward=0")
+    p.add_argument("--out", default="runs/table1",
+                   help="output directory (one subdirectory per model; default: runs/table1)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--collect", action="store_true",
                    help="only rebuild table1.md/json from the models' results.json already in --out")

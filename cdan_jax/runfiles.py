@@ -15,6 +15,7 @@ import json
 import lzma
 import math
 import os
+import zlib
 from pathlib import Path
 from typing import Sequence
 
@@ -67,9 +68,10 @@ def append_environment(run_dir: Path, start: str) -> dict:
 # it compressed (METRICS_FILE + ".xz", about a fourteenth of the size; ".gz", a tenth, in older
 # commits: the working tree a GPU call sends is capped), and every reader takes any of the three.
 METRICS_FILE = "metrics.jsonl"
-# each compressed format: its opener, and the errors a stream cut short raises (the order metrics_path tries)
+# each compressed format: its opener, and the errors a stream cut short or corrupted raises (the
+# order metrics_path tries; a .gz corrupted mid-stream raises zlib's own error)
 _METRICS_OPENERS = {".xz": (lzma.open, (EOFError, lzma.LZMAError)),
-                    ".gz": (gzip.open, (EOFError, gzip.BadGzipFile))}
+                    ".gz": (gzip.open, (EOFError, gzip.BadGzipFile, zlib.error))}
 _METRICS_NAMES = (METRICS_FILE, *(METRICS_FILE + suffix for suffix in _METRICS_OPENERS))
 
 
@@ -81,9 +83,11 @@ def metrics_path(run_dir: Path) -> Path | None:
     return None
 
 
-def read_metrics_text(run_dir: Path) -> str | None:
+def read_metrics_text(run_dir: Path, strict: bool = False) -> str | None:
     """The text of run_dir's metrics file (plain, xz or gzip; see metrics_path), None without one.
-    A compressed stream a kill cut short gives what it holds up to the cut."""
+    A compressed stream a kill cut short gives what it holds up to the cut. A corrupted one may
+    decode to garbled lines before its error shows (deflate's check is at the end), so a reader that
+    persists the text passes ``strict``: any error of the stream is then a ValueError naming the file."""
     path = metrics_path(run_dir)
     if path is None:
         return None
@@ -95,8 +99,9 @@ def read_metrics_text(run_dir: Path) -> str | None:
         try:
             for line in fh:
                 out.append(line)
-        except broken:
-            pass
+        except (*broken, UnicodeDecodeError) as e:
+            if strict:
+                raise ValueError(f"{path.name} is cut short or corrupt ({type(e).__name__}: {e})") from e
     return "".join(out)
 
 

@@ -443,11 +443,56 @@ def test_a_resume_names_the_metrics_rows_the_log_lacks(tmp_path):
                                               "run (10 of the 20 ")
 
 
+def test_the_compressed_metrics_are_restored_as_the_plain_log_whole_or_not_at_all(tmp_path):
+    """`_restore_compressed_metrics` (a resume that trains, of a directory as committed): the .xz or
+    .gz text becomes metrics.jsonl and the compressed file stays; nothing is done beside a plain log
+    or without any. A stream cut short or corrupted is not restored: a corrupted deflate stream
+    decodes to garbled rows before its error shows (checked here), which a restore would persist."""
+    import gzip
+    import io
+    import lzma
+    import zlib
+
+    from cdan_jax.run.loop import _restore_compressed_metrics
+
+    text = "".join(json.dumps({"iteration": g, "x": "y" * 40}) + "\n" for g in range(1, 301))
+    assert _restore_compressed_metrics(tmp_path) is None and not (tmp_path / "metrics.jsonl").exists()
+    for suffix, packed in ((".xz", lzma.compress(text.encode())), (".gz", gzip.compress(text.encode()))):
+        d = tmp_path / suffix[1:]
+        d.mkdir()
+        (d / f"metrics.jsonl{suffix}").write_bytes(packed)
+        assert _restore_compressed_metrics(d) == (
+            f"metrics.jsonl: restored from metrics.jsonl{suffix} (this resume appends to it; metrics.jsonl{suffix} "
+            "is left as it was: compress metrics.jsonl again to commit the run)")
+        assert (d / "metrics.jsonl").read_text() == text and (d / f"metrics.jsonl{suffix}").read_bytes() == packed
+        (d / "metrics.jsonl").write_text("kept\n")
+        assert _restore_compressed_metrics(d) is None and (d / "metrics.jsonl").read_text() == "kept\n"
+    corrupt = bytearray(gzip.compress(text.encode(), compresslevel=1))
+    corrupt[len(corrupt) // 2: len(corrupt) // 2 + 64] = bytes(64)  # zeros in the middle of the deflate stream
+    lenient = []
+    with gzip.open(io.BytesIO(bytes(corrupt)), "rt") as fh:
+        try:
+            lenient.extend(fh)
+        except (EOFError, zlib.error):
+            pass
+    assert "".join(lenient) != text and not text.startswith("".join(lenient))  # garbled, not a prefix
+    for name, packed in (("corrupt.gz", bytes(corrupt)), ("cut.xz", lzma.compress(text.encode())[:-40])):
+        d = tmp_path / name
+        d.mkdir()
+        suffix = name[name.index("."):]
+        (d / f"metrics.jsonl{suffix}").write_bytes(packed)
+        line = _restore_compressed_metrics(d)
+        assert line.startswith(f"warning: metrics.jsonl{suffix} is cut short or corrupt (") and line.endswith(
+            f"not restored; this resume starts a new metrics.jsonl without the earlier rows (metrics.jsonl{suffix} "
+            "is left as it was)"), line
+        assert not (d / "metrics.jsonl").exists() and (d / f"metrics.jsonl{suffix}").read_bytes() == packed
+
+
 @pytest.mark.parametrize("suffix", [".xz", ".gz"])
-def test_a_resume_of_a_run_with_only_its_compressed_metrics_continues_that_history(tmp_path, suffix):
-    """A run directory as it is committed keeps metrics.jsonl compressed. Its resume restores the
-    plain log from it, with every row, and says so, where before it started an empty plain log
-    that hid the history from every reader (and warned that the rows were missing)."""
+def test_a_finished_runs_resume_reads_its_compressed_metrics_where_they_are(tmp_path, suffix):
+    """A finished run that keeps its log compressed (committed): its resume trains nothing, writes no
+    plain copy, and finds every row in the compressed file (no warning). Before, it warned that the
+    log was missing."""
     import gzip
     import lzma
 
@@ -455,21 +500,21 @@ def test_a_resume_of_a_run_with_only_its_compressed_metrics_continues_that_histo
 
     cfg, run = _finished_run(tmp_path, metrics_rows=6)
     text = (run / "metrics.jsonl").read_text()
-    packed = (lzma if suffix == ".xz" else gzip).compress(text.encode())
-    (run / f"metrics.jsonl{suffix}").write_bytes(packed)
+    (run / f"metrics.jsonl{suffix}").write_bytes((lzma if suffix == ".xz" else gzip).compress(text.encode()))
     (run / "metrics.jsonl").unlink()
     lines = []
     assert run_training(cfg, run, resume=True, log=lines.append) is not None
-    assert f"metrics.jsonl: restored from metrics.jsonl{suffix} (this resume appends to it; metrics.jsonl{suffix} " \
-           "is left as it was)" in lines, lines
-    assert not [ln for ln in lines if ln.startswith("warning: metrics.jsonl")], lines
-    assert (run / "metrics.jsonl").read_text() == text
-    assert (run / f"metrics.jsonl{suffix}").read_bytes() == packed
-    # a second resume finds the plain log and leaves it alone
+    assert any("all 2 stages are done; nothing to train" in ln for ln in lines), lines
+    assert not [ln for ln in lines if "restored from" in ln or ln.startswith("warning: metrics.jsonl")], lines
+    assert not (run / "metrics.jsonl").exists()
+    # with rows missing from the compressed log, the warning names that file
+    (run / f"metrics.jsonl{suffix}").write_bytes((lzma if suffix == ".xz" else gzip).compress(
+        "".join(text.splitlines(keepends=True)[:3]).encode()))
     lines = []
     assert run_training(cfg, run, resume=True, log=lines.append) is not None
-    assert not [ln for ln in lines if "restored from" in ln or ln.startswith("warning: metrics.jsonl")], lines
-    assert (run / "metrics.jsonl").read_text() == text
+    assert [ln for ln in lines if ln.startswith("warning: metrics")] == [
+        f"warning: metrics.jsonl{suffix} lacks iterations 4-6 of this run (3 of the 6 its checkpoint has trained); "
+        "the run goes on from the checkpoint without them"], lines
 
 
 @pytest.mark.parametrize("rows", [None, 3])

@@ -167,8 +167,15 @@ def test_kill_during_a_checkpoint_save_then_resume_equals_uninterrupted(args, fu
 
 
 def test_corrupt_newest_checkpoint_falls_back_to_the_previous_one(args, full, tmp_path):
+    """... and (the same resume, to spare a run) a directory that keeps its log only as
+    metrics.jsonl.xz, as committed ones do, has the plain log restored from it and ends as the
+    uninterrupted run did, its rows past the checkpoint dropped and redone."""
+    import lzma
+
     run = tmp_path / "corrupt"
     shutil.copytree(full, run)
+    (run / "metrics.jsonl.xz").write_bytes(lzma.compress((run / "metrics.jsonl").read_bytes()))
+    (run / "metrics.jsonl").unlink()
     steps = _saved_steps(run)
     assert len(steps) == 2
     newest = run / "checkpoints" / str(steps[-1])
@@ -182,6 +189,8 @@ def test_corrupt_newest_checkpoint_falls_back_to_the_previous_one(args, full, tm
     assert len(bad) == 1 and bad[0].startswith(f"checkpoint {newest.resolve()} is unreadable (")
     assert bad[0].endswith(f"falling back to checkpoint {steps[0]}")
     assert f"from checkpoint {steps[0]}: stage 2/2 iteration 2/3" in r.stdout  # the older step, restored
+    assert "metrics.jsonl: restored from metrics.jsonl.xz (this resume appends to it" in r.stdout
+    assert "metrics.jsonl: dropped 1 row(s) after iteration 5" in r.stdout and "warning: metrics" not in r.stdout
     assert "Traceback" not in r.stdout + r.stderr and len(r.stderr.splitlines()) <= 2, r.stderr[-3000:]
     assert (run / "checkpoints.corrupt" / str(steps[-1])).is_dir()
     _same_as_full(run, full)

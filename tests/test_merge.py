@@ -283,15 +283,17 @@ def test_unpack_table1_lays_a_gpu_call_out_refuses_to_overwrite_and_warns_on_a_p
     import sys
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "probes" / "unpack_table1.sh"
-    # the script's python3 is this interpreter (it imports cdan_jax by the script's own path)
+    # the script's python3 is this interpreter (a venv's, through exec: a symlink would run its base
+    # python), run from another directory, so cdan_jax comes in by the script's own path alone
     (tmp_path / "bin").mkdir()
-    (tmp_path / "bin" / "python3").symlink_to(sys.executable)
+    (tmp_path / "bin" / "python3").write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+    (tmp_path / "bin" / "python3").chmod(0o755)
     env = {"PATH": f"{tmp_path / 'bin'}:/usr/bin:/bin"}
+    run_in = dict(env=env, capture_output=True, text=True, cwd=tmp_path)
     run = fake_run(tmp_path / "run" / "de_sc", [0, 1], algo="de+sc")
     _gpu_call_files(tmp_path / "files", run, "de+sc", "rc=0 wall=12s")
     dest = tmp_path / "dest"
-    out = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], env=env,
-                         capture_output=True, text=True)
+    out = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], **run_in)
     assert out.returncode == 0, out.stderr
     assert f"{STAGES} of {STAGES} stages evaluated; log: rc=0 wall=12s" in out.stdout and "warning" not in out.stdout
     row = dest / "de_sc"
@@ -302,8 +304,7 @@ def test_unpack_table1_lays_a_gpu_call_out_refuses_to_overwrite_and_warns_on_a_p
     assert (dest / "run_de_sc.log").read_text().endswith("rc=0 wall=12s\n")
     assert (dest / "device_de_sc.txt").read_text() == "NVIDIA H100\n"
     # a second unpack into the same place is refused, and leaves what is there as it was
-    again = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], env=env,
-                           capture_output=True, text=True)
+    again = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], **run_in)
     assert again.returncode == 2 and "exists: move it first" in again.stderr
     assert (row / "results.json").read_text() == (run / "results.json").read_text()
     # another row name; a run cut after stage 1 of 2 (a results.json from before the "stages_done" key
@@ -313,15 +314,21 @@ def test_unpack_table1_lays_a_gpu_call_out_refuses_to_overwrite_and_warns_on_a_p
     res["nsd_matrix"] = res["nsd_matrix"][:1]
     (run / "results.json").write_text(json.dumps(res))
     _gpu_call_files(tmp_path / "files2", run, "de+sc", "rc=124 wall=590s")
-    cut = subprocess.run(["bash", str(script), str(tmp_path / "files2"), "de+sc", str(dest), "de_sc_cut"], env=env,
-                         capture_output=True, text=True)
+    cut = subprocess.run(["bash", str(script), str(tmp_path / "files2"), "de+sc", str(dest), "de_sc_cut"], **run_in)
     assert cut.returncode == 0, cut.stderr
     assert f"1 of {STAGES} stages evaluated; log: rc=124 wall=590s" in cut.stdout and "warning: the run did not" in cut.stdout
     assert (dest / "de_sc_cut" / "results.json").is_file() and (dest / "run_de_sc_cut.log").is_file()
     # a tarball without results files (killed before its first evaluation): nothing is written
     (run / "results.json").unlink()
     _gpu_call_files(tmp_path / "files3", run, "de+sc", "rc=137")
-    none = subprocess.run(["bash", str(script), str(tmp_path / "files3"), "de+sc", str(dest), "de_sc_none"], env=env,
-                          capture_output=True, text=True)
+    none = subprocess.run(["bash", str(script), str(tmp_path / "files3"), "de+sc", str(dest), "de_sc_none"], **run_in)
     assert none.returncode == 2 and "has no t1/de_sc/results.json" in none.stderr
     assert not (dest / "de_sc_none").exists() and not (dest / "run_de_sc_none.log").exists()
+    # a check that fails (a python3 without cdan_jax, say) comes before anything is written
+    (tmp_path / "nopy").mkdir()
+    (tmp_path / "nopy" / "python3").write_text("#!/bin/sh\necho 'No module named numpy' >&2; exit 1\n")
+    (tmp_path / "nopy" / "python3").chmod(0o755)
+    failed = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest), "de_sc_nopy"],
+                            **dict(run_in, env={"PATH": f"{tmp_path / 'nopy'}:/usr/bin:/bin"}))
+    assert failed.returncode != 0 and "No module named numpy" in failed.stderr
+    assert not [p.name for p in dest.iterdir() if "nopy" in p.name]

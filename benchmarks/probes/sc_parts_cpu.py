@@ -21,14 +21,17 @@ forked there. A second trainer differs only in ``aux_optimizer="separate"`` (its
 aux steps: with a zero gradient its moments stay zero and its steps move nothing); its state has
 the same structure (checked), so both start from the one fork. ``--iterations`` iterations of
 stage 2 run per part, all with the fork's keys unless named:
-  * ``sc``: the default; ``sc, other key``: another rollout, replay and minibatch key, the
-    noise floor of any change of the run;
+  * ``sc``: the default; ``sc, other key``: another trainer key (the rollout's actions, the
+    replay and the minibatches; the envs' own reset keys, ``env_state.info["rng"]``, stay the
+    fork's), the noise floor of any change of the run;
   * ``sc_w0``: ``sc_weight = sc_disc_weight = 0``: the aux steps are PPO's momentum alone;
   * ``sc_w0, L1 0``: also ``state_loss_weight = 0``: the momentum steps without the head's L1;
   * ``sc_w0, separate``: the aux steps move nothing; the L1 is left;
   * ``PPO only``: ``sc_w0, separate, L1 0``: PPO's update alone, the baseline's update on this
     state and these keys (the discriminator and the memory still train, but nothing of theirs
-    reaches the actor or the critic). It is every measure's reference.
+    reaches the actor or the critic). It is every measure's reference. In its first iteration the
+    next-state head still moves a little on the warm-up's L1 momentum in PPO's Adam (its
+    ``state_head_step``), which V does not read.
 Measures, on the critic as V(s) reads it (``params["value"]``'s trunk and value layer; the
 next-state head's own layer, which only the L1 trains and V does not read, is left out and its
 step reported apart) and on the actor:
@@ -131,6 +134,8 @@ def main(argv=None):
         for i in range(it):
             ts, _ = warm.run_chunk(ts, warm.stage_data(stage, stage_iteration=i))
     fork = host(ts)
+    if HEAD not in fork.params["value"]["params"]:  # the split below would keep everything
+        raise SystemExit(f"no {HEAD!r} layer in the critic's parameters (state_head={warm.config.state_head!r})")
     shared = same_structure(trainers["separate"], fork)
     if not shared:
         raise SystemExit("the separate-optimizer trainer's state differs from the fork's: nothing to compare")

@@ -24,21 +24,24 @@ keep="config.json environment.jsonl results.json results.csv results.md metrics.
 for x in $keep; do
   [ -f "$run/$x" ] || { echo "error: the tarball has no t1/$f/$x (a run killed before its first evaluation has no results files)" >&2; exit 2; }
 done
+# the stages are counted by table1.stages_done, the rule the pairing and the row labels use; counted
+# before anything is written, so a python that cannot import cdan_jax leaves DEST as it was
+summary=$(PYTHONPATH="$(cd "$(dirname "$0")/../.." && pwd)${PYTHONPATH:+:$PYTHONPATH}" \
+python3 - "$run/results.json" "$src/t1_$f.log" "$dest/$row/results.json" <<'PY'
+import json, sys
+from cdan_jax.run.table1 import stages_done
+res = json.load(open(sys.argv[1]))
+done, total = stages_done(res), len(res["mazes"])
+rc = [line.strip() for line in open(sys.argv[2]) if line.startswith("rc=")]
+print(f"{sys.argv[3]}: {done} of {total} stages evaluated; log: {rc[-1] if rc else 'no rc line'}")
+if done < total or not rc or not rc[-1].startswith("rc=0 "):
+    print("warning: the run did not finish its curriculum (or its rc is not 0): its 'final' numbers are an earlier stage's")
+PY
+)
 mkdir -p "$tmp/out" "$dest"
 for x in ${keep% metrics.jsonl}; do cp "$run/$x" "$tmp/out/"; done
 xz -9 -c "$run/metrics.jsonl" > "$tmp/out/metrics.jsonl.xz"
 mv "$tmp/out" "$dest/$row"  # whole or not at all
 cp "$src/t1_$f.log" "$dest/run_$row.log"
 cp "$src/device.txt" "$dest/device_$row.txt"
-# the stages are counted by table1.stages_done, the rule the pairing and the row labels use
-PYTHONPATH="$(cd "$(dirname "$0")/../.." && pwd)${PYTHONPATH:+:$PYTHONPATH}" \
-python3 - "$dest/$row/results.json" "$dest/run_$row.log" <<'PY'
-import json, sys
-from cdan_jax.run.table1 import stages_done
-res = json.load(open(sys.argv[1]))
-done, total = stages_done(res), len(res["mazes"])
-rc = [line.strip() for line in open(sys.argv[2]) if line.startswith("rc=")]
-print(f"{sys.argv[1]}: {done} of {total} stages evaluated; log: {rc[-1] if rc else 'no rc line'}")
-if done < total or not rc or not rc[-1].startswith("rc=0 "):
-    print("warning: the run did not finish its curriculum (or its rc is not 0): its 'final' numbers are an earlier stage's")
-PY
+echo "$summary"

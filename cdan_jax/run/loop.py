@@ -92,16 +92,25 @@ def _mask_episode_metrics(m: dict) -> dict:
 
 
 def _restore_compressed_metrics(run_dir: Path) -> str | None:
-    """On resume: where metrics.jsonl is missing but a compressed copy is there (a run directory as
-    it is committed, `runfiles.METRICS_FILE`'s note), its text becomes metrics.jsonl again, so that
-    the resumed rows follow the history instead of starting a plain log that every reader would
-    prefer to it. The compressed file is left as it was. Returns its name, None where nothing was done."""
+    """On a resume that trains: where metrics.jsonl is missing but a compressed copy is there (a run
+    directory as it is committed, `runfiles.METRICS_FILE`'s note), its text becomes metrics.jsonl
+    again, so that the resumed rows follow the history instead of starting a plain log that every
+    reader would prefer to it. The compressed file is left as it was (shorter than the plain log
+    once the run goes on). One that is cut short or corrupt is not restored: its text cannot be
+    trusted to the end (`runfiles.read_metrics_text`'s ``strict``). Returns the line to log, None
+    where there was nothing to do."""
     plain = Path(run_dir) / runfiles.METRICS_FILE
     found = runfiles.metrics_path(run_dir)
     if plain.is_file() or found is None:
         return None
-    runfiles.write_text_atomic(plain, runfiles.read_metrics_text(run_dir))
-    return found.name
+    try:
+        text = runfiles.read_metrics_text(run_dir, strict=True)
+    except ValueError as e:
+        return (f"warning: {e}: not restored; this resume starts a new {runfiles.METRICS_FILE} "
+                f"without the earlier rows ({found.name} is left as it was)")
+    runfiles.write_text_atomic(plain, text)
+    return (f"{runfiles.METRICS_FILE}: restored from {found.name} (this resume appends to it; {found.name} is "
+            f"left as it was: compress {runfiles.METRICS_FILE} again to commit the run)")
 
 
 def _truncate_metrics(path: Path, iteration: int) -> int:
@@ -127,15 +136,18 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
 def _metrics_gap(path: Path, iteration: int) -> str | None:
     """On resume, after `_truncate_metrics`: the warning line when metrics.jsonl lacks rows of the
     `iteration` iterations the checkpoint has trained (the file deleted, or cut short), else None.
+    Without the plain file, the compressed one a finished run keeps is read (`runfiles.metrics_path`).
     The resume goes on: the checkpoints are the run, and the log may have been deleted on purpose;
     but the history is lost, and the run's curves would start late without a word."""
     if iteration <= 0:
         return None
-    if not path.is_file():
+    found = path if path.is_file() else runfiles.metrics_path(path.parent)
+    if found is None:
         return (f"warning: {path.name} is missing: iterations 1-{iteration} of this run are not in it (its "
                 f"checkpoint has trained {iteration}); the run goes on from the checkpoint without them")
+    path = found
     have = set()
-    for line in path.read_text().splitlines():
+    for line in runfiles.read_metrics_text(path.parent).splitlines():
         try:
             have.add(int(json.loads(line)["iteration"]))
         except (ValueError, TypeError, KeyError):  # not a row (`_truncate_metrics` kept only rows)
@@ -370,10 +382,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             # after the refusals above (another state layout, a config or curriculum edited since):
             # a start that is refused did not run, and leaves config.json and environment.jsonl as they were
             _record_start(run_dir, config, "resume")
-            restored = _restore_compressed_metrics(run_dir)
+            # a finished run trains nothing: its compressed log is read where it is (`_metrics_gap`)
+            restored = _restore_compressed_metrics(run_dir) if progress["stage"] < trainer.num_stages else None
             if restored:
-                log(f"{runfiles.METRICS_FILE}: restored from {restored} (this resume appends to it; "
-                    f"{restored} is left as it was)")
+                log(restored)
             dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
@@ -404,7 +416,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
     total_iters = iters * trainer.num_stages
     # evaluation keys per seed (Trainer.seed_keys): base + seed, tagged by the stage (+100 sampled, 999 diversity)
     eval_base = 10_000
-    metrics_file = open(run_dir / runfiles.METRICS_FILE if main_process else os.devnull, "a")
+    # a finished run (resumed) trains nothing: no empty metrics.jsonl beside a committed .xz, which
+    # every reader would then prefer to it
+    logs_rows = main_process and progress["stage"] < trainer.num_stages
+    metrics_file = open(run_dir / runfiles.METRICS_FILE if logs_rows else os.devnull, "a")
     train_seconds, train_iters = 0.0, 0  # compiled calls only: the compile is left out of steps/s and ETA
     done_here = 0
     last_nsd = evals[-1]["nsd"].mean() * 100 if evals else None

@@ -141,7 +141,7 @@ def _metrics_gap(path: Path, iteration: int) -> str | None:
     but the history is lost, and the run's curves would start late without a word."""
     if iteration <= 0:
         return None
-    found = path if path.is_file() else runfiles.metrics_path(path.parent)
+    found = runfiles.metrics_path(path.parent)  # the plain log first, as every reader takes it
     if found is None:
         return (f"warning: {path.name} is missing: iterations 1-{iteration} of this run are not in it (its "
                 f"checkpoint has trained {iteration}); the run goes on from the checkpoint without them")

@@ -399,8 +399,11 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
                 write_results(run_dir, names, restore_evals(progress["evals"]), config)
     if state is None:
         state = trainer.init()
+    # a finished run (resumed) trains nothing: it writes no new events file, and no metrics.jsonl (an
+    # empty one beside a committed .xz would be what every reader then takes)
+    writes_logs = main_process and progress["stage"] < trainer.num_stages
     tb = None
-    if main_process and progress["stage"] < trainer.num_stages:  # a finished run writes no new events file
+    if writes_logs:
         try:
             from tensorboardX import SummaryWriter
 
@@ -416,10 +419,7 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
     total_iters = iters * trainer.num_stages
     # evaluation keys per seed (Trainer.seed_keys): base + seed, tagged by the stage (+100 sampled, 999 diversity)
     eval_base = 10_000
-    # a finished run (resumed) trains nothing: no empty metrics.jsonl beside a committed .xz, which
-    # every reader would then prefer to it
-    logs_rows = main_process and progress["stage"] < trainer.num_stages
-    metrics_file = open(run_dir / runfiles.METRICS_FILE if logs_rows else os.devnull, "a")
+    metrics_file = open(run_dir / runfiles.METRICS_FILE if writes_logs else os.devnull, "a")
     train_seconds, train_iters = 0.0, 0  # compiled calls only: the compile is left out of steps/s and ETA
     done_here = 0
     last_nsd = evals[-1]["nsd"].mean() * 100 if evals else None

@@ -61,8 +61,30 @@ def test_read_row_concatenates_seeds_and_reads_zero_shot_and_diagonal(rows):
     assert ref["zero_shot"]["maze2"] == pytest.approx([5.0, 15.0])
     assert ref["own_stage"]["line"] == pytest.approx([10.0, 20.0])
     assert ref["own_stage"]["maze2"] == pytest.approx([50.0, 60.0])
-    assert ref["final_average"] == pytest.approx([100 * 1.2 / 3, 100 * 1.3 / 3], abs=1e-3)  # rounded to 3 places
+    assert ref["final_average"] == pytest.approx([100 * 1.2 / 3, 100 * 1.3 / 3], rel=1e-6)  # full precision (float32 sums)
     assert len(ref["stage_start_progress"]) == 2
+
+
+def test_the_statistics_use_full_precision_and_only_the_output_is_rounded(tmp_path):
+    """Run directories whose final maze2 NSD differs by 0.0004 and 0.0016 points: rounded to 3
+    places first they would give 0.0 and 0.002 (half-width 12.7062 * 0.00141); from the values,
+    mean 0.001 and half-width 12.7062 * 0.0006 / 1."""
+    from benchmarks.probes.shaft_readout import format_readout, rounded
+
+    prog = {(1, "line"): [0.0], (2, "maze1"): [0.0], (3, "maze2"): [0.0]}
+
+    def nsd(last):  # [1 seed, 3 stages, 3 mazes] in fractions
+        return [[[0.1, 0.0, 0.0], [0.2, 0.3, 0.05], [0.3, 0.4, last]]]
+
+    ref = [_run_dir(tmp_path / f"r{s}", [s], nsd(0.5), prog) for s in (0, 1)]
+    new = [_run_dir(tmp_path / "n0", [0], nsd(0.500004), prog), _run_dir(tmp_path / "n1", [1], nsd(0.500016), prog)]
+    rows = {"ref": read_row(ref, k=1), "new": read_row(new, k=1)}
+    d = compare(rows)["new - ref"]["final/maze2"]
+    assert d["mean"] == pytest.approx(0.001, abs=1e-6)
+    assert d["ci95"] == pytest.approx(12.706205 * 0.0006, rel=1e-3)
+    assert d["per_seed"] == pytest.approx([0.0, 0.002], abs=1e-9)  # the printed per-seed values are rounded
+    assert rounded({"a": [1.23456, 2], "b": 0.25}) == {"a": [1.235, 2], "b": 0.25}
+    assert "after stage 3: line 30.0,30.0; maze1 40.0,40.0; maze2 50.0,50.0" in format_readout(rows, {})
 
 
 def test_compare_pairs_by_seed(rows):

@@ -112,15 +112,16 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
     m = np.concatenate(nsd)  # [S, stages, mazes]
     per_seed = [continual_metrics(ms) for ms in m]  # Table 1's own final average and zero-shot row
     zero_shot = np.stack([c["zero_shot"] for c in per_seed])  # [S, mazes], NaN where undefined
+    # full precision here: the paired statistics are computed from these; only the output is rounded
     return {
         "run_dirs": [str(p) for p in run_dirs], "seeds": seeds, "mazes": mazes,
-        "nsd_per_seed": np.round(m, 3).tolist(),
-        "final_average": np.round([c["average_nsd"] for c in per_seed], 3).tolist(),
+        "nsd_per_seed": m.tolist(),
+        "final_average": [float(c["average_nsd"]) for c in per_seed],
         "final_success_average": (None if any(x is None for x in success)
-                                  else np.round(np.concatenate(success), 3).tolist()),
-        "zero_shot": {mz: np.round(zero_shot[:, j], 3).tolist() for j, mz in enumerate(mazes)
+                                  else np.concatenate(success).astype(float).tolist()),
+        "zero_shot": {mz: zero_shot[:, j].tolist() for j, mz in enumerate(mazes)
                       if np.isfinite(zero_shot[:, j]).any()},
-        "own_stage": {mazes[j]: np.round(m[:, j, j], 3).tolist() for j in range(min(m.shape[1], len(mazes)))},
+        "own_stage": {mazes[j]: m[:, j, j].tolist() for j in range(min(m.shape[1], len(mazes)))},
         "stage_start_progress": start, "stage_end_progress": end,
     }
 
@@ -131,7 +132,7 @@ def _paired(a: dict, b: dict, pick) -> dict:
     va = dict(zip(a["seeds"], pick(a)))
     vb = dict(zip(b["seeds"], pick(b)))
     d = np.array([va[s] - vb[s] for s in common])
-    return {"seeds": common, "per_seed": np.round(d, 3).tolist(),
+    return {"seeds": common, "per_seed": np.round(d, 3).tolist(),  # rounded for the output; the statistics use d
             "mean": float(d.mean()) if d.size else float("nan"), "ci95": ci95_half_width(d), "p": paired_p(d)}
 
 
@@ -172,9 +173,20 @@ def compare(rows: dict, all_pairs: bool = False) -> dict:
     return out
 
 
+def rounded(tree, places: int = 3):
+    """``tree`` with every float rounded to ``places`` decimals, for the printed and JSON read-out."""
+    if isinstance(tree, float):
+        return round(tree, places)
+    if isinstance(tree, dict):
+        return {k: rounded(v, places) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [rounded(v, places) for v in tree]
+    return tree
+
+
 def format_readout(rows: dict, diffs: dict) -> str:
     lines = []
-    for name, r in rows.items():
+    for name, r in rounded(rows).items():
         lines.append(f"== {name}: seeds {r['seeds']}, final average {r['final_average']}"
                      + ("" if r["final_success_average"] is None
                         else f", goal cell reached (% of episodes) {r['final_success_average']}"))
@@ -208,7 +220,7 @@ def main(argv=None):
     diffs = compare(rows, a.all_pairs)
     print(format_readout(rows, diffs))
     if a.out:
-        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "rows": rows, "differences": diffs},
+        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "rows": rounded(rows), "differences": diffs},
                                     indent=1) + "\n")
 
 

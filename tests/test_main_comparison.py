@@ -122,3 +122,64 @@ def test_the_committed_table_is_the_scripts_output(tmp_path):
     mc.main(["--out", str(out)])
     for ext in (".md", ".json"):
         assert out.with_suffix(ext).read_text() == (mc.RESULTS / "cdan_probes" / f"main_comparison{ext}").read_text()
+
+
+def test_a_pair_split_across_cards_is_named_and_pooled_also_without(sets, tmp_path):
+    """A run that came on another card than its set's (run_devices): its environment.jsonl is checked
+    against that card, the device column names both, and a second pooled row leaves its pairs out."""
+    root, (a, b) = sets
+    (root / b.runs["sc"] / "environment.jsonl").write_text(json.dumps({"device": "NVIDIA H200"}) + "\n")
+    with pytest.raises(ValueError, match=r"b/sc: ran on \['NVIDIA H200'\], but the set names H100"):
+        mc.main(["--out", str(tmp_path / "mc")], sets=(a, b), root=root)
+    split = mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"sc": "H200"})
+    out = mc.main(["--out", str(tmp_path / "mc")], sets=(a, split), root=root)
+    sc = out["models"]["sc"]
+    assert sc["sets"]["B"]["device"] == "baseline H100, sc H200" and sc["sets"]["A"]["device"] == "H200"
+    assert sc["pooled"]["final_average"]["seeds"] == [0, 1, 5, 6]
+    one = sc["pooled_one_card"]["final_average"]  # set A alone: 0, +1
+    assert one["sets"] == ["A"] and one["per_seed"] == pytest.approx([0.0, 1.0], abs=1e-9)
+    assert one["mean"] == pytest.approx(0.5) and one["ci95"] == pytest.approx(12.706205 * np.sqrt(0.5) / np.sqrt(2), rel=1e-5)
+    assert "pooled_one_card" not in out["models"]["de"]  # de's one pair shares a card
+    md = (tmp_path / "mc.md").read_text()
+    assert "| `sc` | B | baseline H100, sc H200 | +3.00, -1.00 |" in md
+    assert "| `sc` | pooled, the 2 seeds whose pair ran on one card |  | below the baseline on 0 of 2 | +0.50 ± 6.35" in md
+    with pytest.raises(ValueError, match=r"seed set 'B': run_devices names \['de'\], which it has no run of"):
+        mc.main(["--out", str(tmp_path / "mc")], sets=(a, mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"de": "H200"})),
+                root=root)
+
+
+def test_the_split_is_read_from_both_sides_of_a_pair(sets, tmp_path):
+    """An override of the baseline's card splits every model's pair in the set; overriding both runs of a
+    pair to one card does not; a list whose every pair is split says so instead of a silent absence."""
+    root, (a, b) = sets
+    env = {"NVIDIA H200": ["b/baseline"], "NVIDIA H100 80GB HBM3": ["b/sc"]}
+    for card, dirs in env.items():
+        for rel in dirs:
+            (root / rel / "environment.jsonl").write_text(json.dumps({"device": card}) + "\n")
+    base = mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"baseline": "H200"})
+    out = mc.main(["--out", str(tmp_path / "mc")], sets=(a, base), root=root)["models"]["sc"]
+    assert out["sets"]["B"]["device"] == "baseline H200, sc H100"
+    assert out["pooled_one_card"]["final_average"]["sets"] == ["A"]
+    # the goal-cell rate is kept in set B only, so no pair on one card keeps it: no second row for it
+    md = (tmp_path / "mc.md").read_text()
+    assert md.count("| `sc` | B | 2 |") == 1 and "(the pairs on one card)" not in md
+
+    same = mc.SeedSet("B", (5, 6), "H100", {"baseline": b.runs["baseline"], "sc": b.runs["sc"]},
+                      run_devices={"baseline": "H200", "sc": "H200"})
+    (root / "b/sc/environment.jsonl").write_text(json.dumps({"device": "NVIDIA H200"}) + "\n")
+    out = mc.main(["--out", str(tmp_path / "mc")], sets=(a, same), root=root)["models"]["sc"]
+    assert out["sets"]["B"]["device"] == "H200" and "pooled_one_card" not in out
+
+    alone = mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"sc": "H200"})
+    (root / "b/baseline/environment.jsonl").write_text(json.dumps({"device": "NVIDIA H100 80GB HBM3"}) + "\n")
+    out = mc.main(["--out", str(tmp_path / "mc")], sets=(alone,), root=root)["models"]["sc"]
+    assert out["pooled_one_card"] == {}
+    assert "| `sc` | pooled on one card: no pair ran on one card |" in (tmp_path / "mc.md").read_text()
+
+
+@pytest.mark.parametrize("devices", [{"sc": ""}, {"sc": "H100"}])
+def test_a_run_devices_entry_that_says_nothing_is_refused(sets, tmp_path, devices):
+    root, (a, b) = sets
+    with pytest.raises(ValueError, match=r"seed set 'B': run_devices .* is empty or the set's own device 'H100'"):
+        mc.main(["--out", str(tmp_path / "mc")], sets=(a, mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices=devices)),
+                root=root)

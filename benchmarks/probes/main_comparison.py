@@ -6,8 +6,9 @@ the whole curriculum at the `gpu` preset, paired by seed, set by set and pooled.
 `SEED_SETS` is the one list of which runs are pooled. A new seed set (a device call of three
 seeds per model, unpacked with `unpack_table1.sh`) is added there, and the script is run again. It
 writes OUT.md and OUT.json. A list that would pool wrongly is refused with the set and the run it
-concerns: a seed or set name that repeats, a run named for no model, a set without a baseline, or
-a run that is not its model's whole curriculum at the `gpu` preset on the set's seeds.
+concerns: a seed or set name that repeats, a run named for no model, a set without a baseline, a
+`run_devices` entry that says nothing, or a run that is not its model's whole curriculum at the
+`gpu` preset on the set's seeds (or ran on another card than the one named for it).
 
 Read-outs, paired by seed within each set by Table 1's own rule (`cdan_jax.run.table1.paired_by_seed`),
 then pooled by joining the sets' per-seed differences:
@@ -20,7 +21,9 @@ Each difference is model − baseline on the same seed, with the 95% Student-t h
 paired t-test's two-sided p. The sets ran at different commits, in different sessions, on H100s
 and H200s; each set's README names its commit and device. They are pooled as their registrations
 said, on those sessions' checks that the trainer was unchanged (a `trainer_fingerprint.py`
-comparison where the README gives one). The two models of one seed set ran on one device kind.
+comparison where the README gives one). The two runs of a pair ran on one device kind, except
+where a set's `run_devices` says otherwise (the device tool gives whichever card it has). Where
+any pair is split so, the pooled row is followed by one over the pairs on one card only.
 """
 
 from __future__ import annotations
@@ -52,11 +55,28 @@ READOUTS = {  # name -> results.json dict -> [S] per-seed values, or None where 
 
 @dataclass(frozen=True)
 class SeedSet:
-    """One call's seeds of each model: ``runs[model]`` is a run directory under benchmarks/results/."""
+    """One seed set: ``runs[model]`` is each model's run directory under benchmarks/results/ on these
+    seeds (a device call each, not always of one session). ``device`` is the card the set's runs came
+    on; ``run_devices[model]`` overrides it for a run that came on another (the device tool gives
+    whichever card it has), and the table names both cards for that pair."""
     name: str
     seeds: tuple[int, ...]
     device: str
     runs: dict = field(default_factory=dict)
+    run_devices: dict = field(default_factory=dict)
+
+    def device_of(self, model: str) -> str:
+        """The card ``model``'s run came on, which its environment.jsonl must name."""
+        return self.run_devices.get(model, self.device)
+
+    def split(self, model: str) -> bool:
+        """Whether ``model`` and the baseline it pairs with came on different cards."""
+        return self.device_of(model) != self.device_of(REFERENCE)
+
+    def pair_device(self, model: str) -> str:
+        """The card(s) of ``model`` and the baseline it pairs with: one name, or 'baseline X, model Y'."""
+        ref, own = self.device_of(REFERENCE), self.device_of(model)
+        return f"{REFERENCE} {ref}, {model} {own}" if self.split(model) else ref
 
 
 SEED_SETS = (
@@ -65,18 +85,22 @@ SEED_SETS = (
         "de+sc": "table1_gpu_raw/de_sc"}),
     SeedSet("probe 100-102", (100, 101, 102), "H200", {
         "baseline": "cdan_probes/decost_gpu_h200_s100_102/baseline", "de": "cdan_probes/decost_gpu_h200_s100_102/de",
-        "de+sc": "cdan_probes/desc_gpu_h200_s100_102/de_sc"}),
+        "de+sc": "cdan_probes/desc_gpu_h200_s100_102/de_sc", "sc": "cdan_probes/sc_gpu_s100_102/sc"},
+        run_devices={"sc": "H100"}),  # registered to pair with the H200 baseline; the call came on an H100
     SeedSet("probe 103-105", (103, 104, 105), "H100", {
         "baseline": "cdan_probes/seeds_gpu_h100_s103_105/baseline", "sc": "cdan_probes/seeds_gpu_h100_s103_105/sc",
         "de+sc": "cdan_probes/seeds_gpu_h100_s103_105/de_sc"}),
     SeedSet("probe 106-108", (106, 107, 108), "H100", {
-        "baseline": "cdan_probes/seeds_gpu_s106_108/baseline", "de+sc": "cdan_probes/seeds_gpu_s106_108/de_sc"}),
+        "baseline": "cdan_probes/seeds_gpu_s106_108/baseline", "de+sc": "cdan_probes/seeds_gpu_s106_108/de_sc",
+        "sc": "cdan_probes/seeds_gpu_s106_108/sc"}),
 )
 
 
 def check_sets(sets) -> None:
     """ValueError for a list that would pool wrongly: a repeated set name or seed (pooling joins
-    the sets' seeds), a run named for no model, or a set with models but no baseline."""
+    the sets' seeds), a run named for no model, a set with models but no baseline, or a
+    ``run_devices`` entry for no run of the set, empty (it would match any card) or equal to the set's
+    own device (it would say nothing)."""
     names = [s.name for s in sets]
     if len(set(names)) != len(names):
         raise ValueError(f"seed set names repeat: {names}")
@@ -87,6 +111,12 @@ def check_sets(sets) -> None:
             raise ValueError(f"seed set {s.name!r}: runs named {sorted(unknown)}, not one of {[REFERENCE, *MODELS]}")
         if s.runs and REFERENCE not in s.runs:
             raise ValueError(f"seed set {s.name!r} has {sorted(s.runs)} but no {REFERENCE} to pair them with")
+        if set(s.run_devices) - set(s.runs):
+            raise ValueError(f"seed set {s.name!r}: run_devices names {sorted(set(s.run_devices) - set(s.runs))}, "
+                             "which it has no run of")
+        odd = {m: d for m, d in s.run_devices.items() if not d or d == s.device}
+        if odd:
+            raise ValueError(f"seed set {s.name!r}: run_devices {odd} is empty or the set's own device {s.device!r}")
         for seed in s.seeds:
             if seed in seen:
                 raise ValueError(f"seed {seed} is in both {seen[seed]!r} and {s.name!r}: a seed is pooled once")
@@ -95,7 +125,7 @@ def check_sets(sets) -> None:
 
 def read_run(s: SeedSet, model: str, root: Path) -> dict:
     """One model's results.json in a seed set, checked: its algo, its seeds, the `gpu` preset, the
-    set's device where environment.jsonl records it, and every stage of its curriculum evaluated (a
+    run's device (``SeedSet.device_of``) where environment.jsonl records it, and every stage of its curriculum evaluated (a
     run cut short has an earlier stage's "final")."""
     where = f"seed set {s.name!r}, {model}: {root / s.runs[model]}"
     path = root / s.runs[model] / "results.json"
@@ -113,8 +143,8 @@ def read_run(s: SeedSet, model: str, root: Path) -> dict:
     env = path.parent / "environment.jsonl"  # one line per start; older runs have none
     devices = {json.loads(line).get("device", "") for line in env.read_text().splitlines() if line.strip()} \
         if env.is_file() else set()
-    if any(s.device not in d for d in devices):
-        raise ValueError(f"{where}: ran on {sorted(devices)}, but the set names {s.device}")
+    if any(s.device_of(model) not in d for d in devices):
+        raise ValueError(f"{where}: ran on {sorted(devices)}, but the set names {s.device_of(model)}")
     if stages_done(res) != len(res["mazes"]):
         raise ValueError(f"{where}: {stages_done(res)} of {len(res['mazes'])} stages evaluated; "
                          "only whole curricula are pooled")
@@ -141,20 +171,27 @@ def model_comparison(model: str, sets, root: Path) -> dict:
             if mazes is not None and r["mazes"] != mazes:
                 raise ValueError(f"seed set {s.name!r}, {m}: mazes {r['mazes']}, others {mazes}")
             mazes = r["mazes"]
-        entry = {"seeds": list(s.seeds), "device": s.device, "runs": {m: s.runs[m] for m in res}}
+        entry = {"seeds": list(s.seeds), "device": s.pair_device(model), "runs": {m: s.runs[m] for m in res}}
         for key, values in READOUTS.items():
             paired = paired_by_seed(res, per_seed=values).get(model)
             if paired is not None and paired["seeds"] != list(s.seeds):
                 raise ValueError(f"seed set {s.name!r}: {model} and {REFERENCE} pair on {paired['seeds']} only")
             entry[key] = None if paired is None else {"seeds": paired["seeds"], **_stats(paired["difference_per_seed"])}
         per_set[s.name] = entry
+    split = {s.name for s in used if s.split(model)}
+    return {"sets": per_set, "pooled": _pool(per_set),
+            **({"pooled_one_card": _pool({n: e for n, e in per_set.items() if n not in split})} if split else {})}
+
+
+def _pool(per_set: dict) -> dict:
+    """Each read-out's per-seed differences joined over the sets that have it, with their statistics."""
     pooled = {}
     for key in READOUTS:
         have = [name for name, e in per_set.items() if e[key] is not None]
         if have:
             pooled[key] = {"sets": have, "seeds": [x for n in have for x in per_set[n][key]["seeds"]],
                            **_stats([x for n in have for x in per_set[n][key]["per_seed"]])}
-    return {"sets": per_set, "pooled": pooled}
+    return pooled
 
 
 def _interval(d: dict) -> str:
@@ -179,21 +216,29 @@ def format_markdown(result: dict) -> str:
             d = s["final_average"]
             lines.append(md_row([f"`{model}`", name, s["device"], ", ".join(f"{x:+.2f}" for x in d["per_seed"]),
                                  _interval(d), _p(d)]))
-        d = r["pooled"].get("final_average")
-        if d:
-            below = sum(x < 0 for x in d["per_seed"])
-            span = "" if d["ci95"] is None else f" ({d['mean'] - d['ci95']:+.2f} to {d['mean'] + d['ci95']:+.2f})"
-            lines.append(md_row([f"**`{model}`**", f"**pooled, {len(d['seeds'])} seeds**", "",
-                                 f"below the baseline on {below} of {len(d['seeds'])}", f"**{_interval(d)}**{span}",
-                                 _p(d)]))
+        for which, label in (("pooled", "**pooled, {n} seeds**"),
+                             ("pooled_one_card", "pooled, the {n} seeds whose pair ran on one card")):
+            d = r.get(which, {}).get("final_average")
+            if which in r and not d:  # every pair split: say so, not a silent absence
+                lines.append(md_row([f"`{model}`", "pooled on one card: no pair ran on one card", "", "", "", ""]))
+            if d:
+                below = sum(x < 0 for x in d["per_seed"])
+                span = "" if d["ci95"] is None else f" ({d['mean'] - d['ci95']:+.2f} to {d['mean'] + d['ci95']:+.2f})"
+                bold = (lambda t: f"**{t}**") if which == "pooled" else (lambda t: t)
+                lines.append(md_row([bold(f"`{model}`"), label.format(n=len(d["seeds"])), "",
+                                     f"below the baseline on {below} of {len(d['seeds'])}",
+                                     f"{bold(_interval(d))}{span}", _p(d)]))
     lines += ["", "## % of evaluation episodes that entered the goal cell (second read-out)", "",
               "Only the seed sets whose results.json keep it per seed.", "",
               *md_header(["model", "seed sets", "seeds", "difference per seed (points)", "mean ± 95% t", "p"])]
     for model, r in result["models"].items():
-        d = r["pooled"].get("final_success_average")
-        if d:
-            lines.append(md_row([f"`{model}`", ", ".join(d["sets"]), str(len(d["seeds"])),
-                                 ", ".join(f"{x:+.1f}" for x in d["per_seed"]), _interval(d), _p(d)]))
+        for which, suffix in (("pooled", ""), ("pooled_one_card", " (the pairs on one card)")):
+            d = r.get(which, {}).get("final_success_average")
+            if which != "pooled" and d and d["sets"] == r["pooled"]["final_success_average"]["sets"]:
+                continue  # the split pairs keep no rate: the same row again
+            if d:
+                lines.append(md_row([f"`{model}`{suffix}", ", ".join(d["sets"]), str(len(d["seeds"])),
+                                     ", ".join(f"{x:+.1f}" for x in d["per_seed"]), _interval(d), _p(d)]))
     return "\n".join(lines) + "\n"
 
 

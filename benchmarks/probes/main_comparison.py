@@ -125,8 +125,8 @@ def check_sets(sets) -> None:
 
 def read_run(s: SeedSet, model: str, root: Path) -> dict:
     """One model's results.json in a seed set, checked: its algo, its seeds, the `gpu` preset, the
-    run's device (``SeedSet.device_of``) where environment.jsonl records it, and every stage of its curriculum evaluated (a
-    run cut short has an earlier stage's "final")."""
+    run's device (``SeedSet.device_of``) where environment.jsonl records it, and every stage of its
+    curriculum evaluated (a run cut short has an earlier stage's "final")."""
     where = f"seed set {s.name!r}, {model}: {root / s.runs[model]}"
     path = root / s.runs[model] / "results.json"
     if not path.is_file():

@@ -83,6 +83,9 @@ def test_a_one_seed_set_has_no_interval_and_writes_strict_json(tmp_path):
     ("same name", r"seed set names repeat: \['A', 'A'\]"),
     ("unknown run", r"seed set 'B': runs named \['de_sc'\]"),
     ("no baseline", r"seed set 'B' has \['sc'\] but no baseline"),
+    ("device of no run", r"seed set 'B': run_devices names \['de'\], which it has no run of"),
+    ("empty device", r"seed set 'B': run_devices \{'sc': ''\} is empty or the set's own device 'H100'"),
+    ("own device", r"seed set 'B': run_devices \{'sc': 'H100'\} is empty or the set's own device 'H100'"),
 ])
 def test_a_list_that_would_pool_wrongly_is_refused(sets, tmp_path, case, match):
     root, (a, b) = sets
@@ -90,7 +93,10 @@ def test_a_list_that_would_pool_wrongly_is_refused(sets, tmp_path, case, match):
              "shared seed": mc.SeedSet("B", (0, 6), "H100", b.runs),
              "same name": mc.SeedSet("A", (5, 6), "H100", b.runs),
              "unknown run": mc.SeedSet("B", (5, 6), "H100", {**b.runs, "de_sc": "b/sc"}),
-             "no baseline": mc.SeedSet("B", (5, 6), "H100", {"sc": b.runs["sc"]})}[case]
+             "no baseline": mc.SeedSet("B", (5, 6), "H100", {"sc": b.runs["sc"]}),
+             "device of no run": mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"de": "H200"}),
+             "empty device": mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"sc": ""}),
+             "own device": mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"sc": "H100"})}[case]
     with pytest.raises(ValueError, match=match):
         mc.main(["--out", str(tmp_path / "mc")], sets=(a, wrong), root=root)
 
@@ -143,9 +149,6 @@ def test_a_pair_split_across_cards_is_named_and_pooled_also_without(sets, tmp_pa
     md = (tmp_path / "mc.md").read_text()
     assert "| `sc` | B | baseline H100, sc H200 | +3.00, -1.00 |" in md
     assert "| `sc` | pooled, the 2 seeds whose pair ran on one card |  | below the baseline on 0 of 2 | +0.50 ± 6.35" in md
-    with pytest.raises(ValueError, match=r"seed set 'B': run_devices names \['de'\], which it has no run of"):
-        mc.main(["--out", str(tmp_path / "mc")], sets=(a, mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices={"de": "H200"})),
-                root=root)
 
 
 def test_the_split_is_read_from_both_sides_of_a_pair(sets, tmp_path):
@@ -176,10 +179,3 @@ def test_the_split_is_read_from_both_sides_of_a_pair(sets, tmp_path):
     assert out["pooled_one_card"] == {}
     assert "| `sc` | pooled on one card: no pair ran on one card |" in (tmp_path / "mc.md").read_text()
 
-
-@pytest.mark.parametrize("devices", [{"sc": ""}, {"sc": "H100"}])
-def test_a_run_devices_entry_that_says_nothing_is_refused(sets, tmp_path, devices):
-    root, (a, b) = sets
-    with pytest.raises(ValueError, match=r"seed set 'B': run_devices .* is empty or the set's own device 'H100'"):
-        mc.main(["--out", str(tmp_path / "mc")], sets=(a, mc.SeedSet("B", (5, 6), "H100", b.runs, run_devices=devices)),
-                root=root)

@@ -89,10 +89,12 @@ SEED_SETS = (
         run_devices={"sc": "H100"}),  # registered to pair with the H200 baseline; the call came on an H100
     SeedSet("probe 103-105", (103, 104, 105), "H100", {
         "baseline": "cdan_probes/seeds_gpu_h100_s103_105/baseline", "sc": "cdan_probes/seeds_gpu_h100_s103_105/sc",
-        "de+sc": "cdan_probes/seeds_gpu_h100_s103_105/de_sc"}),
+        "de+sc": "cdan_probes/seeds_gpu_h100_s103_105/de_sc", "de": "cdan_probes/seeds_gpu_h100_s103_105/de"},
+        run_devices={"de": "H200"}),  # registered to pair with the H100 baseline; the call came on an H200
     SeedSet("probe 106-108", (106, 107, 108), "H100", {
         "baseline": "cdan_probes/seeds_gpu_s106_108/baseline", "de+sc": "cdan_probes/seeds_gpu_s106_108/de_sc",
-        "sc": "cdan_probes/seeds_gpu_s106_108/sc"}),
+        "sc": "cdan_probes/seeds_gpu_s106_108/sc", "de": "cdan_probes/seeds_gpu_s106_108/de"},
+        run_devices={"de": "H200"}),  # as for 103-105
 )
 
 

@@ -49,6 +49,7 @@ CHOICES: dict[str, tuple[str | int, ...]] = {
     "sc_loss": ("hidden_l2", "soft_label"),
     "sc_reduction": ("mean", "sum"),
     "sc_replace": ("ended", "beaten"),
+    "diversity_reward_center": ("prior", "batch"),
     "sc_imitation_scope": ("past_stages", "all"),
     "sc_imitation_target": ("nll", "mean"),
     "sc_imitation_gate": ("replay", "value"),
@@ -291,6 +292,10 @@ class TrainConfig:
     diversity_reward: float = _field(0.0, "weight of the intrinsic reward log q(context | real states so far) "
                                           "- log p(context) per step, p the batch's share of each context "
                                           "(0 = off; needs a discriminator)")
+    diversity_reward_center: str = _field("prior", "what --diversity-reward subtracts from log q: log p(context) "
+                                                   "only (prior; a discriminator better than chance then pays "
+                                                   "every step alive) or that and the batch's mean (batch: 0 on "
+                                                   "average, no bonus for a longer episode)")
     # --- beyond the paper (self-imitation, Oh et al. 2018): self-correction acts on the actor itself
     sc_imitation: float = _field(0.0, "weight of the actor's negative log-likelihood of a replayed memory window's "
                                       "stored actions on the windows --sc-imitation-gate takes (with the replay "
@@ -441,6 +446,8 @@ class TrainConfig:
             bad(f"--curriculum: no such file: {self.curriculum}")
         if self.diversity_reward != 0 and not self.uses_discriminator:
             bad("--diversity-reward needs a discriminator: use --algo de, sc or de+sc")
+        if self.diversity_reward == 0 and self.diversity_reward_center != "prior":
+            bad("--diversity-reward-center acts only with --diversity-reward > 0")
         if self.sc_imitation != 0 and not self.uses_sc:
             bad("--sc-imitation needs self-correction's memory: use --algo sc or de+sc")
         if self.sc_imitation == 0 and (self.sc_imitation_target, self.sc_imitation_gate) != ("nll", "replay"):

@@ -130,6 +130,30 @@ def test_diversity_reward_is_log_q_minus_log_batch_prior():
     assert float(r_m[0, 1]) == 0.0 and float(r_m[2, 1]) == 0.0
 
 
+def test_diversity_reward_batch_centering_has_mean_zero_over_unmasked_steps():
+    # the same batch as above, step 2 of window 1 masked. Prior rewards, by hand (p(0) = 2/3, p(1) = 1/3):
+    #   window 0: log(1/3) - log(2/3) = -log 2, then log(4/6) - log(2/3) = 0
+    #   window 1: -log 2, masked
+    #   window 2: log(2/3) - log(1/3) = +log 2, then log(1/3) - log(1/3) = 0
+    # sum -log 2 over 5 unmasked steps: the batch mean is -log(2) / 5
+    logits = jnp.array([[[0.0, 0.0, 0.0], [math.log(4.0), 0.0, 0.0]],
+                        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+                        [[0.0, math.log(2.0), -1e9], [0.0, 0.0, 0.0]]])
+    labels = jnp.array([0, 0, 1])
+    mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
+    l2 = math.log(2.0)
+    prior = np.array([[-l2, 0.0], [-l2, 0.0], [l2, 0.0]])
+    np.testing.assert_allclose(cdan_losses.diversity_reward(logits, labels, mask), prior, atol=1e-6)
+    r = cdan_losses.diversity_reward(logits, labels, mask, center="batch")
+    expected = (prior + l2 / 5) * np.asarray(mask)
+    np.testing.assert_allclose(r, expected, atol=1e-6)
+    assert float(r[1, 1]) == 0.0 and abs(float(jnp.sum(r))) < 1e-6
+    # an all-masked batch pays nothing (no division by zero)
+    assert float(jnp.abs(cdan_losses.diversity_reward(logits, labels, jnp.zeros((3, 2)), center="batch")).max()) == 0.0
+    with pytest.raises(ValueError, match="center must be"):
+        cdan_losses.diversity_reward(logits, labels, mask, center="mean")
+
+
 def test_hidden_state_correction_loss_hand_values_and_gradient_side():
     hs = jnp.zeros((2, 2, 2))
     hn = jnp.array([[[3.0, 4.0], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])

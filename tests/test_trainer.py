@@ -145,6 +145,9 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     (["--seeds", "1,1"], "duplicates"),
     (["--algo", "de", "--sc-imitation", "1"], "needs self-correction's memory"),
     (["--algo", "sc", "--sc-imitation-gate", "value"], "act only with --sc-imitation > 0"),
+    (["--algo", "de", "--diversity-reward-center", "batch"], "acts only with --diversity-reward > 0"),
+    (["--algo", "de", "--diversity-reward", "0.3", "--diversity-reward-center", "mean"],
+     "--diversity-reward-center must be one of"),
     (["--algo", "sc", "--sc-imitation", "1", "--sc-imitation-target", "mode"], "--sc-imitation-target must be one of"),
 ])
 def test_config_errors_are_one_line_before_compiling(args, message, capsys, tmp_path):
@@ -497,17 +500,25 @@ def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):
     d_batch = WindowBatch(obs=jnp.swapaxes(train.obs, 0, 1), real=jax.random.normal(ks[0], (B, L, S)),
                           mask=mask, labels=jnp.arange(B, dtype=jnp.int32) % 2)
     w = 0.5
-    tr = Trainer(cfg.replace(diversity_reward=w))
-    data_w, m = jax.jit(tr._ppo_data)(seed0, train, d_batch)
     data_0, m0 = jax.jit(tr0._ppo_data)(seed0, train, d_batch)
-    _, logits = tr.discriminator.apply(seed0.disc_params, d_batch.real, method=TrajectoryDiscriminator.per_step)
-    r_div = cdan_losses.diversity_reward(logits, d_batch.labels, d_batch.mask)  # [B, L]
-    assert float(jnp.abs(r_div).max()) > 0.01  # a reward that moves something
-    delta, _ = compute_gae(w * r_div.T, z, z, done, done, cfg.gamma, cfg.gae_lambda)
-    np.testing.assert_allclose(data_w["adv"] - data_0["adv"], delta, atol=2e-5)
-    np.testing.assert_allclose(data_w["ret"] - data_0["ret"], delta, atol=2e-5)
-    np.testing.assert_allclose(float(m["reward/diversity"]), float(jnp.mean(r_div)), rtol=1e-5)
     assert "reward/diversity" not in m0
+    for center in ("prior", "batch"):
+        tr = Trainer(cfg.replace(diversity_reward=w, diversity_reward_center=center))
+        data_w, m = jax.jit(tr._ppo_data)(seed0, train, d_batch)
+        _, logits = tr.discriminator.apply(seed0.disc_params, d_batch.real, method=TrajectoryDiscriminator.per_step)
+        r_div = cdan_losses.diversity_reward(logits, d_batch.labels, d_batch.mask, center=center)  # [B, L]
+        assert float(jnp.abs(r_div).max()) > 0.01  # a reward that moves something
+        delta, _ = compute_gae(w * r_div.T, z, z, done, done, cfg.gamma, cfg.gae_lambda)
+        np.testing.assert_allclose(data_w["adv"] - data_0["adv"], delta, atol=2e-5)
+        np.testing.assert_allclose(data_w["ret"] - data_0["ret"], delta, atol=2e-5)
+        np.testing.assert_allclose(float(m["reward/diversity"]), float(jnp.mean(r_div)), rtol=1e-5, atol=1e-7)
+    # the centred reward is the prior one less its mean over the unmasked steps (the loss's own test
+    # has the hand values): the trainer passed the option through, not its default
+    r_prior = cdan_losses.diversity_reward(logits, d_batch.labels, d_batch.mask)
+    shift = float(jnp.sum(r_prior) / jnp.sum(mask))
+    assert abs(shift) > 1e-3
+    np.testing.assert_allclose(r_div, (r_prior - shift) * mask, atol=1e-6)
+    np.testing.assert_allclose(float(m["reward/diversity_prior"]), float(jnp.mean(r_prior)), rtol=1e-5)
 
 
 @pytest.mark.parametrize("algo, extra", [

@@ -130,28 +130,24 @@ def test_diversity_reward_is_log_q_minus_log_batch_prior():
     assert float(r_m[0, 1]) == 0.0 and float(r_m[2, 1]) == 0.0
 
 
-def test_diversity_reward_batch_centering_has_mean_zero_over_unmasked_steps():
-    # the same batch as above, step 2 of window 1 masked. Prior rewards, by hand (p(0) = 2/3, p(1) = 1/3):
-    #   window 0: log(1/3) - log(2/3) = -log 2, then log(4/6) - log(2/3) = 0
-    #   window 1: -log 2, masked
-    #   window 2: log(2/3) - log(1/3) = +log 2, then log(1/3) - log(1/3) = 0
-    # sum -log 2 over 5 unmasked steps: the batch mean is -log(2) / 5
-    logits = jnp.array([[[0.0, 0.0, 0.0], [math.log(4.0), 0.0, 0.0]],
-                        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
-                        [[0.0, math.log(2.0), -1e9], [0.0, 0.0, 0.0]]])
-    labels = jnp.array([0, 0, 1])
+def test_center_per_step_subtracts_each_steps_mean_over_the_windows_unmasked_there():
+    # prior rewards [3 windows, 2 steps], window 1's step 2 masked (its value there must not count)
+    l2, l12 = math.log(2.0), math.log(1.2)
+    r = jnp.array([[-l2, l12], [-l2, 5.0], [l2, 0.0]])
     mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
-    l2 = math.log(2.0)
-    prior = np.array([[-l2, 0.0], [-l2, 0.0], [l2, 0.0]])
-    np.testing.assert_allclose(cdan_losses.diversity_reward(logits, labels, mask), prior, atol=1e-6)
-    r = cdan_losses.diversity_reward(logits, labels, mask, center="batch")
-    expected = (prior + l2 / 5) * np.asarray(mask)
-    np.testing.assert_allclose(r, expected, atol=1e-6)
-    assert float(r[1, 1]) == 0.0 and abs(float(jnp.sum(r))) < 1e-6
-    # an all-masked batch pays nothing (no division by zero)
-    assert float(jnp.abs(cdan_losses.diversity_reward(logits, labels, jnp.zeros((3, 2)), center="batch")).max()) == 0.0
-    with pytest.raises(ValueError, match="center must be"):
-        cdan_losses.diversity_reward(logits, labels, mask, center="mean")
+    # step 1: mean over all three (-l2 / 3); step 2: over windows 0 and 2 only (l12 / 2)
+    expected = np.array([[-l2 + l2 / 3, l12 / 2], [-l2 + l2 / 3, 0.0], [l2 + l2 / 3, -l12 / 2]])
+    c = cdan_losses.center_per_step(r, mask)
+    np.testing.assert_allclose(c, expected, atol=1e-6)
+    np.testing.assert_allclose(jnp.sum(c, axis=0), 0.0, atol=1e-6)  # each step averages 0 where alive
+    # a step no window reaches stays 0 (no division by zero)
+    c0 = cdan_losses.center_per_step(r, jnp.array([[1.0, 0.0]] * 3))
+    assert float(jnp.abs(c0[:, 1]).max()) == 0.0
+    # vmapped over seeds (as the trainer runs it), each seed is centred on its own windows only
+    r2 = jnp.stack([r, r + 10.0 * mask])
+    c2 = jax.vmap(cdan_losses.center_per_step)(r2, jnp.stack([mask, mask]))
+    np.testing.assert_allclose(c2[0], expected, atol=1e-6)
+    np.testing.assert_allclose(c2[1], expected, atol=1e-5)  # a seed-wide shift is removed, not pooled
 
 
 def test_hidden_state_correction_loss_hand_values_and_gradient_side():

@@ -76,8 +76,7 @@ def per_step_diversity_loss(
     return _classification_loss(step_logits, jnp.broadcast_to(labels[:, None], mask.shape), mask, clip)
 
 
-def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array,
-                     center: str = "prior") -> jax.Array:
+def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
     """Intrinsic reward of the DIAYN / VALOR kind: ``log q(c | s_1..s_t) - log p(c)`` per step.
 
     Not in the paper: an option that makes the ACTOR itself diverse by rewarding
@@ -87,36 +86,48 @@ def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array,
     fixed ``+ log K`` over all K outputs would instead pay every step ``log(K / seen)`` more
     while few mazes are seen, a survival bonus in disguise. Masked steps get 0.
 
-    ``center="prior"`` stops there. It is 0 on average only while the discriminator is at
-    chance: one that tells k equally likely contexts apart pays up to ``log k`` a step, and an
-    episode that enters the goal cell ends that stream (on the GPU the unweighted reward reached
-    1.63 a step with seven mazes, and the goal-cell rate fell;
-    ``benchmarks/results/cdan_probes/seeds_gpu_s106_108/README.md``). ``center="batch"`` also
-    subtracts the mean over the batch's unmasked steps, so the reward averages 0 in every batch:
-    steps more typical of their context than the batch's are paid, the rest charged, and living
-    longer earns nothing on average.
+    A discriminator better than chance still pays up to ``log(1 / p(c))`` a step (``log k``
+    for k equally likely contexts), so the reward is a bonus for every step alive, and an
+    episode that enters the goal cell ends it (on the GPU it reached 1.63 a step unweighted with
+    seven mazes, and the goal-cell rate fell: ``benchmarks/results/cdan_probes/
+    seeds_gpu_s106_108/README.md``). ``center_per_step`` removes that bonus on average.
 
     Args:
         step_logits: ``[N, L, K]`` discriminator per-step logits on REAL states.
         labels: ``[N]`` int context class.
         mask: ``[N, L]`` 0/1.
-        center: ``"prior"`` or ``"batch"``.
 
     Returns:
         ``[N, L]`` reward (no gradient).
     """
-    if center not in ("prior", "batch"):
-        raise ValueError(f"center must be 'prior' or 'batch', got {center!r}")
     K = step_logits.shape[-1]
     labels = labels.astype(jnp.int32)
     logp = jax.nn.log_softmax(jax.lax.stop_gradient(step_logits), axis=-1)
     lp = jnp.take_along_axis(logp, labels[:, None, None], axis=-1)[..., 0]
     prior = jnp.bincount(labels, length=K) / labels.shape[0]  # [K]
-    mask = mask.astype(lp.dtype)
-    r = (lp - jnp.log(prior[labels])[:, None]) * mask
-    if center == "batch":
-        r = (r - jnp.sum(r) / jnp.maximum(jnp.sum(mask), 1.0)) * mask
-    return r
+    return (lp - jnp.log(prior[labels])[:, None]) * mask.astype(lp.dtype)
+
+
+def center_per_step(reward: jax.Array, mask: jax.Array) -> jax.Array:
+    """``reward`` less, at each step t of the window, its mean over the windows unmasked at t.
+
+    For ``diversity_reward_center="per_step_mean"``. The discriminator's LSTM restarts at each
+    window's start, so its confidence, and the reward, grow with t. One mean over all steps
+    would leave early steps charged and late ones paid, so an episode still alive at t would
+    still expect more. With a mean per step, the reward at every t averages 0 over the windows
+    alive there, and so does what remains of it from any t: staying alive earns nothing on
+    average, and reaching a step more typical of the context than the batch's is paid.
+
+    Args:
+        reward: ``[N, L]`` (masked steps 0): N windows of one seed's batch.
+        mask: ``[N, L]`` 0/1.
+
+    Returns:
+        ``[N, L]``, masked steps 0; a step no window reaches stays 0.
+    """
+    mask = mask.astype(reward.dtype)
+    mean_t = jnp.sum(reward * mask, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1.0)  # [L]
+    return (reward - mean_t[None, :]) * mask
 
 
 def hidden_state_correction_loss(

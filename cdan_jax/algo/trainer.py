@@ -549,13 +549,11 @@ class Trainer:
         if cfg.diversity_reward != 0:  # beyond the paper: the actor is paid for context-typical states
             _, step_logits = self.discriminator.apply(ts.disc_params, d_batch.real,
                                                       method=TrajectoryDiscriminator.per_step)
-            r_div = cdan_losses.diversity_reward(step_logits, d_batch.labels, d_batch.mask,
-                                                 center=cfg.diversity_reward_center)  # [B, L]
+            r_div = cdan_losses.diversity_reward(step_logits, d_batch.labels, d_batch.mask)  # [B, L]
+            metrics["reward/diversity"] = jnp.mean(r_div)  # before centring: how well D tells the contexts
+            if cfg.diversity_reward_center == "per_step_mean":  # B: this seed's windows (vmapped per seed)
+                r_div = cdan_losses.center_per_step(r_div, d_batch.mask)
             reward = reward + cfg.diversity_reward * r_div.T
-            metrics["reward/diversity"] = jnp.mean(r_div)
-            if cfg.diversity_reward_center == "batch":  # what it paid is 0 on average: log how well D tells
-                metrics["reward/diversity_prior"] = jnp.mean(  # the contexts apart, the prior-only reward's mean
-                    cdan_losses.diversity_reward(step_logits, d_batch.labels, d_batch.mask))
         advantages, returns = compute_gae(reward, train.value, next_values, terminations,
                                           train.done, cfg.gamma, cfg.gae_lambda)
         # target: s_t, the real next state of eq. 4

@@ -90,7 +90,10 @@ def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array)
     for k equally likely contexts), so the reward is a bonus for every step alive, and an
     episode that enters the goal cell ends it (on the GPU it reached 1.63 a step unweighted with
     seven mazes, and the goal-cell rate fell: ``benchmarks/results/cdan_probes/
-    seeds_gpu_s106_108/README.md``). ``center_per_step`` removes that bonus on average.
+    seeds_gpu_s106_108/README.md``). One worse than the prior charges every step instead: an
+    untrained one, its mass spread over all K outputs, gives about ``-log K`` at the start of
+    stage 1, and a new maze is at first misattributed. ``center_per_step`` removes either on
+    average.
 
     Args:
         step_logits: ``[N, L, K]`` discriminator per-step logits on REAL states.

@@ -49,7 +49,7 @@ CHOICES: dict[str, tuple[str | int, ...]] = {
     "sc_loss": ("hidden_l2", "soft_label"),
     "sc_reduction": ("mean", "sum"),
     "sc_replace": ("ended", "beaten"),
-    "diversity_reward_center": ("prior", "per_step_mean"),
+    "diversity_reward_center": ("prior", "context_step_mean"),
     "sc_imitation_scope": ("past_stages", "all"),
     "sc_imitation_target": ("nll", "mean"),
     "sc_imitation_gate": ("replay", "value"),
@@ -294,9 +294,10 @@ class TrainConfig:
                                           "(0 = off; needs a discriminator)")
     diversity_reward_center: str = _field("prior", "what --diversity-reward subtracts from log q: log p(context) "
                                                    "only (prior; a discriminator better than chance then pays "
-                                                   "every step alive) or that and, at each step of the window, "
-                                                   "the mean over the seed's training windows there "
-                                                   "(per_step_mean: staying alive earns nothing on average)")
+                                                   "every step alive, one worse charges it) or that and, at each "
+                                                   "step of the window, the mean over the seed's training windows "
+                                                   "of the same context there (context_step_mean: within a "
+                                                   "window, staying alive earns nothing on average)")
     # --- beyond the paper (self-imitation, Oh et al. 2018): self-correction acts on the actor itself
     sc_imitation: float = _field(0.0, "weight of the actor's negative log-likelihood of a replayed memory window's "
                                       "stored actions on the windows --sc-imitation-gate takes (with the replay "

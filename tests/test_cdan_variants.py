@@ -130,24 +130,24 @@ def test_diversity_reward_is_log_q_minus_log_batch_prior():
     assert float(r_m[0, 1]) == 0.0 and float(r_m[2, 1]) == 0.0
 
 
-def test_center_per_step_subtracts_each_steps_mean_over_the_windows_unmasked_there():
-    # prior rewards [3 windows, 2 steps], window 1's step 2 masked (its value there must not count)
-    l2, l12 = math.log(2.0), math.log(1.2)
-    r = jnp.array([[-l2, l12], [-l2, 5.0], [l2, 0.0]])
-    mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
-    # step 1: mean over all three (-l2 / 3); step 2: over windows 0 and 2 only (l12 / 2)
-    expected = np.array([[-l2 + l2 / 3, l12 / 2], [-l2 + l2 / 3, 0.0], [l2 + l2 / 3, -l12 / 2]])
-    c = cdan_losses.center_per_step(r, mask)
+def test_center_per_context_step_subtracts_the_mean_of_each_context_at_each_step():
+    # 4 windows x 2 steps, contexts 0, 0, 1, 1; window 1's step 2 masked (its 9.0 must not count)
+    r = jnp.array([[1.0, 2.0], [3.0, 9.0], [-1.0, 4.0], [7.0, 0.0]])
+    mask = jnp.array([[1.0, 1.0], [1.0, 0.0], [1.0, 1.0], [1.0, 1.0]])
+    labels = jnp.array([0, 0, 1, 1])
+    # context 0: step 1 mean (1 + 3) / 2 = 2, step 2 only window 0 (2); context 1: (-1 + 7) / 2 = 3,
+    # then (4 + 0) / 2 = 2. One mean per step over all windows would give 2.5 at step 1 instead.
+    expected = np.array([[-1.0, 0.0], [1.0, 0.0], [-4.0, 2.0], [4.0, -2.0]])
+    c = cdan_losses.center_per_context_step(r, mask, labels, 3)  # context 2 has no window
     np.testing.assert_allclose(c, expected, atol=1e-6)
-    np.testing.assert_allclose(jnp.sum(c, axis=0), 0.0, atol=1e-6)  # each step averages 0 where alive
+    for k in (0, 1):  # each context's reward at each step averages 0 where its windows are alive
+        np.testing.assert_allclose(jnp.sum(c[labels == k], axis=0), 0.0, atol=1e-6)
+    # what remains from each step, summed over the windows alive there, is 0 too
+    alive_rest = [float(jnp.sum(jnp.where(mask[:, t:t + 1] > 0, c[:, t:], 0.0))) for t in range(2)]
+    np.testing.assert_allclose(alive_rest, 0.0, atol=1e-6)
     # a step no window reaches stays 0 (no division by zero)
-    c0 = cdan_losses.center_per_step(r, jnp.array([[1.0, 0.0]] * 3))
+    c0 = cdan_losses.center_per_context_step(r, jnp.array([[1.0, 0.0]] * 4), labels, 3)
     assert float(jnp.abs(c0[:, 1]).max()) == 0.0
-    # vmapped over seeds (as the trainer runs it), each seed is centred on its own windows only
-    r2 = jnp.stack([r, r + 10.0 * mask])
-    c2 = jax.vmap(cdan_losses.center_per_step)(r2, jnp.stack([mask, mask]))
-    np.testing.assert_allclose(c2[0], expected, atol=1e-6)
-    np.testing.assert_allclose(c2[1], expected, atol=1e-5)  # a seed-wide shift is removed, not pooled
 
 
 def test_hidden_state_correction_loss_hand_values_and_gradient_side():

@@ -145,7 +145,7 @@ def test_self_correction_mask_and_replacement_on_hand_made_returns():
     (["--seeds", "1,1"], "duplicates"),
     (["--algo", "de", "--sc-imitation", "1"], "needs self-correction's memory"),
     (["--algo", "sc", "--sc-imitation-gate", "value"], "act only with --sc-imitation > 0"),
-    (["--algo", "de", "--diversity-reward-center", "per_step_mean"], "acts only with --diversity-reward > 0"),
+    (["--algo", "de", "--diversity-reward-center", "context_step_mean"], "acts only with --diversity-reward > 0"),
     (["--algo", "de", "--diversity-reward", "0.3", "--diversity-reward-center", "mean"],
      "--diversity-reward-center must be one of"),
     (["--algo", "sc", "--sc-imitation", "1", "--sc-imitation-target", "mode"], "--sc-imitation-target must be one of"),
@@ -484,7 +484,7 @@ def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):
     """`_ppo_data` on a hand-made rollout [L, B]: with ``diversity_reward`` w the advantages move by
     exactly GAE(w * r_div) with zero values (GAE is linear in the reward), r_div being
     `cdan_losses.diversity_reward` of D's per-step logits on the windows [B, L] (with
-    ``diversity_reward_center`` per_step_mean, `center_per_step` of it), transposed to the
+    ``diversity_reward_center`` context_step_mean, `center_per_context_step` of it), transposed to the
     rollout's time-major layout; ``reward/diversity`` logs the uncentred mean in both modes."""
     tr0, ts, _ = sc_run
     seed0 = jax.tree.map(lambda x: x[0], ts)
@@ -503,20 +503,24 @@ def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):
     w = 0.5
     data_0, m0 = jax.jit(tr0._ppo_data)(seed0, train, d_batch)
     assert "reward/diversity" not in m0
-    for center in ("prior", "per_step_mean"):
+    for center in ("prior", "context_step_mean"):
         tr = Trainer(cfg.replace(diversity_reward=w, diversity_reward_center=center))
         data_w, m = jax.jit(tr._ppo_data)(seed0, train, d_batch)
         _, logits = tr.discriminator.apply(seed0.disc_params, d_batch.real, method=TrajectoryDiscriminator.per_step)
         r_prior = cdan_losses.diversity_reward(logits, d_batch.labels, d_batch.mask)  # [B, L]
-        r_div = r_prior if center == "prior" else cdan_losses.center_per_step(r_prior, d_batch.mask)
+        r_div = r_prior if center == "prior" else cdan_losses.center_per_context_step(
+            r_prior, d_batch.mask, d_batch.labels, logits.shape[-1])
         assert float(jnp.abs(r_div).max()) > 0.01  # a reward that moves something
         delta, _ = compute_gae(w * r_div.T, z, z, done, done, cfg.gamma, cfg.gae_lambda)
         np.testing.assert_allclose(data_w["adv"] - data_0["adv"], delta, atol=2e-5)
         np.testing.assert_allclose(data_w["ret"] - data_0["ret"], delta, atol=2e-5)
         # logged before centring in both modes: how well D tells the contexts apart
         np.testing.assert_allclose(float(m["reward/diversity"]), float(jnp.mean(r_prior)), rtol=1e-5)
-    # the two modes differ here, so the trainer passed the option through, not its default
+    # the two modes differ here, so the trainer passed the option through, not its default; and
+    # one mean per step over both contexts would differ too, so the trainer centred per context
     assert float(jnp.abs(r_div - r_prior).max()) > 1e-3
+    pooled = cdan_losses.center_per_context_step(r_prior, d_batch.mask, jnp.zeros_like(d_batch.labels), 1)
+    assert float(jnp.abs(r_div - pooled).max()) > 1e-3
 
 
 @pytest.mark.parametrize("algo, extra", [

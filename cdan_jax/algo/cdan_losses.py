@@ -92,8 +92,8 @@ def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array)
     seven mazes, and the goal-cell rate fell: ``benchmarks/results/cdan_probes/
     seeds_gpu_s106_108/README.md``). One worse than the prior charges every step instead: an
     untrained one, its mass spread over all K outputs, gives about ``-log K`` at the start of
-    stage 1, and a new maze is at first misattributed. ``center_per_step`` removes either on
-    average.
+    stage 1, and a new maze is at first misattributed. ``center_per_context_step`` removes
+    either on average.
 
     Args:
         step_logits: ``[N, L, K]`` discriminator per-step logits on REAL states.
@@ -111,26 +111,37 @@ def diversity_reward(step_logits: jax.Array, labels: jax.Array, mask: jax.Array)
     return (lp - jnp.log(prior[labels])[:, None]) * mask.astype(lp.dtype)
 
 
-def center_per_step(reward: jax.Array, mask: jax.Array) -> jax.Array:
-    """``reward`` less, at each step t of the window, its mean over the windows unmasked at t.
+def center_per_context_step(reward: jax.Array, mask: jax.Array, labels: jax.Array, num_classes: int) -> jax.Array:
+    """``reward`` less, at each step t of the window, its mean over the windows of the same
+    context unmasked at t.
 
-    For ``diversity_reward_center="per_step_mean"``. The discriminator's LSTM restarts at each
-    window's start, so its confidence, and the reward, grow with t. One mean over all steps
-    would leave early steps charged and late ones paid, so an episode still alive at t would
-    still expect more. With a mean per step, the reward at every t averages 0 over the windows
-    alive there, and so does what remains of it from any t: staying alive earns nothing on
-    average, and reaching a step more typical of the context than the batch's is paid.
+    For ``diversity_reward_center="context_step_mean"``. Per step, because the discriminator's
+    LSTM restarts at each window's start, so its confidence, and the reward, change with t: one
+    mean over all steps would leave some steps charged and others paid. Per context, because the
+    policy sees its context: with one mean over all mazes, a maze the discriminator misattributes
+    (the new one, at a stage's start) would still charge every step alive in that maze, and the
+    others pay for it. So within a window, the reward at every t averages 0 over the windows of
+    that context alive at t, and so does what remains of it from any t (a window alive at a
+    later step was alive at every earlier one): staying alive earns nothing on average, and a
+    step more typical of its context than that context's other windows is paid. Across the
+    unroll's end, GAE carries the next window's reward back through the value; the next window's
+    first steps pool continuing episodes with fresh ones, so a small remainder can cross it.
 
     Args:
         reward: ``[N, L]`` (masked steps 0): N windows of one seed's batch.
         mask: ``[N, L]`` 0/1.
+        labels: ``[N]`` int context class of each window.
+        num_classes: K, the number of context classes.
 
     Returns:
-        ``[N, L]``, masked steps 0; a step no window reaches stays 0.
+        ``[N, L]``, masked steps 0; a (context, step) no window reaches has nothing to centre.
     """
     mask = mask.astype(reward.dtype)
-    mean_t = jnp.sum(reward * mask, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1.0)  # [L]
-    return (reward - mean_t[None, :]) * mask
+    onehot = jax.nn.one_hot(labels, num_classes, dtype=reward.dtype)  # [N, K]
+    sums = onehot.T @ (reward * mask)  # [K, L]
+    counts = onehot.T @ mask  # [K, L]
+    means = sums / jnp.maximum(counts, 1.0)
+    return (reward - means[labels]) * mask
 
 
 def hidden_state_correction_loss(

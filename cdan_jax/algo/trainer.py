@@ -551,8 +551,9 @@ class Trainer:
                                                       method=TrajectoryDiscriminator.per_step)
             r_div = cdan_losses.diversity_reward(step_logits, d_batch.labels, d_batch.mask)  # [B, L]
             metrics["reward/diversity"] = jnp.mean(r_div)  # before centring: how well D tells the contexts
-            if cfg.diversity_reward_center == "per_step_mean":  # B: this seed's windows (vmapped per seed)
-                r_div = cdan_losses.center_per_step(r_div, d_batch.mask)
+            if cfg.diversity_reward_center == "context_step_mean":  # B: this seed's windows (vmapped per seed)
+                r_div = cdan_losses.center_per_context_step(r_div, d_batch.mask, d_batch.labels,
+                                                            step_logits.shape[-1])
             reward = reward + cfg.diversity_reward * r_div.T
         advantages, returns = compute_gae(reward, train.value, next_values, terminations,
                                           train.done, cfg.gamma, cfg.gae_lambda)

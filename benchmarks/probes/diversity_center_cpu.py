@@ -35,20 +35,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspa
 from benchmarks._common import cpu_probe_args, fork_after_warmup, two_maze_curriculum, print_table, write_probe  # noqa: E402
 from benchmarks.probes.diversity_reward_cpu import config  # noqa: E402
 from cdan_jax.agent.discriminator import TrajectoryDiscriminator  # noqa: E402
-from cdan_jax.algo import buffer as buffer_lib, cdan_losses  # noqa: E402
+from cdan_jax.algo import cdan_losses  # noqa: E402
 from cdan_jax.algo.ppo_losses import compute_gae  # noqa: E402
-from cdan_jax.algo.trainer import Trainer, WindowBatch  # noqa: E402
+from cdan_jax.algo.trainer import Trainer  # noqa: E402
 
 WEIGHT = 0.3
 CENTERS = ("prior", "context_step_mean")
-
-
-def window_batch(tr: Trainer, ts1, trj) -> WindowBatch:
-    """The rollout [T, B] as the discriminator's windows, built as `Trainer._iteration` builds them."""
-    windows = trj.batch_major()
-    return WindowBatch(obs=tr._normalize(ts1.obs_stats, windows.obs),
-                       real=tr._normalize(ts1.obs_stats, windows.final_obs)[..., : tr.state_size],
-                       mask=buffer_lib.window_mask(windows.done), labels=ts1.env_state.info["maze_index"])
 
 
 def push_summary(dadv, mask_t, terminal, labels) -> dict:
@@ -72,7 +64,7 @@ def main(argv=None):
     fork = fork_after_warmup(warm, 1)  # stage 2: line + corner1
     ts1 = jax.tree.map(lambda x: jnp.asarray(x[0]), fork.state)
     trj = fork.rollout
-    d_batch = window_batch(warm, ts1, trj)
+    d_batch = warm._window_batch(ts1, trj.batch_major(), ts1.env_state.info["maze_index"])  # as _iteration builds it
     mask_t = d_batch.mask.T  # [T, B]
     terminal = trj.done * (1.0 - trj.truncation) * mask_t
 

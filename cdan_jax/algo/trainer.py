@@ -471,10 +471,7 @@ class Trainer:
         windows = tr.batch_major()  # [B + R, L]: the layout of D, self-correction and the memory
         train = jax.tree.map(lambda x: x[:, :B], tr)  # GAE and PPO stay time-major
         train_windows = jax.tree.map(lambda x: x[:B], windows)
-        d_batch = WindowBatch(
-            obs=self._normalize(ts.obs_stats, train_windows.obs),
-            real=self._normalize(ts.obs_stats, train_windows.final_obs)[..., : self.state_size],
-            mask=buffer_lib.window_mask(train_windows.done), labels=start.info["maze_index"])
+        d_batch = self._window_batch(ts, train_windows, start.info["maze_index"])
         metrics = {}
 
         data, m = self._ppo_data(ts, train, d_batch)
@@ -532,6 +529,14 @@ class Trainer:
         """L steps of the envs in ``env_state`` (B training + R replay) -> (final env state, Transition [L, N])."""
         return rollout_lib.rollout(self.networks, self.env, lambda o: self._normalize(ts.obs_stats, o),
                                    ts.params, env_state, key, self.config.unroll_length)
+
+    def _window_batch(self, ts: TrainState, windows: Transition, labels: jax.Array) -> WindowBatch:
+        """The training envs' windows [B, L] (batch-major) as the discriminator's batch, normalised
+        with ``ts``'s statistics; ``labels`` [B]: each window's maze index at its start."""
+        return WindowBatch(
+            obs=self._normalize(ts.obs_stats, windows.obs),
+            real=self._normalize(ts.obs_stats, windows.final_obs)[..., : self.state_size],
+            mask=buffer_lib.window_mask(windows.done), labels=labels)
 
     def _ppo_data(self, ts: TrainState, train: Transition, d_batch: WindowBatch):
         """Values and GAE of the training envs' rollout [L, B] -> (PPO's data [L, B, ...], metrics).

@@ -66,7 +66,8 @@ def main(argv=None):
     trj = fork.rollout
     d_batch = warm._window_batch(ts1, trj.batch_major(), ts1.env_state.info["maze_index"])  # as _iteration builds it
     mask_t = d_batch.mask.T  # [T, B]
-    terminal = trj.done * (1.0 - trj.truncation) * mask_t
+    terminations = trj.done * (1.0 - trj.truncation)  # [T, B] as the trainer's GAE takes them
+    terminal = terminations * mask_t
 
     data0, _ = jax.jit(warm._ppo_data)(ts1, trj, d_batch)
     rows = []
@@ -85,7 +86,7 @@ def main(argv=None):
     z = jnp.zeros_like(trj.reward)
 
     def gae_push(r):  # [B, L] -> [T, B]
-        return compute_gae(WEIGHT * r.T, z, z, trj.done * (1.0 - trj.truncation), trj.done, cfg.gamma, cfg.gae_lambda)[0]
+        return compute_gae(WEIGHT * r.T, z, z, terminations, trj.done, cfg.gamma, cfg.gae_lambda)[0]
 
     by_hand = push_summary(gae_push(r_prior), mask_t, terminal, d_batch.labels)
     assert abs(by_hand["dadv_mean"] - rows[0]["dadv_mean"]) < 1e-4, (by_hand, rows[0])  # the trainer's prior row

@@ -6,7 +6,7 @@
 # environment.jsonl, results.{json,csv,md} and metrics.jsonl as metrics.jsonl.xz (xz -9); DEST gets
 # run_ROW.log and device_ROW.txt. Checkpoints, eval npz files and TensorBoard events are left out, as
 # in every committed run. Nothing is written unless every file is there, and nothing existing is
-# replaced. It prints the stages evaluated and the log's rc line, with a warning for a run cut short.
+# replaced. It prints the stages evaluated and the log's rc line, with a warning for a run cut short, and another for one that evaluated every stage but did not exit with rc 0.
 # Then: python -m cdan_jax.run.table1 --collect --out DEST
 set -euo pipefail
 [ $# -ge 3 ] || { sed -n 2,10p "$0" >&2; exit 2; }
@@ -34,8 +34,12 @@ res = json.load(open(sys.argv[1]))
 done, total = stages_done(res), len(res["mazes"])
 rc = [line.strip() for line in open(sys.argv[2]) if line.startswith("rc=")]
 print(f"{sys.argv[3]}: {done} of {total} stages evaluated; log: {rc[-1] if rc else 'no rc line'}")
-if done < total or not rc or not rc[-1].startswith("rc=0 "):
-    print("warning: the run did not finish its curriculum (or its rc is not 0): its 'final' numbers are an earlier stage's")
+if done < total:
+    print("warning: the run did not finish its curriculum: its 'final' numbers are an earlier stage's")
+elif not rc or not rc[-1].startswith("rc=0 "):
+    # e.g. TT1 reached during the checkpoint save after the last evaluation: results.json is whole
+    print("warning: every stage was evaluated, but the run did not exit with rc 0: its results are whole; "
+          "what comes after the last evaluation (the final checkpoint, table1.md) may be missing")
 PY
 )
 mkdir -p "$tmp/out" "$dest"

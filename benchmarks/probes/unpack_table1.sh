@@ -6,7 +6,8 @@
 # environment.jsonl, results.{json,csv,md} and metrics.jsonl as metrics.jsonl.xz (xz -9); DEST gets
 # run_ROW.log and device_ROW.txt. Checkpoints, eval npz files and TensorBoard events are left out, as
 # in every committed run. Nothing is written unless every file is there, and nothing existing is
-# replaced. It prints the stages evaluated and the log's rc line, with a warning for a run cut short, and another for one that evaluated every stage but did not exit with rc 0.
+# replaced. It prints the stages evaluated and the log's rc line, with a warning for a run cut short,
+# and another for one that evaluated every stage but did not exit with rc 0.
 # Then: python -m cdan_jax.run.table1 --collect --out DEST
 set -euo pipefail
 [ $# -ge 3 ] || { sed -n 2,10p "$0" >&2; exit 2; }

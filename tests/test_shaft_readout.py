@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.probes.shaft_readout import compare, read_row, stage_progress
+from benchmarks.probes.shaft_readout import compare, main, read_row, select_seeds, stage_progress
 
 MAZES = ["line", "maze1", "maze2"]
 
@@ -114,6 +114,30 @@ def test_all_pairs_pairs_every_row_with_every_earlier_one(rows, tmp_path):
     assert json.dumps(every["new - ref"]) == json.dumps(compare(rows)["new - ref"])  # NaN p: compare as text
     # final maze2 (0.5 + offset): third - new = (0.05 - 0.02, 0.2 - 0.14) in %
     assert every["third - new"]["final/maze2"]["per_seed"] == pytest.approx([3.0, 6.0])
+
+
+def test_select_seeds_cuts_every_per_seed_read_out_and_the_pairing_follows(rows, tmp_path):
+    one = {name: select_seeds(r, [101]) for name, r in rows.items()}
+    assert one["new"]["seeds"] == [101] and one["ref"]["seeds"] == [101]
+    # seed 101 of "new" has offset 0.14: final maze2 0.64, in %
+    assert one["new"]["nsd_per_seed"] == [rows["new"]["nsd_per_seed"][1]]
+    assert one["new"]["final_average"] == [rows["new"]["final_average"][1]]
+    assert one["new"]["zero_shot"]["maze2"] == pytest.approx([100 * (0.05 + 0.14)])
+    assert one["new"]["own_stage"]["line"] == pytest.approx([100 * (0.1 + 0.14)])
+    assert one["new"]["stage_start_progress"] == rows["new"]["stage_start_progress"]  # per run dir, left as it is
+    d = compare(one)["new - ref"]
+    assert d["final/maze2"]["seeds"] == [101]
+    assert d["final/maze2"]["per_seed"] == pytest.approx([4.0]) and math.isnan(d["final/maze2"]["ci95"])
+    # the order asked for is the order kept
+    assert select_seeds(rows["new"], [101, 100])["final_average"] == rows["new"]["final_average"][::-1]
+    with pytest.raises(ValueError, match=r"no seed\(s\) \[102\]"):
+        select_seeds(rows["new"], [100, 102])
+    # through the CLI, into the JSON read-out
+    c = tmp_path / "c"
+    main([f"new={c}", f"also={c}", "--seeds", "100", "--out", str(tmp_path / "r.json")])
+    out = json.loads((tmp_path / "r.json").read_text())
+    assert out["seeds"] == [100] and out["rows"]["new"]["seeds"] == [100]
+    assert out["differences"]["also - new"]["final_average"]["per_seed"] == [0.0]
 
 
 def test_repeated_seeds_are_refused(tmp_path):

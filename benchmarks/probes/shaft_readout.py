@@ -27,7 +27,9 @@ Read-outs, all in % NSD except the progress ones:
 Rows compared must have evaluated the same number of stages, or "final" would pair one row's stage 2
 with another's stage 3. `--stages N` reads every row over its first N stages (a row cut short in
 stage 3 against rows that finished, at N = 2), and not the training progress of a later stage; a
-row with fewer than N is refused.
+row with fewer than N is refused. `--seeds 0,1,2` reads every row over those seeds only (a final
+table on seeds 0-2 from runs that vmapped more); the training progress stays each run directory's
+mean over all its seeds.
 """
 
 from __future__ import annotations
@@ -126,6 +128,25 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
     }
 
 
+def select_seeds(row: dict, seeds: list[int]) -> dict:
+    """``row`` (a `read_row` result) over ``seeds`` only, in that order: every per-seed read-out is
+    cut to them, so the paired statistics and the means are over these seeds. The training progress
+    is a mean over all the seeds of each run directory (the metrics log holds no per-seed value), so
+    it is left as it is. A seed the row lacks is refused."""
+    missing = [s for s in seeds if s not in row["seeds"]]
+    if missing:
+        raise ValueError(f"{row['run_dirs']}: no seed(s) {missing} (the row has {row['seeds']})")
+    idx = [row["seeds"].index(s) for s in seeds]
+
+    def cut(v):
+        return None if v is None else [v[i] for i in idx]
+
+    return dict(row, seeds=list(seeds), nsd_per_seed=cut(row["nsd_per_seed"]), final_average=cut(row["final_average"]),
+                final_success_average=cut(row["final_success_average"]),
+                zero_shot={m: cut(v) for m, v in row["zero_shot"].items()},
+                own_stage={m: cut(v) for m, v in row["own_stage"].items()})
+
+
 def _paired(a: dict, b: dict, pick) -> dict:
     """`pick(row)` gives one value per seed; the difference a - b over the seeds both rows have."""
     common = [s for s in a["seeds"] if s in b["seeds"]]
@@ -212,15 +233,21 @@ def main(argv=None):
                     help="read every row over its first N stages (rows cut short against rows that finished)")
     ap.add_argument("--out", type=Path, default=None, help="write the read-out as JSON here")
     ap.add_argument("--all-pairs", action="store_true", help="every row against every earlier row, not only the first")
+    ap.add_argument("--seeds", default=None,
+                    help="comma-separated seeds: read every row over these only (each row must have them all); "
+                         "the training progress stays the mean over each run directory's seeds")
     a = ap.parse_args(argv)
+    only = None if a.seeds is None else [int(x) for x in a.seeds.split(",")]
     rows = {}
     for spec in a.rows:
         name, dirs = spec.split("=", 1)
         rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations, a.stages)
+        if only is not None:
+            rows[name] = select_seeds(rows[name], only)
     diffs = compare(rows, a.all_pairs)
     print(format_readout(rows, diffs))
     if a.out:
-        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "rows": rounded(rows), "differences": diffs},
+        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "seeds": only, "rows": rounded(rows), "differences": diffs},
                                     indent=1) + "\n")
 
 

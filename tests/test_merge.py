@@ -307,14 +307,16 @@ def test_unpack_table1_lays_a_gpu_call_out_refuses_to_overwrite_and_warns_on_a_p
     again = subprocess.run(["bash", str(script), str(tmp_path / "files"), "de+sc", str(dest)], **run_in)
     assert again.returncode == 2 and "exists: move it first" in again.stderr
     assert (row / "results.json").read_text() == (run / "results.json").read_text()
-    # every stage evaluated, then cut (TT1 during the last checkpoint save): the results are whole
-    _gpu_call_files(tmp_path / "files_late", run, "de+sc", "rc=124 wall=576")
-    late = subprocess.run(["bash", str(script), str(tmp_path / "files_late"), "de+sc", str(dest), "de_sc_late"],
-                          **run_in)
-    assert late.returncode == 0, late.stderr
-    assert f"{STAGES} of {STAGES} stages evaluated; log: rc=124 wall=576" in late.stdout
-    assert "every stage was evaluated, but the run did not exit with rc 0" in late.stdout
-    assert "did not finish its curriculum" not in late.stdout
+    # every stage evaluated, then cut (the TT1 timeout in the last checkpoint save), or a log without
+    # its rc line: results.json is whole, and the warning says so, not that the run was cut short
+    for rc_line, shown, name in (("rc=124 wall=576", "rc=124 wall=576", "late"), ("", "no rc line", "norc")):
+        _gpu_call_files(tmp_path / f"files_{name}", run, "de+sc", rc_line)
+        late = subprocess.run(["bash", str(script), str(tmp_path / f"files_{name}"), "de+sc", str(dest),
+                               f"de_sc_{name}"], **run_in)
+        assert late.returncode == 0, late.stderr
+        assert f"{STAGES} of {STAGES} stages evaluated; log: {shown}" in late.stdout
+        assert "every stage was evaluated, but the run did not exit with rc 0" in late.stdout
+        assert "did not finish its curriculum" not in late.stdout
     # another row name; a run cut after stage 1 of 2 (a results.json from before the "stages_done" key
     # counts its NSD matrix's rows, as table1 counts them) and a log whose rc is not 0: warned
     res = json.loads((run / "results.json").read_text())

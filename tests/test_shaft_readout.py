@@ -116,28 +116,55 @@ def test_all_pairs_pairs_every_row_with_every_earlier_one(rows, tmp_path):
     assert every["third - new"]["final/maze2"]["per_seed"] == pytest.approx([3.0, 6.0])
 
 
+def test_forgetting_per_seed_is_table1s_and_is_paired(rows):
+    # line: best of stages 1-2 (0.2 + o) minus final 0.3; maze1: 0.3 minus 0.4; maze2 (last): none.
+    # Mean over the two, in %: 100 * (o / 2 - 0.1)
+    assert rows["ref"]["final_forgetting"] == pytest.approx([-10.0, -5.0])  # offsets 0.0, 0.1
+    assert rows["new"]["final_forgetting"] == pytest.approx([-9.0, -3.0])  # offsets 0.02, 0.14
+    assert compare(rows)["new - ref"]["final_forgetting"]["per_seed"] == pytest.approx([1.0, 2.0])
+
+
 def test_select_seeds_cuts_every_per_seed_read_out_and_the_pairing_follows(rows, tmp_path):
     one = {name: select_seeds(r, [101]) for name, r in rows.items()}
     assert one["new"]["seeds"] == [101] and one["ref"]["seeds"] == [101]
     # seed 101 of "new" has offset 0.14: final maze2 0.64, in %
     assert one["new"]["nsd_per_seed"] == [rows["new"]["nsd_per_seed"][1]]
     assert one["new"]["final_average"] == [rows["new"]["final_average"][1]]
+    assert one["new"]["final_forgetting"] == pytest.approx([-3.0])
     assert one["new"]["zero_shot"]["maze2"] == pytest.approx([100 * (0.05 + 0.14)])
     assert one["new"]["own_stage"]["line"] == pytest.approx([100 * (0.1 + 0.14)])
-    assert one["new"]["stage_start_progress"] == rows["new"]["stage_start_progress"]  # per run dir, left as it is
+    # "new" is one directory with both seeds: its progress stays; "ref" drops directory a (seed 100 only)
+    assert one["new"]["stage_start_progress"] == rows["new"]["stage_start_progress"]
+    assert one["ref"]["run_dirs"] == [rows["ref"]["run_dirs"][1]] and one["ref"]["dir_seeds"] == [[101]]
+    assert one["ref"]["stage_start_progress"] == [rows["ref"]["stage_start_progress"][1]]
     d = compare(one)["new - ref"]
     assert d["final/maze2"]["seeds"] == [101]
     assert d["final/maze2"]["per_seed"] == pytest.approx([4.0]) and math.isnan(d["final/maze2"]["ci95"])
+    assert d["final_forgetting"]["per_seed"] == pytest.approx([2.0])
     # the order asked for is the order kept
     assert select_seeds(rows["new"], [101, 100])["final_average"] == rows["new"]["final_average"][::-1]
     with pytest.raises(ValueError, match=r"no seed\(s\) \[102\]"):
         select_seeds(rows["new"], [100, 102])
+    # a seed twice would count its pair twice; none at all is no read-out
+    with pytest.raises(ValueError, match="repeat"):
+        select_seeds(rows["new"], [100, 100, 101])
+    with pytest.raises(ValueError, match="no seed given"):
+        select_seeds(rows["new"], [])
     # through the CLI, into the JSON read-out
     c = tmp_path / "c"
     main([f"new={c}", f"also={c}", "--seeds", "100", "--out", str(tmp_path / "r.json")])
     out = json.loads((tmp_path / "r.json").read_text())
     assert out["seeds"] == [100] and out["rows"]["new"]["seeds"] == [100]
     assert out["differences"]["also - new"]["final_average"]["per_seed"] == [0.0]
+    for bad in ("", "0,1,", "0,x", "100,100"):
+        with pytest.raises(SystemExit):
+            main([f"new={c}", "--seeds", bad])
+
+
+def test_a_per_seed_read_out_of_another_length_fails_the_pairing(rows):
+    broken = dict(rows["new"], final_average=rows["new"]["final_average"][:1])
+    with pytest.raises(ValueError):
+        compare({"ref": rows["ref"], "new": broken})
 
 
 def test_repeated_seeds_are_refused(tmp_path):
@@ -234,6 +261,10 @@ def test_goal_cell_rate_per_seed_from_either_results_layout(tmp_path):
     assert rows["new"]["final_success_average"] == pytest.approx([80.0, 60.0])
     d = compare(rows)["new - ref"]["final_success_average"]
     assert d["seeds"] == [101, 100] and d["per_seed"] == pytest.approx([10.0, 10.0])
+    # cut to one seed with the others: seed 100's rate, 60 against 50
+    only = {name: select_seeds(r, [100]) for name, r in rows.items()}
+    assert only["new"]["final_success_average"] == pytest.approx([60.0])
+    assert compare(only)["new - ref"]["final_success_average"]["per_seed"] == pytest.approx([10.0])
     # read over fewer stages than it evaluated, a one-seed run's `final` rates are not those stages'
     assert read_row([a], k=1, stages=2)["final_success_average"] is None
     assert read_row([c], k=1, stages=2)["final_success_average"] == pytest.approx([0.0, 0.0])

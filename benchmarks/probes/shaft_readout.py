@@ -2,7 +2,7 @@
 maze's training progress at the start of its own stage, per row, with paired differences by seed.
 
     python benchmarks/probes/shaft_readout.py raw=RUN_DIR[,RUN_DIR...] ref=RUN_DIR[,...] \
-        [--start-iterations 5] [--stages N] [--out readout.json]
+        [--start-iterations 5] [--stages N] [--seeds 0,1,2] [--all-pairs] [--out readout.json]
 
 A row may span several run directories (seeds run in separate calls); their seeds are concatenated
 and must not repeat. Differences are `row - first row`, paired by seed, over the seeds both rows have,
@@ -19,6 +19,9 @@ Read-outs, all in % NSD except the progress ones:
   (runs from 44c74d3 on); read over all its stages, from `average_success_percent_per_seed` (from
   10e7967 on) or, for a one-seed directory, its per-maze `final` rates (`success_summary`). None
   for a row where a directory has none of these; it is then not compared.
+- `final_forgetting`: each seed's forgetting, averaged over the mazes trained before the last stage
+  (Table 1's forgetting column per seed, `forgetting_percent_per_seed`): a maze's best NSD from its
+  own stage to the one before the last, minus its final NSD. None with fewer than two stages.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
@@ -28,8 +31,8 @@ Rows compared must have evaluated the same number of stages, or "final" would pa
 with another's stage 3. `--stages N` reads every row over its first N stages (a row cut short in
 stage 3 against rows that finished, at N = 2), and not the training progress of a later stage; a
 row with fewer than N is refused. `--seeds 0,1,2` reads every row over those seeds only (a final
-table on seeds 0-2 from runs that vmapped more); the training progress stays each run directory's
-mean over all its seeds.
+table on seeds 0-2 from runs that vmapped more): a run directory without any of them is dropped,
+and the training progress of one with some stays its mean over all its seeds.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.probes.summarize_run import read_metrics
-from cdan_jax.run.results import ci95_half_width, continual_metrics, success_summary
+from cdan_jax.run.results import ci95_half_width, continual_metrics, forgetting_percent_per_seed, success_summary
 
 
 def stage_progress(rows: list[dict], mazes: list[str], k: int) -> tuple[dict, dict]:
@@ -84,7 +87,7 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
     stages (None: all that every directory evaluated)."""
     if stages is not None and stages < 1:
         raise ValueError(f"--stages must be at least 1, got {stages}")
-    seeds, nsd, mazes, success = [], [], None, []
+    seeds, nsd, mazes, success, dir_seeds = [], [], None, [], []
     start, end = [], []
     for rd in run_dirs:
         if not (rd / "results.json").is_file():
@@ -94,6 +97,7 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
             raise ValueError(f"{rd}: mazes {res['mazes']} differ from {mazes}")
         mazes = res["mazes"]
         seeds += list(res["seeds"])
+        dir_seeds.append(list(res["seeds"]))
         m = 100 * np.asarray(res["nsd_matrix_per_seed"], np.float64)  # [S, stages, mazes]
         if stages is not None:
             if m.shape[1] < stages:
@@ -114,13 +118,15 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
     m = np.concatenate(nsd)  # [S, stages, mazes]
     per_seed = [continual_metrics(ms) for ms in m]  # Table 1's own final average and zero-shot row
     zero_shot = np.stack([c["zero_shot"] for c in per_seed])  # [S, mazes], NaN where undefined
+    forgetting = forgetting_percent_per_seed(m / 100)  # [S], Table 1's forgetting column per seed
     # full precision here: the paired statistics are computed from these; only the output is rounded
     return {
-        "run_dirs": [str(p) for p in run_dirs], "seeds": seeds, "mazes": mazes,
+        "run_dirs": [str(p) for p in run_dirs], "dir_seeds": dir_seeds, "seeds": seeds, "mazes": mazes,
         "nsd_per_seed": m.tolist(),
         "final_average": [float(c["average_nsd"]) for c in per_seed],
         "final_success_average": (None if any(x is None for x in success)
                                   else np.concatenate(success).astype(float).tolist()),
+        "final_forgetting": None if forgetting is None else forgetting.astype(float).tolist(),
         "zero_shot": {mz: zero_shot[:, j].tolist() for j, mz in enumerate(mazes)
                       if np.isfinite(zero_shot[:, j]).any()},
         "own_stage": {mazes[j]: m[:, j, j].tolist() for j in range(min(m.shape[1], len(mazes)))},
@@ -130,28 +136,41 @@ def read_row(run_dirs: list[Path], k: int, stages: int | None = None) -> dict:
 
 def select_seeds(row: dict, seeds: list[int]) -> dict:
     """``row`` (a `read_row` result) over ``seeds`` only, in that order: every per-seed read-out is
-    cut to them, so the paired statistics and the means are over these seeds. The training progress
-    is a mean over all the seeds of each run directory (the metrics log holds no per-seed value), so
-    it is left as it is. A seed the row lacks is refused."""
+    cut to them (`nsd_per_seed` [S', stages, mazes]; `final_average`, `final_success_average`,
+    `final_forgetting` and each maze's `zero_shot` and `own_stage` [S']), so the means and the
+    paired statistics are over these seeds. The training progress is a mean over all the seeds of
+    a run directory (the metrics log holds no per-seed value): the directories that hold none of
+    ``seeds`` are dropped, with their progress, and the others keep theirs as it is. An empty or
+    repeated list, or a seed the row lacks, is refused."""
+    if not seeds:
+        raise ValueError("--seeds: no seed given")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds repeat: {seeds} (a seed twice would count its pair twice)")
     missing = [s for s in seeds if s not in row["seeds"]]
     if missing:
         raise ValueError(f"{row['run_dirs']}: no seed(s) {missing} (the row has {row['seeds']})")
     idx = [row["seeds"].index(s) for s in seeds]
+    keep = [j for j, ds in enumerate(row["dir_seeds"]) if any(s in ds for s in seeds)]
 
     def cut(v):
         return None if v is None else [v[i] for i in idx]
 
     return dict(row, seeds=list(seeds), nsd_per_seed=cut(row["nsd_per_seed"]), final_average=cut(row["final_average"]),
                 final_success_average=cut(row["final_success_average"]),
+                final_forgetting=cut(row["final_forgetting"]),
                 zero_shot={m: cut(v) for m, v in row["zero_shot"].items()},
-                own_stage={m: cut(v) for m, v in row["own_stage"].items()})
+                own_stage={m: cut(v) for m, v in row["own_stage"].items()},
+                run_dirs=[row["run_dirs"][j] for j in keep],
+                dir_seeds=[[s for s in row["dir_seeds"][j] if s in seeds] for j in keep],
+                stage_start_progress=[row["stage_start_progress"][j] for j in keep],
+                stage_end_progress=[row["stage_end_progress"][j] for j in keep])
 
 
 def _paired(a: dict, b: dict, pick) -> dict:
     """`pick(row)` gives one value per seed; the difference a - b over the seeds both rows have."""
     common = [s for s in a["seeds"] if s in b["seeds"]]
-    va = dict(zip(a["seeds"], pick(a)))
-    vb = dict(zip(b["seeds"], pick(b)))
+    va = dict(zip(a["seeds"], pick(a), strict=True))  # strict: a read-out not cut with its seeds fails here
+    vb = dict(zip(b["seeds"], pick(b), strict=True))
     d = np.array([va[s] - vb[s] for s in common])
     return {"seeds": common, "per_seed": np.round(d, 3).tolist(),  # rounded for the output; the statistics use d
             "mean": float(d.mean()) if d.size else float("nan"), "ci95": ci95_half_width(d), "p": paired_p(d)}
@@ -182,8 +201,9 @@ def compare(rows: dict, all_pairs: bool = False) -> dict:
     for name, ref_name in pairs:
         r, ref = rows[name], rows[ref_name]
         d = {"final_average": _paired(r, ref, lambda x: x["final_average"])}
-        if r["final_success_average"] is not None and ref["final_success_average"] is not None:
-            d["final_success_average"] = _paired(r, ref, lambda x: x["final_success_average"])
+        for key in ("final_success_average", "final_forgetting"):
+            if r.get(key) is not None and ref.get(key) is not None:
+                d[key] = _paired(r, ref, lambda x, k=key: x[k])
         for j, maze in enumerate(ref["mazes"]):
             d[f"final/{maze}"] = _paired(r, ref, lambda x, j=j: [s[-1][j] for s in x["nsd_per_seed"]])
         for key in ("zero_shot", "own_stage"):
@@ -225,6 +245,17 @@ def format_readout(rows: dict, diffs: dict) -> str:
     return "\n".join(lines)
 
 
+def _seed_list(text: str) -> list[int]:
+    """`--seeds`' parser: "0,1,2" -> [0, 1, 2]."""
+    try:
+        seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, e.g. 0,1,2; got {text!r}") from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"a seed repeats in {text!r}")
+    return seeds
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("rows", nargs="+", help="NAME=RUN_DIR[,RUN_DIR...]; the first row is the reference")
@@ -233,11 +264,11 @@ def main(argv=None):
                     help="read every row over its first N stages (rows cut short against rows that finished)")
     ap.add_argument("--out", type=Path, default=None, help="write the read-out as JSON here")
     ap.add_argument("--all-pairs", action="store_true", help="every row against every earlier row, not only the first")
-    ap.add_argument("--seeds", default=None,
-                    help="comma-separated seeds: read every row over these only (each row must have them all); "
-                         "the training progress stays the mean over each run directory's seeds")
+    ap.add_argument("--seeds", type=_seed_list, default=None,
+                    help="comma-separated seeds, e.g. 0,1,2: read every row over these only (each row must have "
+                         "them all); a run directory's training progress stays the mean over all its seeds")
     a = ap.parse_args(argv)
-    only = None if a.seeds is None else [int(x) for x in a.seeds.split(",")]
+    only = a.seeds
     rows = {}
     for spec in a.rows:
         name, dirs = spec.split("=", 1)

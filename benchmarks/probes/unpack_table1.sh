@@ -38,9 +38,10 @@ print(f"{sys.argv[3]}: {done} of {total} stages evaluated; log: {rc[-1] if rc el
 if done < total:
     print("warning: the run did not finish its curriculum: its 'final' numbers are an earlier stage's")
 elif not rc or not rc[-1].startswith("rc=0 "):
-    # e.g. TT1 reached during the checkpoint save after the last evaluation: results.json is whole
-    print("warning: every stage was evaluated, but the run did not exit with rc 0: its results are whole; "
-          "what comes after the last evaluation (the final checkpoint, table1.md) may be missing")
+    # e.g. gpu_table1.sh's TT1 timeout reached in the checkpoint save after the last evaluation
+    print("warning: every stage was evaluated, but the run did not exit with rc 0: results.json holds every "
+          "stage (check that results.md and .csv, written after it, do too); the final checkpoint, not "
+          "committed, may be missing")
 PY
 )
 mkdir -p "$tmp/out" "$dest"

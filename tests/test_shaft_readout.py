@@ -124,7 +124,7 @@ def test_forgetting_per_seed_is_table1s_and_is_paired(rows):
     assert compare(rows)["new - ref"]["final_forgetting"]["per_seed"] == pytest.approx([1.0, 2.0])
 
 
-def test_select_seeds_cuts_every_per_seed_read_out_and_the_pairing_follows(rows, tmp_path):
+def test_select_seeds_cuts_every_per_seed_read_out_and_the_pairing_follows(rows, tmp_path, capsys):
     one = {name: select_seeds(r, [101]) for name, r in rows.items()}
     assert one["new"]["seeds"] == [101] and one["ref"]["seeds"] == [101]
     # seed 101 of "new" has offset 0.14: final maze2 0.64, in %
@@ -159,6 +159,8 @@ def test_select_seeds_cuts_every_per_seed_read_out_and_the_pairing_follows(rows,
     for bad in ("", "0,1,", "0,x", "100,100"):
         with pytest.raises(SystemExit):
             main([f"new={c}", "--seeds", bad])
+    assert main([f"new={c}", "--seeds", "7"]) == 2  # a seed no row has: an error line, not a traceback
+    assert "no seed(s) [7]" in capsys.readouterr().err
 
 
 def test_a_per_seed_read_out_of_another_length_fails_the_pairing(rows):

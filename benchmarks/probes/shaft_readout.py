@@ -270,12 +270,16 @@ def main(argv=None):
     a = ap.parse_args(argv)
     only = a.seeds
     rows = {}
-    for spec in a.rows:
-        name, dirs = spec.split("=", 1)
-        rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations, a.stages)
-        if only is not None:
-            rows[name] = select_seeds(rows[name], only)
-    diffs = compare(rows, a.all_pairs)
+    try:
+        for spec in a.rows:
+            name, dirs = spec.split("=", 1)
+            rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations, a.stages)
+            if only is not None:
+                rows[name] = select_seeds(rows[name], only)
+        diffs = compare(rows, a.all_pairs)
+    except (ValueError, FileNotFoundError) as e:  # a missing seed or run, rows that cannot be paired
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(format_readout(rows, diffs))
     if a.out:
         a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "seeds": only, "rows": rounded(rows), "differences": diffs},
@@ -283,4 +287,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -27,7 +27,29 @@ __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_r
            "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
            "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "fmt_interval", "nsd_matrix_markdown",
            "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic", "ENVIRONMENT_FILE",
-           "append_environment"]
+           "append_environment", "model_dir_name", "table1_rows"]
+
+
+def model_dir_name(algo: str) -> str:
+    """A model's directory in a Table 1 directory: its name with '+' as '_' (`de+sc` -> `de_sc`)."""
+    return algo.replace("+", "_")
+
+
+def table1_rows(directory: Path, algos: Sequence[str], needs: str = "results.json") -> dict[str, Path]:
+    """The rows of a Table 1 directory, ``{row: subdirectory}``: each model of ``algos`` whose own
+    directory (`model_dir_name`) holds ``needs``, in ``algos``' order, named by the model; then
+    every other subdirectory that holds it, sorted, named by the directory (a run unpacked under its
+    own row name, e.g. `de_sc_divrew/`, a `de+sc` run with another setting). The writer
+    (`table1 --collect`) and the reader (`analysis.rundir.load_table1`) name rows by this alone."""
+    directory = Path(directory)
+    # a directory named like a model but not its directory (`de+sc/`) is no row: its name would be the model's
+    taken = {model_dir_name(a) for a in algos} | set(algos)
+    rows = {a: directory / model_dir_name(a) for a in algos if (directory / model_dir_name(a) / needs).is_file()}
+    if directory.is_dir():
+        for sub in sorted(p for p in directory.iterdir() if p.is_dir()):
+            if sub.name not in taken and (sub / needs).is_file():
+                rows[sub.name] = sub
+    return rows
 
 
 def write_text_atomic(path: Path, text: str) -> None:

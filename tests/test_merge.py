@@ -262,6 +262,50 @@ def test_table1_names_the_settings_its_models_differ_in(tmp_path):
     assert "Settings not compared for sc (no config.json)." in (out / "table1.md").read_text()
 
 
+def test_table1_collect_tables_a_run_unpacked_under_its_own_row_name(tmp_path):
+    """A `de+sc` run with another setting, unpacked as `de_sc_divrew/` beside `de_sc/`: its own row,
+    labelled with its model, paired with the baseline, its setting named; and the report reads
+    `de_sc/` as de+sc's directory, not whichever directory of a de+sc run sorts last."""
+    from cdan_jax import runfiles
+
+    out = tmp_path / "t1"
+    fake_run(out / "baseline", [0, 1], algo="baseline")
+    fake_run(out / "de_sc", [0, 1], algo="de+sc")
+    fake_run(out / "de_sc_divrew", [0, 1], algo="de+sc", diversity_reward=0.3)
+    (out / "notes").mkdir()  # no results.json: no row
+    fake_run(out / "de+sc", [0, 1], algo="de+sc")  # named like the model, not its directory: no row
+    rows = runfiles.table1_rows(out, table1.ALGOS)
+    assert rows == {"baseline": out / "baseline", "de+sc": out / "de_sc", "de_sc_divrew": out / "de_sc_divrew"}
+    assert runfiles.table1_rows(out, table1.ALGOS, needs="config.json") == rows
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    md = (out / "table1.md").read_text()
+    labels = [r.split(" | ")[0] for r in md.splitlines() if "ours" in r and r.startswith("| ")]
+    assert labels == ["| baseline (ours)", "| de+sc (ours)", "| de_sc_divrew (de+sc, ours)"]
+    assert "| de_sc_divrew (paper)" not in md and "NSD[stage, maze] of de_sc_divrew" in md
+    t = json.loads((out / "table1.json").read_text())
+    assert list(t["models"]) == ["baseline", "de+sc", "de_sc_divrew"]
+    assert t["models"]["de_sc_divrew"]["algo"] == "de+sc" and t["models"]["de+sc"]["algo"] == "de+sc"
+    assert list(t["paired_vs_baseline"]) == ["de+sc", "de_sc_divrew"]
+    assert list(t["paired_other_pairs"]) == ["de_sc_divrew - de+sc"]
+    assert t["settings_differ"]["diversity_reward"] == {"baseline": 0.0, "de+sc": 0.0, "de_sc_divrew": 0.3}
+    res = json.loads((out / "de_sc_divrew" / "results.json").read_text())
+    assert t["models"]["de_sc_divrew"]["nsd_percent_per_seed"] == res["average_nsd_percent_per_seed"]
+    # the report: one row per directory, each from its own directory
+    t1 = rundir.load_table1(out)
+    assert list(t1.models) == ["baseline", "de+sc", "de_sc_divrew"]
+    assert t1.models["de+sc"]["subdir"] == out / "de_sc" and t1.models["de_sc_divrew"]["subdir"] == out / "de_sc_divrew"
+    (out / "table1.json").unlink()  # from the results.json files alone, the same rows
+    t1 = rundir.load_table1(out)
+    assert list(t1.models) == ["baseline", "de+sc", "de_sc_divrew"]
+    assert t1.models["de_sc_divrew"]["nsd_percent"] == res["average_nsd_percent"]
+    # a model's own directory still must hold that model's run
+    import shutil
+
+    shutil.rmtree(out / "baseline")
+    fake_run(out / "baseline", [0, 1], algo="sc")
+    assert table1.main(["--collect", "--out", str(out)]) == 2
+
+
 def _gpu_call_files(src: Path, run: Path, algo: str, rc: str) -> None:
     """What one `gpu_table1.sh` call leaves in the device tool's files_at: t1_<algo>.tgz (t1/<algo>/...),
     its log and device.txt."""

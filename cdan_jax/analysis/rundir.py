@@ -234,13 +234,9 @@ def load_table1(directory) -> Table1Data:
     if not d.is_dir():
         raise ReportError(f"Table 1 directory {d} does not exist")
     notes: list[str] = []
-    subdirs: dict[str, Path] = {}
-    for sub in sorted(p for p in d.iterdir() if p.is_dir()):
-        if (sub / "config.json").is_file():
-            try:
-                subdirs[str(json.loads((sub / "config.json").read_text()).get("algo", sub.name))] = sub
-            except json.JSONDecodeError:
-                notes.append(f"{sub}/config.json is not valid JSON")
+    # rows as table1 --collect names them: a model's own directory by the model, any other by its name
+    # (keyed by config.json's algo instead, a `de_sc_divrew/` beside `de_sc/` would stand for de+sc)
+    subdirs: dict[str, Path] = runfiles.table1_rows(d, ALGO_ORDER, needs="config.json")
     models: dict[str, dict] = {}
     names: list[str] = []
     paper_rows: dict[str, dict] = {}

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from cdan_jax import runfiles
+from cdan_jax.runfiles import model_dir_name
 from cdan_jax.config import (ALGOS, PRESETS, RESUME_MAY_CHANGE, ConfigError, TrainConfig, apply_preset, flag_fields,
                              parse_override)
 from cdan_jax.paper import TABLE1, TABLE1_MAZES, UNIT_M, table1_json
@@ -122,13 +123,14 @@ def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> li
 
 
 def model_problem(out: Path, algo: str, res: dict, ref: tuple[str, dict] | None) -> str | None:
-    """Why one model's results.json under ``out`` cannot share a table with the ``ref`` model
-    (name, results; None for the first): its directory holds another model's run, or it was
-    evaluated on other mazes (its row and its pairing would mix them). None: it can."""
-    if res.get("algo", algo) != algo:
-        return f"{out / algo.replace('+', '_')} holds a {res['algo']} run, not {algo}"
+    """Why one row's results.json under ``out`` cannot share a table with the ``ref`` row (name,
+    results; None for the first): a model's own directory holds another model's run, or it was
+    evaluated on other mazes (its row and its pairing would mix them). None: it can. A row named
+    by its directory (`runfiles.table1_rows`) may hold any model; its label names which."""
+    if algo in ALGOS and res.get("algo", algo) != algo:
+        return f"{out / model_dir_name(algo)} holds a {res['algo']} run, not {algo}"
     if "mazes" not in res:
-        return f"{out / algo.replace('+', '_') / 'results.json'} names no mazes"
+        return f"{out / model_dir_name(algo) / 'results.json'} names no mazes"
     if ref is not None and res["mazes"] != ref[1]["mazes"]:
         return f"{algo} was evaluated on {res['mazes']}, {ref[0]} on {ref[1]['mazes']}"
     return None
@@ -146,13 +148,15 @@ def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
     return None
 
 
-def read_results(out: Path, algos=ALGOS) -> tuple[dict[str, dict], list[str]]:
-    """Each model's results.json under ``out`` (``out/<algo>/``, '+' as '_'), in ALGOS' order, and a
-    line for each that exists but cannot be read (a file cut or edited by hand)."""
+def read_results(out: Path, algos=ALGOS, other_rows: bool = False) -> tuple[dict[str, dict], list[str]]:
+    """Each model's results.json under ``out`` (``out/<algo>/``, '+' as '_'), in ALGOS' order, then
+    with ``other_rows`` every other subdirectory's that has one, named by the directory
+    (`runfiles.table1_rows`), and a line for each that exists but cannot be read (a file cut or
+    edited by hand)."""
     found, unreadable = {}, []
-    for a in ALGOS:
-        f = out / a.replace("+", "_") / "results.json"
-        if a in algos and f.is_file():
+    for a, sub in runfiles.table1_rows(out, ALGOS).items():
+        f = sub / "results.json"
+        if a in algos or (other_rows and a not in ALGOS):
             try:
                 res = json.loads(f.read_text())
                 if not isinstance(res, dict):
@@ -199,7 +203,7 @@ def setting_differences(out: Path, algos) -> tuple[dict[str, dict[str, object]],
         return {}, []
     cfgs, unchecked = {}, []
     for a in algos:
-        f = out / a.replace("+", "_") / "config.json"
+        f = out / model_dir_name(a) / "config.json"
         if not f.is_file():
             unchecked.append(f"{a} (no config.json)")
             continue
@@ -217,9 +221,11 @@ def setting_differences(out: Path, algos) -> tuple[dict[str, dict[str, object]],
 
 def _row_label(algo: str, res: dict) -> str:
     """``de (ours)``, or ``de (ours; 3 of 7 stages)`` for a run that stopped before its last stage
-    (its "final" numbers are that stage's). The count is `stages_done`'s, the one the pairing uses."""
+    (its "final" numbers are that stage's). The count is `stages_done`'s, the one the pairing uses.
+    A row named by its directory says which model it ran: ``de_sc_divrew (de+sc, ours)``."""
     done, total = stages_done(res), len(res["mazes"])
-    return f"{algo} (ours; {done} of {total} stages)" if done < total else f"{algo} (ours)"
+    ours = "ours" if algo in ALGOS else f"{res.get('algo', '?')}, ours"
+    return f"{algo} ({ours}; {done} of {total} stages)" if done < total else f"{algo} ({ours})"
 
 
 def write_table(out: Path, results: dict[str, dict]) -> dict:
@@ -263,7 +269,7 @@ def write_table(out: Path, results: dict[str, dict]) -> dict:
         lines.append(runfiles.sd_row_markdown(_row_label(algo, res), sds, f"{res['average_nsd_percent']:.2f} {spread}",
                                             runfiles.fmt(samp, 2), runfiles.fmt_interval(succ, sci, 1),
                                             runfiles.fmt_interval(fg, fci, 2), f"{res['mean_return']:.2f}"))
-        table[algo] = {"sd_units": sds, "nsd_percent": res["average_nsd_percent"],
+        table[algo] = {"algo": res.get("algo", algo), "sd_units": sds, "nsd_percent": res["average_nsd_percent"],
                        "nsd_percent_per_seed": res["average_nsd_percent_per_seed"],
                        "nsd_percent_std": res["average_nsd_percent_std"], "nsd_percent_ci95": ci,
                        "nsd_sampled_percent": samp, "success_percent": succ, "success_percent_ci95": sci,
@@ -347,7 +353,8 @@ def main(argv=None) -> int:
                    help="output directory (one subdirectory per model; default: runs/table1)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--collect", action="store_true",
-                   help="only rebuild table1.md/json from the models' results.json already in --out")
+                   help="only rebuild table1.md/json from the results.json already in --out: each model's "
+                        "directory, then any other subdirectory with one, as a row named by it")
     p.add_argument("--merge-seeds", nargs="+", default=None, metavar="RUN_DIR",
                    help="join finished runs of one model that differ only in their seeds into "
                         "OUT/<algo>/ (cdan_jax.run.merge), then rebuild the table as --collect does")
@@ -357,19 +364,19 @@ def main(argv=None) -> int:
 
         try:
             algo = json.loads((Path(args.merge_seeds[0]) / "config.json").read_text())["algo"]
-            merge_seed_runs(args.merge_seeds, Path(args.out) / algo.replace("+", "_"))
+            merge_seed_runs(args.merge_seeds, Path(args.out) / model_dir_name(algo))
         except (ValueError, OSError, KeyError) as e:  # ConfigError, ReportError, JSONDecodeError are ValueErrors
             print(f"error: --merge-seeds: {e}", file=sys.stderr)
             return 2
         args.collect = True
     if args.collect:
         out = Path(args.out)
-        found, unreadable = read_results(out)
+        found, unreadable = read_results(out, other_rows=True)
         if unreadable:
             print(f"error: --collect: {unreadable[0]}", file=sys.stderr)
             return 2
         if not found:
-            print(f"error: no <algo>/results.json under {out}", file=sys.stderr)
+            print(f"error: no <algo>/results.json (or other row's) under {out}", file=sys.stderr)
             return 2
         problem = collect_problem(out, found)
         if problem:
@@ -389,7 +396,7 @@ def main(argv=None) -> int:
         flags = {k: v for k, v in dict(stage_steps=args.stage_steps, num_envs=args.num_envs,
                                        eval_episodes=args.eval_episodes).items() if v is not None}
         cfgs = {a: resolve(args.preset, **{**extra, **flags, "algo": a, "seeds": seeds,
-                                           "run_dir": str(out / a.replace("+", "_"))}) for a in algos}
+                                           "run_dir": str(out / model_dir_name(a))}) for a in algos}
         for a in algos:
             check_run_dir(Path(cfgs[a].run_dir), overwrite=args.overwrite)
     except (ConfigError, ValueError) as e:

@@ -27,7 +27,7 @@ __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_r
            "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
            "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "fmt_interval", "nsd_matrix_markdown",
            "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic", "ENVIRONMENT_FILE",
-           "append_environment", "model_dir_name", "table1_rows"]
+           "append_environment", "model_dir_name", "table1_rows", "table1_misnamed"]
 
 
 def model_dir_name(algo: str) -> str:
@@ -42,7 +42,8 @@ def table1_rows(directory: Path, algos: Sequence[str], needs: str = "results.jso
     own row name, e.g. `de_sc_divrew/`, a `de+sc` run with another setting). The writer
     (`table1 --collect`) and the reader (`analysis.rundir.load_table1`) name rows by this alone."""
     directory = Path(directory)
-    # a directory named like a model but not its directory (`de+sc/`) is no row: its name would be the model's
+    # a directory named like a model but not its directory (`de+sc/`) is no row: its name would be the
+    # model's (`table1_misnamed` lists them, for the readers to say so)
     taken = {model_dir_name(a) for a in algos} | set(algos)
     rows = {a: directory / model_dir_name(a) for a in algos if (directory / model_dir_name(a) / needs).is_file()}
     if directory.is_dir():
@@ -50,6 +51,13 @@ def table1_rows(directory: Path, algos: Sequence[str], needs: str = "results.jso
             if sub.name not in taken and (sub / needs).is_file():
                 rows[sub.name] = sub
     return rows
+
+
+def table1_misnamed(directory: Path, algos: Sequence[str], needs: str = "results.json") -> list[Path]:
+    """The subdirectories that `table1_rows` leaves out although they hold ``needs``: named like a
+    model but not its directory (`de+sc/`, where the model's is `de_sc/`)."""
+    directory = Path(directory)
+    return [directory / a for a in algos if model_dir_name(a) != a and (directory / a / needs).is_file()]
 
 
 def write_text_atomic(path: Path, text: str) -> None:

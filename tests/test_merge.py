@@ -262,7 +262,7 @@ def test_table1_names_the_settings_its_models_differ_in(tmp_path):
     assert "Settings not compared for sc (no config.json)." in (out / "table1.md").read_text()
 
 
-def test_table1_collect_tables_a_run_unpacked_under_its_own_row_name(tmp_path):
+def test_table1_collect_tables_a_run_unpacked_under_its_own_row_name(tmp_path, capsys):
     """A `de+sc` run with another setting, unpacked as `de_sc_divrew/` beside `de_sc/`: its own row,
     labelled with its model, paired with the baseline, its setting named; and the report reads
     `de_sc/` as de+sc's directory, not whichever directory of a de+sc run sorts last."""
@@ -290,8 +290,45 @@ def test_table1_collect_tables_a_run_unpacked_under_its_own_row_name(tmp_path):
     assert t["settings_differ"]["diversity_reward"] == {"baseline": 0.0, "de+sc": 0.0, "de_sc_divrew": 0.3}
     res = json.loads((out / "de_sc_divrew" / "results.json").read_text())
     assert t["models"]["de_sc_divrew"]["nsd_percent_per_seed"] == res["average_nsd_percent_per_seed"]
+    # the rows' own numbers: de_sc_divrew 5 points above its model's, paired with it on both seeds
+    res["average_nsd_percent_per_seed"] = [v + 5.0 for v in res["average_nsd_percent_per_seed"]]
+    res["average_nsd_percent"] += 5.0
+    (out / "de_sc_divrew" / "results.json").write_text(json.dumps(res))
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    t = json.loads((out / "table1.json").read_text())
+    assert t["paired_other_pairs"]["de_sc_divrew - de+sc"]["difference_per_seed"] == pytest.approx([5.0, 5.0])
+    assert t["models"]["de_sc_divrew"]["nsd_percent"] == pytest.approx(res["average_nsd_percent"])
+    # a row whose name holds a '+' reads its own config.json, not that of the name with '_'
+    fake_run(out / "de+sc_x", [0, 1], algo="de+sc", diversity_reward=0.7)
+    fake_run(out / "de_sc_x", [0, 1], algo="de+sc", diversity_reward=0.2)
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    differ = json.loads((out / "table1.json").read_text())["settings_differ"]["diversity_reward"]
+    assert differ["de+sc_x"] == 0.7 and differ["de_sc_x"] == 0.2
+    import shutil
+
+    for x in ("de+sc_x", "de_sc_x"):
+        shutil.rmtree(out / x)
+    # a row that cannot share the table (other mazes; a cut results.json) is left out and said, the
+    # table still written; the misnamed de+sc/ is said too
+    fake_run(out / "other_mazes", [0, 1], algo="de", stages=1)
+    bad = json.loads((out / "other_mazes" / "results.json").read_text())
+    bad["mazes"] = ["line", "maze2"]
+    (out / "other_mazes" / "results.json").write_text(json.dumps(bad))
+    fake_run(out / "cut", [0, 1], algo="sc")
+    (out / "cut" / "results.json").write_text('{"mazes": [')
+    capsys.readouterr()
+    assert table1.main(["--collect", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "left out the row other_mazes: other_mazes was evaluated on ['line', 'maze2']" in said
+    assert f"left out the row {out / 'cut' / 'results.json'} (" in said
+    assert f"left out {out / 'de+sc'}: named like the model, not its directory (de_sc/)" in said
+    assert list(json.loads((out / "table1.json").read_text())["models"]) == ["baseline", "de+sc", "de_sc_divrew"]
+    for x in ("other_mazes", "cut"):
+        shutil.rmtree(out / x)
     # the report: one row per directory, each from its own directory
     t1 = rundir.load_table1(out)
+    assert t1.models["de_sc_divrew"]["algo"] == "de+sc"
+    assert any("de+sc is named like the model" in n for n in t1.notes)
     assert list(t1.models) == ["baseline", "de+sc", "de_sc_divrew"]
     assert t1.models["de+sc"]["subdir"] == out / "de_sc" and t1.models["de_sc_divrew"]["subdir"] == out / "de_sc_divrew"
     (out / "table1.json").unlink()  # from the results.json files alone, the same rows
@@ -299,8 +336,6 @@ def test_table1_collect_tables_a_run_unpacked_under_its_own_row_name(tmp_path):
     assert list(t1.models) == ["baseline", "de+sc", "de_sc_divrew"]
     assert t1.models["de_sc_divrew"]["nsd_percent"] == res["average_nsd_percent"]
     # a model's own directory still must hold that model's run
-    import shutil
-
     shutil.rmtree(out / "baseline")
     fake_run(out / "baseline", [0, 1], algo="sc")
     assert table1.main(["--collect", "--out", str(out)]) == 2

@@ -460,7 +460,8 @@ def plot_table1(t1: Table1Data, out: Path) -> Path:
     tops += [float(t1.paper[a]["nsd_percent"]) for a in algos if a in t1.paper]
     ax0.set_ylim(min(0.0, min(tops)), max(tops) * 1.3 + 1)
     ax0.set_xticks(xs)
-    ax0.set_xticklabels(algos)
+    # more than the four models (rows named by their directories): slanted, or the names overlap
+    ax0.set_xticklabels(algos, rotation=30 if len(algos) > 4 else 0, ha="right" if len(algos) > 4 else "center")
     ax0.set_ylabel("% NSD (final, mean over mazes)")
     ax0.set_title("average NSD per model", fontsize=10)
     ax0.grid(axis="y", alpha=0.3)

@@ -18,13 +18,14 @@ from typing import Sequence
 import numpy as np
 
 from cdan_jax import paper, runfiles
+from cdan_jax.config import ALGOS
 from cdan_jax.env import mazes as mazes_lib
 
 __all__ = ["ReportError", "RunData", "load_run", "Table1Data", "load_table1", "looks_like_table1",
            "stage_files", "CELL_SIZE", "ALGO_ORDER"]
 
 CELL_SIZE = 4.0  # metres per maze cell: EnvConfig's default, for a config.json without env.cell_size
-ALGO_ORDER = ("baseline", "de", "sc", "de+sc")
+ALGO_ORDER = ALGOS  # Table 1's order, config's one list of the models
 EVAL_KEYS = ("nsd", "success_rate", "trajectories", "final_xy")
 
 
@@ -209,8 +210,8 @@ class Table1Data:
 
     directory: Path
     maze_names: list[str]
-    models: dict[str, dict]  # algo -> {sd_units, nsd_percent, nsd_percent_per_seed, nsd_percent_std, reward,
-    #                                   sd_units_per_seed ([S, n] or None), subdir (Path or None)}
+    models: dict[str, dict]  # row (a model, or a directory's name: runfiles.table1_rows) -> {algo, sd_units,
+    #   nsd_percent, nsd_percent_per_seed, nsd_percent_std, reward, sd_units_per_seed ([S, n] or None), subdir}
     paper: dict[str, dict]  # algo -> {sd_units, nsd_percent, reward}: the paper's rows ({} for other mazes)
     table_md: str | None
     notes: list[str]
@@ -237,6 +238,8 @@ def load_table1(directory) -> Table1Data:
     # rows as table1 --collect names them: a model's own directory by the model, any other by its name
     # (keyed by config.json's algo instead, a `de_sc_divrew/` beside `de_sc/` would stand for de+sc)
     subdirs: dict[str, Path] = runfiles.table1_rows(d, ALGO_ORDER, needs="config.json")
+    notes += [f"{p} is named like the model, not its directory ({runfiles.model_dir_name(p.name)}/): no row"
+              for p in runfiles.table1_misnamed(d, ALGO_ORDER, needs="config.json")]
     models: dict[str, dict] = {}
     names: list[str] = []
     paper_rows: dict[str, dict] = {}
@@ -247,6 +250,7 @@ def load_table1(directory) -> Table1Data:
         for algo, m in (payload.get("models") or {}).items():
             models[algo] = {k: m.get(k) for k in ("sd_units", "nsd_percent", "nsd_percent_per_seed",
                                                    "nsd_percent_std", "reward")}
+            models[algo]["algo"] = m.get("algo", algo)
     else:
         notes.append("no table1.json: numbers gathered from each model's results.json")
         for algo, sub in subdirs.items():
@@ -255,7 +259,7 @@ def load_table1(directory) -> Table1Data:
                 continue
             r = _read_json(sub / "results.json")
             names = names or list(r["mazes"])
-            models[algo] = {"sd_units": [r["final"][n]["sd_units"] for n in r["mazes"]],
+            models[algo] = {"algo": r.get("algo", algo), "sd_units": [r["final"][n]["sd_units"] for n in r["mazes"]],
                             "nsd_percent": r["average_nsd_percent"],
                             "nsd_percent_per_seed": r.get("average_nsd_percent_per_seed"),
                             "nsd_percent_std": r.get("average_nsd_percent_std"), "reward": r.get("mean_return")}

@@ -122,15 +122,20 @@ def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> li
     return lines
 
 
+def row_dir(out: Path, name: str) -> Path:
+    """A table row's directory: a model's own (`de+sc` -> `OUT/de_sc/`), or the one it is named by."""
+    return out / (model_dir_name(name) if name in ALGOS else name)
+
+
 def model_problem(out: Path, algo: str, res: dict, ref: tuple[str, dict] | None) -> str | None:
     """Why one row's results.json under ``out`` cannot share a table with the ``ref`` row (name,
     results; None for the first): a model's own directory holds another model's run, or it was
     evaluated on other mazes (its row and its pairing would mix them). None: it can. A row named
     by its directory (`runfiles.table1_rows`) may hold any model; its label names which."""
     if algo in ALGOS and res.get("algo", algo) != algo:
-        return f"{out / model_dir_name(algo)} holds a {res['algo']} run, not {algo}"
+        return f"{row_dir(out, algo)} holds a {res['algo']} run, not {algo}"
     if "mazes" not in res:
-        return f"{out / model_dir_name(algo) / 'results.json'} names no mazes"
+        return f"{row_dir(out, algo) / 'results.json'} names no mazes"
     if ref is not None and res["mazes"] != ref[1]["mazes"]:
         return f"{algo} was evaluated on {res['mazes']}, {ref[0]} on {ref[1]['mazes']}"
     return None
@@ -146,6 +151,33 @@ def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
             return problem
         ref = ref or (algo, res)
     return None
+
+
+def drop_other_rows(out: Path, results: dict[str, dict], unreadable: list[str]) -> tuple[dict[str, dict], list[str], list[str]]:
+    """For ``--collect``: the rows named by their directories (not a model's own) that cannot share
+    the table are left out, each with a line saying why, rather than stopping the table (a stray or
+    half-copied run beside the models). Returns the rows kept, the unreadable lines of model
+    directories only (those still stop it), and the lines about what was left out."""
+    def of_a_model(line: str) -> bool:  # read_results' "cannot read OUT/<dir>/results.json (why)"
+        return any(line.startswith(f"cannot read {out / model_dir_name(a) / 'results.json'} ") for a in ALGOS)
+
+    stop = [line for line in unreadable if of_a_model(line)]
+    said = [f"left out the row {line.removeprefix('cannot read ')}" for line in unreadable if not of_a_model(line)]
+    said += [f"left out {p}: named like the model, not its directory ({model_dir_name(p.name)}/), so it is no row"
+             for p in runfiles.table1_misnamed(out, ALGOS)]
+    models = {a: r for a, r in results.items() if a in ALGOS}
+    ref = next(iter(models.items()), None)
+    kept = dict(models)
+    for name, res in results.items():
+        if name in ALGOS:
+            continue
+        problem = model_problem(out, name, res, ref)
+        if problem:
+            said.append(f"left out the row {name}: {problem}")
+        else:
+            kept[name] = res
+            ref = ref or (name, res)
+    return {a: kept[a] for a in results if a in kept}, stop, said
 
 
 def read_results(out: Path, algos=ALGOS, other_rows: bool = False) -> tuple[dict[str, dict], list[str]]:
@@ -203,7 +235,7 @@ def setting_differences(out: Path, algos) -> tuple[dict[str, dict[str, object]],
         return {}, []
     cfgs, unchecked = {}, []
     for a in algos:
-        f = out / model_dir_name(a) / "config.json"
+        f = row_dir(out, a) / "config.json"
         if not f.is_file():
             unchecked.append(f"{a} (no config.json)")
             continue
@@ -372,6 +404,9 @@ def main(argv=None) -> int:
     if args.collect:
         out = Path(args.out)
         found, unreadable = read_results(out, other_rows=True)
+        found, unreadable, left_out = drop_other_rows(out, found, unreadable)
+        for line in left_out:
+            print(line)
         if unreadable:
             print(f"error: --collect: {unreadable[0]}", file=sys.stderr)
             return 2
@@ -413,7 +448,9 @@ def main(argv=None) -> int:
             return 130
         table, said = table_with_earlier_models(out, results, this_call=algos)
         write_table(out, table)
-    for line in said:  # the models an earlier call left here: tabled beside this call's (as --collect does), or why not
+    # the models an earlier call left here: tabled beside this call's, or why not. Rows named by their
+    # directories are --collect's alone: a training call tables the models' own directories only
+    for line in said:
         print(line)
     print_table(out)
     return 0

@@ -52,7 +52,7 @@ class _OneLineErrors(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _OneLineErrors(description=__doc__, epilog=_presets_epilog(),
+    p = _OneLineErrors(allow_abbrev=False, description=__doc__, epilog=_presets_epilog(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help=f"one of {', '.join(PRESETS)}; what each changes is listed below "

@@ -23,7 +23,7 @@ def cpu_probe_args(doc: str, argv=None, num_envs: int = 64, add=None):
     and what ``add`` (a function of the ArgumentParser) adds."""
     import argparse
 
-    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=doc.splitlines()[0])
     ap.add_argument("--num-envs", type=int, default=num_envs)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None)

@@ -70,7 +70,7 @@ def run_one(fusion: bool, a) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="smoke", help="train.py preset of the measured trainer")
     p.add_argument("--algo", default="baseline", help="baseline | de | sc | de+sc")
     p.add_argument("--chunks", type=int, default=4, help="timed chunks of the training step per run")

@@ -146,7 +146,7 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int, mode: str):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", default="16384")
     p.add_argument("--variants", default=DEFAULT_VARIANTS, help="CONFIG:MODE list (see above)")
     p.add_argument("--steps", type=int, default=50)

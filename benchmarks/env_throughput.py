@@ -72,7 +72,7 @@ def make_rollout(env: ContinualAntMaze, num_envs: int, steps: int):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", default="1024,4096,16384,32768", help="comma-separated env counts")
     p.add_argument("--designs", default="none,nearest,union", help="wall layouts; 'none' is the baseline")
     p.add_argument("--union-sizes", default="", help="env counts for 'union' (default: --sizes)")

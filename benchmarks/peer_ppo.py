@@ -64,7 +64,7 @@ STAGE_WEIGHTS = ([1.0, 0.0], [0.5, 0.5])
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, default=4096)
     p.add_argument("--stage-steps", type=int, default=19_660_800,
                    help="env steps per stage (default: 48 iterations of 4096 x 100 = 60 brax batches)")

@@ -25,7 +25,7 @@ from cdan_jax.config import apply_preset
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs-per-device", type=int, default=4096)
     p.add_argument("--counts", default="1,2,4,8")
     p.add_argument("--algo", default="de+sc")

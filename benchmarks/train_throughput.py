@@ -121,7 +121,7 @@ def run_brax_ppo(num_envs: int, num_timesteps: int) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", default="4096,16384")
     p.add_argument("--algos", default="baseline,de+sc")
     p.add_argument("--preset", default="gpu")

@@ -133,6 +133,22 @@ def test_flat_flags_and_set_reach_the_env(capsys, tmp_path, monkeypatch):
     assert apply_preset("smoke").replace(**dict([parse_override("episode_length=7")])).env.episode_length == 7
 
 
+def test_a_shortened_flag_is_refused_not_read_as_the_flag_it_begins(capsys, tmp_path, monkeypatch):
+    # argparse's default takes `--foo 1` for `--foot-slots 1` (the setting that lets feet into walls)
+    monkeypatch.chdir(tmp_path)
+    for flag in ("--foo", "--num-env"):
+        assert train_cli.main(["--preset", "smoke", flag, "1", "--print-config"]) == 2
+        assert f"unrecognized arguments: {flag} 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # --algos shortened
+        table1.main(["--preset", "smoke", "--algo", "de", "--out", str(tmp_path / "t")])
+    assert e.value.code == 2 and "unrecognized arguments: --algo de" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()
+    assert table1.main(["--preset", "smoke", "--algos", "dsc", "--out", str(tmp_path / "t")]) == 2
+    assert capsys.readouterr().err.startswith("error: --algos takes a comma-separated subset of baseline, de, sc, de+sc;")
+    assert train_cli.main(["--preset", "smoke", "--foot-slots", "1", "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["env"]["foot_slots"] == 1
+
+
 def test_one_healthy_reward_default_for_trainer_and_env():
     assert TrainConfig().env == EnvConfig() and EnvConfig().healthy_reward == 1.0
 

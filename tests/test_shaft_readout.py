@@ -161,6 +161,11 @@ def test_select_seeds_cuts_every_per_seed_read_out_and_the_pairing_follows(rows,
             main([f"new={c}", "--seeds", bad])
     assert main([f"new={c}", "--seeds", "7"]) == 2  # a seed no row has: an error line, not a traceback
     assert "no seed(s) [7]" in capsys.readouterr().err
+    assert main([str(c)]) == 2 and "a row is NAME=RUN_DIR" in capsys.readouterr().err
+    # one seed: the difference, and no interval or test (not "± nan, p nan")
+    assert main([f"new={c}", f"also={c}", "--seeds", "101"]) is None
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("  final_average:"))
+    assert line == "  final_average: +0.00 (1 seed: no interval, no test) (per seed [0.0])"
 
 
 def test_a_per_seed_read_out_of_another_length_fails_the_pairing(rows):

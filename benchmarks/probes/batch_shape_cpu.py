@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def parse_args(argv=None):
     paper_cpu = apply_preset("paper-cpu")
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--num-envs", type=int, default=paper_cpu.num_envs, help="B, the envs compared")
     ap.add_argument("--extra", type=int, default=paper_cpu.replay_batch, help="R, envs appended after them")
     ap.add_argument("--steps", type=int, default=paper_cpu.unroll_length, help="steps (one paper-cpu unroll)")

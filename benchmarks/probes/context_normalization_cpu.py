@@ -102,7 +102,7 @@ def policy_rows(iterations: int, seed: int) -> list:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     p.add_argument("--iterations", type=int, default=4, help="part 2: training iterations on line")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="context_normalization_cpu.json")

@@ -82,7 +82,7 @@ def run_one(row: str, value: str, seeds: str, limit: float, algo: str = "baselin
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--value", default="256,256,256,256",
                    help="--value-hidden-sizes of the run ('preset': the preset's)")
     p.add_argument("--seeds", default="100,101", help="vmapped seeds")

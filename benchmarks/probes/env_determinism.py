@@ -66,7 +66,7 @@ def compare(a, b) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", type=int, default=4096)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)

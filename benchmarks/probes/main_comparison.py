@@ -245,7 +245,7 @@ def format_markdown(result: dict) -> str:
 
 
 def main(argv=None, sets=SEED_SETS, root: Path = RESULTS) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=RESULTS / "cdan_probes" / "main_comparison",
                     help="OUT.md and OUT.json are written")
     a = ap.parse_args(argv)

@@ -62,7 +62,7 @@ def simulate(eviction: str, capacity: int, per_iter: int, iters_per_stage: int, 
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--stages", type=int, default=3)
     ap.add_argument("--out", type=pathlib.Path, default=None)
     a = ap.parse_args(argv)

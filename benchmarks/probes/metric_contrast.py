@@ -88,7 +88,7 @@ def _units(spec: str) -> tuple[str, list[list[Path]]]:
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("rows", nargs=2, help="NAME=UNIT,UNIT,... twice (A then B); a UNIT is DIR or DIR+DIR")
     ap.add_argument("--stages", default="1,2,3")
     ap.add_argument("--metrics", default=",".join(DEFAULT_METRICS))

@@ -70,7 +70,7 @@ def success_nsd(files, tables: MazeTables) -> dict[str, list[float]]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     p.add_argument("--runs", nargs="+", default=list(DEFAULT_RUNS), help="globs of eval/stage_<i>.npz files")
     p.add_argument("--out", default=None, help="write the JSON here (default: print it)")
     args = p.parse_args(argv)

@@ -53,7 +53,7 @@ from cdan_jax.run.checkpoints import Checkpoints  # noqa: E402
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--checkpoint", type=int, required=True,
                     help="checkpoint number (a run keeps its last two: of three stages, 1 is after stage 2)")

@@ -241,7 +241,8 @@ def format_readout(rows: dict, diffs: dict) -> str:
     for name, d in diffs.items():
         lines.append(f"-- {name}, paired by seed:")
         for k, v in d.items():
-            lines.append(f"  {k}: {v['mean']:+.2f} ± {v['ci95']:.2f}, p {v['p']:.3f} (per seed {v['per_seed']})")
+            spread = "(1 seed: no interval, no test)" if len(v["seeds"]) == 1 else f"± {v['ci95']:.2f}, p {v['p']:.3f}"
+            lines.append(f"  {k}: {v['mean']:+.2f} {spread} (per seed {v['per_seed']})")
     return "\n".join(lines)
 
 
@@ -257,7 +258,7 @@ def _seed_list(text: str) -> list[int]:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("rows", nargs="+", help="NAME=RUN_DIR[,RUN_DIR...]; the first row is the reference")
     ap.add_argument("--start-iterations", type=int, default=5, help="iterations averaged at a stage's start and end")
     ap.add_argument("--stages", type=int, default=None,
@@ -272,7 +273,9 @@ def main(argv=None):
     rows = {}
     try:
         for spec in a.rows:
-            name, dirs = spec.split("=", 1)
+            name, eq, dirs = spec.partition("=")
+            if not eq or not name or not dirs:
+                raise ValueError(f"a row is NAME=RUN_DIR[,RUN_DIR...], got {spec!r}")
             rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations, a.stages)
             if only is not None:
                 rows[name] = select_seeds(rows[name], only)

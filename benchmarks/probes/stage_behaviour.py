@@ -57,7 +57,7 @@ def behaviour(run: Path, stage: int, last: int) -> list[float]:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("rows", nargs="+", help="NAME=DIR[,DIR...]")
     p.add_argument("--stage", type=int, default=1, help="curriculum stage, 1-based as in metrics.jsonl")
     p.add_argument("--last", type=int, default=40, help="iterations at the stage's end for the 'last' columns")

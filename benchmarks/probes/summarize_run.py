@@ -54,7 +54,7 @@ def summarize(run_dir: Path, name: str, wall: float | None = None) -> dict:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("name")
     ap.add_argument("--wall", type=float, default=None)

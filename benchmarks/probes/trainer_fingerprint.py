@@ -105,7 +105,7 @@ def compare(new: dict, old: dict) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n")[0])
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--out", required=True)
     p.add_argument("--compare", default="")

@@ -227,7 +227,7 @@ def make_report(run_dir=None, out_dir=None, video: bool = False, table1_dir=None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m cdan_jax.analysis.report", description=__doc__,
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m cdan_jax.analysis.report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", nargs="?", metavar="RUN_DIR", help="run directory (train.py --run-dir)")
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default: RUN_DIR)")

@@ -101,7 +101,7 @@ def _cmd_show(args) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cdan_jax.env.maze_cli",
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m cdan_jax.env.maze_cli",
                                      description="Check and draw Continual Ant Maze layouts.")
     sub = parser.add_subparsers(dest="cmd", required=True)
 
@@ -109,14 +109,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--cell-size", type=float, default=4.0, help="metres per cell (default 4)")
         p.add_argument("--metric", choices=METRICS, default="grid")
 
-    p = sub.add_parser("check", help="validate mazes and print start-to-goal distances")
+    p = sub.add_parser("check", allow_abbrev=False, help="validate mazes and print start-to-goal distances")
     p.add_argument("files", nargs="+", metavar="FILE",
                    help="maze name (in mazes/), .maze path, or .curriculum file")
     p.add_argument("--json", action="store_true", help="print a JSON list instead of text")
     common(p)
     p.set_defaults(func=_cmd_check)
 
-    p = sub.add_parser("show", help="draw the distance field, walls, start and goal to a PNG")
+    p = sub.add_parser("show", allow_abbrev=False, help="draw the distance field, walls, start and goal to a PNG")
     p.add_argument("file", metavar="FILE", help="maze name (in mazes/) or .maze path")
     p.add_argument("--out", required=True, help="output PNG path")
     common(p)

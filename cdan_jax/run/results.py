@@ -258,7 +258,7 @@ def rebuild_results_md(run_dir: Path) -> str:
 def main(argv=None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m cdan_jax.run.results",
+    ap = argparse.ArgumentParser(allow_abbrev=False, prog="python -m cdan_jax.run.results",
                                  description="Rewrite RUN_DIR/results.md from its results.json and config.json.")
     ap.add_argument("run_dirs", nargs="+", type=Path, help="run directories (results.json and config.json)")
     args = ap.parse_args(argv)

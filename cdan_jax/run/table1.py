@@ -370,7 +370,7 @@ def print_table(out: Path) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="smoke", choices=sorted(PRESETS),
                    help="the settings every model starts from (default: smoke, on any device)")
     p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated subset of " + ", ".join(ALGOS))
@@ -425,6 +425,11 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     algos = [a for a in args.algos.split(",") if a]
+    unknown = [a for a in algos if a not in ALGOS]
+    if unknown or not algos:  # named by this flag (the config's own check would say --algo)
+        print(f"error: --algos takes a comma-separated subset of {', '.join(ALGOS)}; got {args.algos!r}",
+              file=sys.stderr)
+        return 2
     try:
         seeds = tuple(int(s) for s in args.seeds.split(","))
         extra = dict(parse_override(s) for s in args.set)

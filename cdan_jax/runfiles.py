@@ -27,12 +27,18 @@ __all__ = ["METRICS_FILE", "metrics_path", "read_metrics_text", "parse_metrics_r
            "MAZE_METRIC_PREFIX", "maze_curve_names", "REWARD_PREFIX", "REWARD_TERMS", "REWARD_PER_STEP",
            "STEPS_PER_SECOND", "TIMING_KEYS", "md_row", "md_header", "fmt", "fmt_interval", "nsd_matrix_markdown",
            "sd_row_markdown", "named_percents", "write_text_atomic", "save_npz_atomic", "ENVIRONMENT_FILE",
-           "append_environment", "model_dir_name", "table1_rows", "table1_misnamed"]
+           "append_environment", "model_dir_name", "table1_row_dir", "table1_rows",
+           "table1_misnamed"]
 
 
 def model_dir_name(algo: str) -> str:
     """A model's directory in a Table 1 directory: its name with '+' as '_' (`de+sc` -> `de_sc`)."""
     return algo.replace("+", "_")
+
+
+def table1_row_dir(directory: Path, name: str, algos: Sequence[str]) -> Path:
+    """A Table 1 row's directory: a model's own (`de+sc` -> `de_sc/`), or the one it is named by."""
+    return Path(directory) / (model_dir_name(name) if name in algos else name)
 
 
 def table1_rows(directory: Path, algos: Sequence[str], needs: str = "results.json") -> dict[str, Path]:
@@ -45,7 +51,8 @@ def table1_rows(directory: Path, algos: Sequence[str], needs: str = "results.jso
     # a directory named like a model but not its directory (`de+sc/`) is no row: its name would be the
     # model's (`table1_misnamed` lists them, for the readers to say so)
     taken = {model_dir_name(a) for a in algos} | set(algos)
-    rows = {a: directory / model_dir_name(a) for a in algos if (directory / model_dir_name(a) / needs).is_file()}
+    rows = {a: table1_row_dir(directory, a, algos) for a in algos
+            if (table1_row_dir(directory, a, algos) / needs).is_file()}
     if directory.is_dir():
         for sub in sorted(p for p in directory.iterdir() if p.is_dir()):
             if sub.name not in taken and (sub / needs).is_file():

@@ -269,7 +269,6 @@ def main(argv=None):
                     help="comma-separated seeds, e.g. 0,1,2: read every row over these only (each row must have "
                          "them all); a run directory's training progress stays the mean over all its seeds")
     a = ap.parse_args(argv)
-    only = a.seeds
     rows = {}
     try:
         for spec in a.rows:
@@ -277,15 +276,15 @@ def main(argv=None):
             if not eq or not name or not dirs:
                 raise ValueError(f"a row is NAME=RUN_DIR[,RUN_DIR...], got {spec!r}")
             rows[name] = read_row([Path(p) for p in dirs.split(",")], a.start_iterations, a.stages)
-            if only is not None:
-                rows[name] = select_seeds(rows[name], only)
+            if a.seeds is not None:
+                rows[name] = select_seeds(rows[name], a.seeds)
         diffs = compare(rows, a.all_pairs)
     except (ValueError, FileNotFoundError) as e:  # a missing seed or run, rows that cannot be paired
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_readout(rows, diffs))
     if a.out:
-        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "seeds": only, "rows": rounded(rows), "differences": diffs},
+        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "seeds": a.seeds, "rows": rounded(rows), "differences": diffs},
                                     indent=1) + "\n")
 
 

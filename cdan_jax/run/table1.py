@@ -124,7 +124,7 @@ def paired_section(intro: str, first_column: str, paired: dict[str, dict]) -> li
 
 def row_dir(out: Path, name: str) -> Path:
     """A table row's directory: a model's own (`de+sc` -> `OUT/de_sc/`), or the one it is named by."""
-    return out / (model_dir_name(name) if name in ALGOS else name)
+    return runfiles.table1_row_dir(out, name, ALGOS)
 
 
 def model_problem(out: Path, algo: str, res: dict, ref: tuple[str, dict] | None) -> str | None:
@@ -153,16 +153,15 @@ def collect_problem(out: Path, results: dict[str, dict]) -> str | None:
     return None
 
 
-def drop_other_rows(out: Path, results: dict[str, dict], unreadable: list[str]) -> tuple[dict[str, dict], list[str], list[str]]:
+def drop_other_rows(out: Path, results: dict[str, dict],
+                    unreadable: dict[str, str]) -> tuple[dict[str, dict], list[str], list[str]]:
     """For ``--collect``: the rows named by their directories (not a model's own) that cannot share
     the table are left out, each with a line saying why, rather than stopping the table (a stray or
     half-copied run beside the models). Returns the rows kept, the unreadable lines of model
     directories only (those still stop it), and the lines about what was left out."""
-    def of_a_model(line: str) -> bool:  # read_results' "cannot read OUT/<dir>/results.json (why)"
-        return any(line.startswith(f"cannot read {out / model_dir_name(a) / 'results.json'} ") for a in ALGOS)
-
-    stop = [line for line in unreadable if of_a_model(line)]
-    said = [f"left out the row {line.removeprefix('cannot read ')}" for line in unreadable if not of_a_model(line)]
+    stop = [line for name, line in unreadable.items() if name in ALGOS]
+    said = [f"left out the row {line.removeprefix('cannot read ')}" for name, line in unreadable.items()
+            if name not in ALGOS]
     said += [f"left out {p}: named like the model, not its directory ({model_dir_name(p.name)}/), so it is no row"
              for p in runfiles.table1_misnamed(out, ALGOS)]
     models = {a: r for a, r in results.items() if a in ALGOS}
@@ -180,12 +179,12 @@ def drop_other_rows(out: Path, results: dict[str, dict], unreadable: list[str]) 
     return {a: kept[a] for a in results if a in kept}, stop, said
 
 
-def read_results(out: Path, algos=ALGOS, other_rows: bool = False) -> tuple[dict[str, dict], list[str]]:
+def read_results(out: Path, algos=ALGOS, other_rows: bool = False) -> tuple[dict[str, dict], dict[str, str]]:
     """Each model's results.json under ``out`` (``out/<algo>/``, '+' as '_'), in ALGOS' order, then
     with ``other_rows`` every other subdirectory's that has one, named by the directory
-    (`runfiles.table1_rows`), and a line for each that exists but cannot be read (a file cut or
-    edited by hand)."""
-    found, unreadable = {}, []
+    (`runfiles.table1_rows`), and, by row, a line for each that exists but cannot be read (a file
+    cut or edited by hand)."""
+    found, unreadable = {}, {}
     for a, sub in runfiles.table1_rows(out, ALGOS).items():
         f = sub / "results.json"
         if a in algos or (other_rows and a not in ALGOS):
@@ -195,7 +194,7 @@ def read_results(out: Path, algos=ALGOS, other_rows: bool = False) -> tuple[dict
                     raise ValueError("not a JSON object")
                 found[a] = res
             except (ValueError, OSError) as e:
-                unreadable.append(f"cannot read {f} ({str(e).splitlines()[0]})")
+                unreadable[a] = f"cannot read {f} ({str(e).splitlines()[0]})"
     return found, unreadable
 
 
@@ -205,7 +204,8 @@ def table_with_earlier_models(out: Path, results: dict[str, dict], this_call=())
     ``this_call``: every model this call trains; one it has not reached yet is not tabled from
     its old directory (``--overwrite`` is about to replace it). Returns the models, and one line
     per earlier model: tabled, or left out and why (unreadable, another model's run, other mazes)."""
-    earlier, said = read_results(out, [a for a in ALGOS if a not in results and a not in this_call])
+    earlier, unreadable = read_results(out, [a for a in ALGOS if a not in results and a not in this_call])
+    said = list(unreadable.values())
     ref = next(iter(results.items()))
     table = dict(results)
     for a, res in earlier.items():

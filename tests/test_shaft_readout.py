@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.probes.shaft_readout import compare, main, read_row, select_seeds, stage_progress
+from benchmarks.probes.shaft_readout import (compare, main, read_row, select_seeds, stage_progress, summarize,
+                                            variance_ratio)
 
 MAZES = ["line", "maze1", "maze2"]
 
@@ -280,3 +281,38 @@ def test_goal_cell_rate_per_seed_from_either_results_layout(tmp_path):
     assert no_rates["ref"]["final_success_average"] is None
     assert "final_success_average" not in compare(no_rates)["new - ref"]
 
+
+
+def test_summary_gives_each_rows_mean_interval_sd_and_the_variance_ratio_against_the_first():
+    # ref [0, 2, 4]: mean 2, SD 2; new [1, 2, 3]: SD 1. Ratio 4 on (2, 2) df, where P(F >= x) = 1 / (1 + x)
+    rows = {"ref": {"final_average": [0.0, 2.0, 4.0], "final_success_average": None, "final_forgetting": [1.0, 1.0, 4.0]},
+            "new": {"final_average": [1.0, 2.0, 3.0], "final_success_average": [5.0, 6.0, 7.0], "final_forgetting": None}}
+    s = summarize(rows)
+    assert set(s["ref"]) == {"final_average", "final_forgetting"} and set(s["new"]) == {"final_average", "final_success_average"}
+    fa = s["ref"]["final_average"]
+    assert (fa["n"], fa["mean"], fa["sd"]) == (3, 2.0, 2.0)
+    assert fa["ci95"] == pytest.approx(4.302653 * 2 / math.sqrt(3), rel=1e-6)  # t(0.975, 2) = 4.302653
+    assert "variance_ratio_vs_first" not in fa  # the first row is the reference
+    vr = s["new"]["final_average"]["variance_ratio_vs_first"]
+    assert vr["ratio"] == pytest.approx(4.0) and vr["df"] == [2, 2] and vr["p_one_sided"] == pytest.approx(0.2)
+    assert "variance_ratio_vs_first" not in s["new"]["final_success_average"]  # the first row has none
+    # unpaired: rows of other lengths are fine; ref [0, 2, 4] against [1, 3] (var 2): ratio 2 on (2, 1) df
+    assert variance_ratio([0.0, 2.0, 4.0], [1.0, 3.0])["ratio"] == pytest.approx(2.0)
+    # no spread in the row, or one value: no test
+    assert math.isnan(variance_ratio([0.0, 2.0], [1.0, 1.0])["p_one_sided"])
+    assert math.isnan(variance_ratio([0.0, 2.0], [1.0])["ratio"])
+
+
+def test_the_summary_reaches_the_printed_and_json_read_out(rows, tmp_path, capsys):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    main([f"ref={a},{b}", f"new={c}", "--out", str(tmp_path / "r.json")])
+    out = json.loads((tmp_path / "r.json").read_text())
+    for name in ("ref", "new"):
+        fa = out["summary"][name]["final_average"]
+        assert fa["mean"] == pytest.approx(float(np.mean(rows[name]["final_average"])))
+        assert fa["sd"] == pytest.approx(float(np.std(rows[name]["final_average"], ddof=1)))
+    vr = out["summary"]["new"]["final_average"]["variance_ratio_vs_first"]
+    assert vr["ratio"] == pytest.approx(np.var(rows["ref"]["final_average"], ddof=1) / np.var(rows["new"]["final_average"], ddof=1))
+    text = capsys.readouterr().out
+    assert "-- new, over its own seeds (mean ± 95% t, SD):" in text
+    assert "variance ref / new" in text and "one-sided F p" in text

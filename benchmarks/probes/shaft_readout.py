@@ -22,6 +22,10 @@ Read-outs, all in % NSD except the progress ones:
 - `final_forgetting`: each seed's forgetting, averaged over the mazes trained before the last stage
   (Table 1's forgetting column per seed, `forgetting_percent_per_seed`): a maze's best NSD from its
   own stage to the one before the last, minus its final NSD. None with fewer than two stages.
+- `summary[row][key]`, for the final average, the goal-cell rate and the forgetting: the row's mean
+  over its seeds, the 95% t half-width, the SD (n - 1) and, for every row after the first, the
+  one-sided F test that the first row's variance is the larger (`variance_ratio`: ratio first / row
+  on n_first - 1 and n_row - 1 degrees of freedom, unpaired). Descriptive, like the rest.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
@@ -187,6 +191,43 @@ def paired_p(d) -> float:
     return float(stats.ttest_1samp(d, 0.0).pvalue)
 
 
+SUMMARY_KEYS = ("final_average", "final_success_average", "final_forgetting")
+
+
+def variance_ratio(ref, row) -> dict:
+    """One-sided F test that ``ref``'s per-seed values vary more than ``row``'s: the ratio
+    var(ref) / var(row) (SDs with n - 1) and p = P(F >= ratio) on (len(ref) - 1, len(row) - 1)
+    degrees of freedom. NaN under two values on either side or with no spread in ``row``."""
+    a, b = np.asarray(ref, np.float64), np.asarray(row, np.float64)
+    if a.size < 2 or b.size < 2 or not b.std(ddof=1) > 0:
+        return {"ratio": float("nan"), "df": [int(a.size) - 1, int(b.size) - 1], "p_one_sided": float("nan")}
+    from scipy import stats
+
+    ratio = float(a.var(ddof=1) / b.var(ddof=1))
+    return {"ratio": ratio, "df": [int(a.size) - 1, int(b.size) - 1],
+            "p_one_sided": float(stats.f.sf(ratio, a.size - 1, b.size - 1))}
+
+
+def summarize(rows: dict) -> dict:
+    """{row: {key: mean, 95% t half-width, SD (n - 1), n, and against the first row its
+    `variance_ratio`}} for each of `SUMMARY_KEYS` the row has. Unpaired: over each row's own seeds."""
+    names = list(rows)
+    ref = rows[names[0]]
+    out = {}
+    for name, r in rows.items():
+        out[name] = {}
+        for key in SUMMARY_KEYS:
+            if r.get(key) is None:
+                continue
+            v = np.asarray(r[key], np.float64)
+            s = {"n": int(v.size), "mean": float(v.mean()), "ci95": ci95_half_width(v),
+                 "sd": float(v.std(ddof=1)) if v.size > 1 else float("nan")}
+            if name != names[0] and ref.get(key) is not None:
+                s["variance_ratio_vs_first"] = variance_ratio(ref[key], v)
+            out[name][key] = s
+    return out
+
+
 def compare(rows: dict, all_pairs: bool = False) -> dict:
     """Each later row against the first (``all_pairs``: against every earlier row), paired by seed:
     the final average, each maze's final NSD, each maze's zero-shot NSD and its NSD after its own
@@ -225,7 +266,7 @@ def rounded(tree, places: int = 3):
     return tree
 
 
-def format_readout(rows: dict, diffs: dict) -> str:
+def format_readout(rows: dict, diffs: dict, summary: dict | None = None) -> str:
     lines = []
     for name, r in rounded(rows).items():
         lines.append(f"== {name}: seeds {r['seeds']}, final average {r['final_average']}"
@@ -238,6 +279,17 @@ def format_readout(rows: dict, diffs: dict) -> str:
         lines.append("  progress per step at the start / end of the maze's own stage, per run dir: " + "; ".join(
             f"{m} " + ",".join(f"{s[m]:.3f}/{e[m]:.3f}" for s, e in zip(r["stage_start_progress"], r["stage_end_progress"]))
             for m in r["mazes"]))
+    first = next(iter(rows))
+    for name, keys in (summary or {}).items():
+        lines.append(f"-- {name}, over its own seeds (mean ± 95% t, SD):")
+        for k, v in keys.items():
+            line = (f"  mean {k}: {v['mean']:.2f} (1 seed: no interval)" if v["n"] < 2 else
+                    f"  mean {k}: {v['mean']:.2f} ± {v['ci95']:.2f}, SD {v['sd']:.2f} (n {v['n']})")
+            if "variance_ratio_vs_first" in v and np.isfinite(v["variance_ratio_vs_first"]["ratio"]):
+                f = v["variance_ratio_vs_first"]
+                line += (f"; variance {first} / {name} {f['ratio']:.2f} on {f['df'][0]} and {f['df'][1]} df, "
+                         f"one-sided F p {f['p_one_sided']:.4f}")
+            lines.append(line)
     for name, d in diffs.items():
         lines.append(f"-- {name}, paired by seed:")
         for k, v in d.items():
@@ -279,12 +331,14 @@ def main(argv=None):
             if a.seeds is not None:
                 rows[name] = select_seeds(rows[name], a.seeds)
         diffs = compare(rows, a.all_pairs)
+        summary = summarize(rows)
     except (ValueError, FileNotFoundError) as e:  # a missing seed or run, rows that cannot be paired
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(format_readout(rows, diffs))
+    print(format_readout(rows, diffs, summary))
     if a.out:
-        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "seeds": a.seeds, "rows": rounded(rows), "differences": diffs},
+        a.out.write_text(json.dumps({"start_iterations": a.start_iterations, "stages": a.stages, "seeds": a.seeds, "rows": rounded(rows),
+                                      "summary": summary, "differences": diffs},
                                     indent=1) + "\n")
 
 

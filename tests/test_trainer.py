@@ -480,6 +480,41 @@ def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
             assert same(dp_disc, dp0)  # hidden_l2: sc_disc_weight acts on nothing
 
 
+def test_de_weight_zero_with_its_own_adam_leaves_every_network_but_d_where_it_was(sc_run):
+    """`de --set de_weight=0 --set aux_optimizer=separate` is the head-only control (the next-state
+    head's L1 on the critic's trunk and a discriminator that trains but acts on nothing): its DE
+    steps leave the actor, the critic, the head and both Adam states exactly as they were, while D
+    trains. With PPO's shared Adam (the default) a zero DE gradient is not a no-op: the critic's
+    moments from PPO's last steps move it."""
+    tr0, ts, _ = sc_run
+    seed0 = jax.tree.map(lambda x: x[0], ts)
+    B, L, O, S = tr0.config.num_envs, tr0.config.unroll_length, tr0.env.observation_size, tr0.state_size
+    ks = jax.random.split(jax.random.PRNGKey(11), 2)
+    d_batch = WindowBatch(obs=jax.random.normal(ks[0], (B, L, O)), real=jax.random.normal(ks[1], (B, L, S)),
+                          mask=jnp.ones((B, L)), labels=jnp.arange(B, dtype=jnp.int32) % 2)
+    carry = (seed0.params, seed0.opt_state, seed0.aux_opt_state, seed0.disc_params, seed0.disc_opt_state)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    for aux in ("separate", "shared"):
+        tr = Trainer(tr0.config.replace(algo="de", aux_optimizer=aux, de_updates=2))
+        stage = tr.stage_data(1).replace(de_weight=jnp.float32(0.0))
+        (params, opt, aux_opt, dp, _), m = jax.jit(tr.discriminator_update)(carry, d_batch, None, stage,
+                                                                            jax.random.PRNGKey(0))
+        assert float(m["disc/aux_grad_norm"]) == 0.0
+        assert not same(dp, seed0.disc_params)  # D still learns
+        owner = tr.networks.state_owner
+        assert owner == "value"  # the default state_head, critic
+        assert same(params["policy"], seed0.params["policy"])
+        if aux == "separate":
+            assert same(params, seed0.params) and same(opt, seed0.opt_state)
+            # its own Adam counts the steps; its moments stay zero, so every update was zero
+            floats = lambda t: [x for x in jax.tree.leaves(t) if jnp.issubdtype(x.dtype, jnp.floating)]
+            assert same(floats(aux_opt), floats(seed0.aux_opt_state))
+            adam = aux_opt[1].inner_state[0]  # chain(clip, inject_hyperparams(adam)): ScaleByAdamState
+            assert all(float(jnp.abs(x).max()) == 0 for x in floats((adam.mu, adam.nu)))
+        else:
+            assert not same(params[owner], seed0.params[owner])
+
+
 def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):
     """`_ppo_data` on a hand-made rollout [L, B]: with ``diversity_reward`` w the advantages move by
     exactly GAE(w * r_div) with zero values (GAE is linear in the reward), r_div being

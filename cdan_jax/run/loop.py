@@ -5,8 +5,10 @@ directory's check and creation `cdan_jax.run.directory`.
 
 The run directory holds:
   config.json       the resolved TrainConfig
-  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns); the last
-                    iteration of each compiled call also has its env steps/s (runfiles.STEPS_PER_SECOND)
+  metrics.jsonl     one line per training iteration (mean over seeds, plus per-seed returns and, with
+                    several seeds, the PPO, discriminator and fall/goal metrics per seed: `iteration_row`);
+                    the last iteration of each compiled call also has its env steps/s
+                    (runfiles.STEPS_PER_SECOND)
   events.*          TensorBoard scalars (tensorboardX): the same numbers, for TensorBoard only
   eval/stage_<i>.npz   evaluation after stage i (i = 1, 2, ...): per-seed per-maze SD/NSD/success/return and
                        the x-y trajectories the report draws
@@ -76,6 +78,31 @@ def _gappy(key: str) -> bool:
     """A metric that is NaN by design where it has no value: episode statistics of an iteration in
     which no episode ended, and the per-maze curves of a maze with no envs yet."""
     return key in EPISODE_KEYS or key.startswith(MAZE_METRIC_PREFIX)
+
+
+# metrics whose per-seed values each row of a several-seed run also keeps, under "per_seed": the
+# seed means alone cannot show which seeds a setting moves (results/cdan_probes, forty-third session)
+PER_SEED_PREFIXES = ("ppo/", "disc/", "episode/fell", "episode/success", "env/progress_per_step",
+                     "train/policy_log_std")
+
+
+def iteration_row(m: dict, j: int, head: dict) -> dict:
+    """The metrics.jsonl row of iteration ``j`` of one compiled call: ``head`` (stage, maze,
+    iteration, env steps), then each metric's mean over the seeds (``m[k]``: [S, iterations]; a
+    gappy one, `_gappy`, over the seeds that have a value, NaN where none has), the per-seed
+    returns (``episode/return_per_seed`` [S], NaN for a seed with no episode ended) and, with S > 1,
+    ``per_seed``: {k: [S]} for the metrics of `PER_SEED_PREFIXES`."""
+    row = dict(head)
+    for k, v in m.items():
+        col = np.asarray(v[:, j], float)
+        if _gappy(k):  # mean over the seeds that have a value
+            row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+        else:
+            row[k] = float(np.mean(col))
+    row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
+    if np.shape(m["episode/return"])[0] > 1:
+        row["per_seed"] = {k: [float(x) for x in v[:, j]] for k, v in m.items() if k.startswith(PER_SEED_PREFIXES)}
+    return row
 
 
 def _mask_episode_metrics(m: dict) -> dict:
@@ -471,15 +498,8 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
                     sps = active * config.steps_per_iteration * S / max(dt, 1e-9)
                     for j in range(active):
                         g = progress["iteration"] + j + 1
-                        row = {"stage": stage + 1, "maze": names[stage], "iteration": g,
-                               "env_steps": g * config.steps_per_iteration}
-                        for k, v in m.items():
-                            col = np.asarray(v[:, j], float)
-                            if _gappy(k):  # mean over the seeds that have a value
-                                row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
-                            else:
-                                row[k] = float(np.mean(col))
-                        row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
+                        row = iteration_row(m, j, {"stage": stage + 1, "maze": names[stage], "iteration": g,
+                                                   "env_steps": g * config.steps_per_iteration})
                         if j == active - 1:  # one timing per compiled call: its iterations share it
                             row[STEPS_PER_SECOND] = sps
                         metrics_file.write(json.dumps(row) + "\n")

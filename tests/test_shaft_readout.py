@@ -296,8 +296,15 @@ def test_summary_gives_each_rows_mean_interval_sd_and_the_variance_ratio_against
     vr = s["new"]["final_average"]["variance_ratio_vs_first"]
     assert vr["ratio"] == pytest.approx(4.0) and vr["df"] == [2, 2] and vr["p_one_sided"] == pytest.approx(0.2)
     assert "variance_ratio_vs_first" not in s["new"]["final_success_average"]  # the first row has none
-    # unpaired: rows of other lengths are fine; ref [0, 2, 4] against [1, 3] (var 2): ratio 2 on (2, 1) df
-    assert variance_ratio([0.0, 2.0, 4.0], [1.0, 3.0])["ratio"] == pytest.approx(2.0)
+    # unpaired: rows of other lengths are fine; ref [0, 2, 4] against [1, 3] (var 2): ratio 2 on (2, 1) df,
+    # P(F(2, 1) >= 2) = 1 / sqrt(1 + 2 * 2) (F(2, m)'s survival is (1 + 2x/m)^(-m/2)); swapped df would give 0.293
+    vr = variance_ratio([0.0, 2.0, 4.0], [1.0, 3.0])
+    assert vr["ratio"] == pytest.approx(2.0) and vr["df"] == [2, 1]
+    assert vr["p_one_sided"] == pytest.approx(1 / math.sqrt(5))
+    # Brown-Forsythe: the one-way ANOVA of the absolute deviations from each row's median, [2, 0, 2] and [1, 1]:
+    # group means 4/3 and 1, grand mean 1.2; SSB = 3 (4/3 - 1.2)^2 + 2 (0.2)^2 = 2/15, SSW = 8/3; F = (2/15) / (8/9) = 0.15
+    from scipy import stats
+    assert vr["brown_forsythe_p"] == pytest.approx(float(stats.f.sf(0.15, 1, 3)))
     # no spread in the row, or one value: no test
     assert math.isnan(variance_ratio([0.0, 2.0], [1.0, 1.0])["p_one_sided"])
     assert math.isnan(variance_ratio([0.0, 2.0], [1.0])["ratio"])

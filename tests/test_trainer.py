@@ -431,6 +431,12 @@ def test_self_imitation_update_moves_the_actor_alone(sc_run):
 
 
 
+def _tree_equal(a, b) -> bool:
+    """The two pytrees have one structure and bit-equal leaves."""
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(
+        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
 def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
     """`discriminator_update` on hand-made windows, DE off (de_weight 0), one step, from the same
     state with the self-correction weights set one at a time. With the paper's eq. 5 (soft_label):
@@ -469,7 +475,7 @@ def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
         head0, dp0 = step(0.0, 0.0)
         head_pol, dp_pol = step(100.0, 0.0)
         head_disc, dp_disc = step(0.0, 100.0)
-        same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+        same = _tree_equal
         assert same(dp_pol, dp0)  # the policy-side term never trains D
         assert not same(head_pol, head0)
         assert same(head_disc, head0)  # nor the discriminator-side term the state head
@@ -480,12 +486,20 @@ def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
             assert same(dp_disc, dp0)  # hidden_l2: sc_disc_weight acts on nothing
 
 
+def _adam_moments(opt_state):
+    """The (mu, nu) of `trainer._adam`'s state: chain(clip, inject_hyperparams(adam))."""
+    adam = opt_state[1].inner_state[0]  # ScaleByAdamState
+    return adam.mu, adam.nu
+
+
 def test_de_weight_zero_with_its_own_adam_leaves_every_network_but_d_where_it_was(sc_run):
     """`de --set de_weight=0 --set aux_optimizer=separate` is the head-only control (the next-state
     head's L1 on the critic's trunk and a discriminator that trains but acts on nothing): its DE
-    steps leave the actor, the critic, the head and both Adam states exactly as they were, while D
-    trains. With PPO's shared Adam (the default) a zero DE gradient is not a no-op: the critic's
-    moments from PPO's last steps move it."""
+    steps leave the actor, the critic, the head, PPO's Adam state and the float leaves of its own
+    Adam exactly as they were (its step count rises), while D trains. That holds because the own
+    Adam's moments start at zero and only zero gradients reach them: a run with `de_weight` 0 from
+    its start, algo `de` (no self-correction steps share that Adam). With PPO's shared Adam (the
+    default) a zero DE gradient is not a no-op: the critic's moments from PPO's last steps move it."""
     tr0, ts, _ = sc_run
     seed0 = jax.tree.map(lambda x: x[0], ts)
     B, L, O, S = tr0.config.num_envs, tr0.config.unroll_length, tr0.env.observation_size, tr0.state_size
@@ -493,26 +507,30 @@ def test_de_weight_zero_with_its_own_adam_leaves_every_network_but_d_where_it_wa
     d_batch = WindowBatch(obs=jax.random.normal(ks[0], (B, L, O)), real=jax.random.normal(ks[1], (B, L, S)),
                           mask=jnp.ones((B, L)), labels=jnp.arange(B, dtype=jnp.int32) % 2)
     carry = (seed0.params, seed0.opt_state, seed0.aux_opt_state, seed0.disc_params, seed0.disc_opt_state)
-    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    # the precondition: the own Adam has never stepped (sc_run trains with the shared one)
+    assert all(float(jnp.abs(x).max()) == 0 for x in jax.tree.leaves(_adam_moments(seed0.aux_opt_state)))
+    updates = 2
     for aux in ("separate", "shared"):
-        tr = Trainer(tr0.config.replace(algo="de", aux_optimizer=aux, de_updates=2))
+        tr = Trainer(tr0.config.replace(algo="de", aux_optimizer=aux, de_updates=updates))
         stage = tr.stage_data(1).replace(de_weight=jnp.float32(0.0))
         (params, opt, aux_opt, dp, _), m = jax.jit(tr.discriminator_update)(carry, d_batch, None, stage,
                                                                             jax.random.PRNGKey(0))
         assert float(m["disc/aux_grad_norm"]) == 0.0
-        assert not same(dp, seed0.disc_params)  # D still learns
+        assert not _tree_equal(dp, seed0.disc_params)  # D still learns
         owner = tr.networks.state_owner
         assert owner == "value"  # the default state_head, critic
-        assert same(params["policy"], seed0.params["policy"])
+        assert _tree_equal(params["policy"], seed0.params["policy"])
         if aux == "separate":
-            assert same(params, seed0.params) and same(opt, seed0.opt_state)
-            # its own Adam counts the steps; its moments stay zero, so every update was zero
-            floats = lambda t: [x for x in jax.tree.leaves(t) if jnp.issubdtype(x.dtype, jnp.floating)]
-            assert same(floats(aux_opt), floats(seed0.aux_opt_state))
-            adam = aux_opt[1].inner_state[0]  # chain(clip, inject_hyperparams(adam)): ScaleByAdamState
-            assert all(float(jnp.abs(x).max()) == 0 for x in floats((adam.mu, adam.nu)))
+            assert _tree_equal(params, seed0.params) and _tree_equal(opt, seed0.opt_state)
+            assert _tree_equal(_adam_moments(aux_opt), _adam_moments(seed0.aux_opt_state))  # still all zero
+            assert int(aux_opt[1].count) == int(seed0.aux_opt_state[1].count) + updates
         else:
-            assert not same(params[owner], seed0.params[owner])
+            assert not _tree_equal(params[owner], seed0.params[owner])  # moved by PPO's momentum alone
+            (mu, nu), (mu0, nu0) = _adam_moments(opt), _adam_moments(seed0.opt_state)
+            assert not _tree_equal(mu[owner], mu0[owner]) and not _tree_equal(nu[owner], nu0[owner])  # decayed
+            assert _tree_equal(mu["policy"], mu0["policy"]) and _tree_equal(nu["policy"], nu0["policy"])
+            assert int(opt[1].count) == int(seed0.opt_state[1].count) + updates  # the shared step count
+            assert _tree_equal(aux_opt, seed0.aux_opt_state)  # the own Adam is not used
 
 
 def test_diversity_reward_enters_gae_as_the_weighted_log_q_of_each_step(sc_run):

@@ -197,15 +197,21 @@ SUMMARY_KEYS = ("final_average", "final_success_average", "final_forgetting")
 def variance_ratio(ref, row) -> dict:
     """One-sided F test that ``ref``'s per-seed values vary more than ``row``'s: the ratio
     var(ref) / var(row) (SDs with n - 1) and p = P(F >= ratio) on (len(ref) - 1, len(row) - 1)
-    degrees of freedom. NaN under two values on either side or with no spread in ``row``."""
+    degrees of freedom; beside it the two-sided Brown-Forsythe p (Levene's test about the medians).
+    The F test assumes normal values and leans on each one, so with few seeds the Brown-Forsythe
+    p is the check on it. The one-sided p is for a direction chosen before the data was seen.
+    Unpaired: where the rows share seeds and their values correlate, the F test is conservative.
+    NaN under two values on either side or with no spread in ``row``."""
     a, b = np.asarray(ref, np.float64), np.asarray(row, np.float64)
+    df = [int(a.size) - 1, int(b.size) - 1]
     if a.size < 2 or b.size < 2 or not b.std(ddof=1) > 0:
-        return {"ratio": float("nan"), "df": [int(a.size) - 1, int(b.size) - 1], "p_one_sided": float("nan")}
+        return {"ratio": float("nan"), "df": df, "p_one_sided": float("nan"),
+                "brown_forsythe_p": float("nan")}
     from scipy import stats
 
     ratio = float(a.var(ddof=1) / b.var(ddof=1))
-    return {"ratio": ratio, "df": [int(a.size) - 1, int(b.size) - 1],
-            "p_one_sided": float(stats.f.sf(ratio, a.size - 1, b.size - 1))}
+    return {"ratio": ratio, "df": df, "p_one_sided": float(stats.f.sf(ratio, a.size - 1, b.size - 1)),
+            "brown_forsythe_p": float(stats.levene(a, b, center="median").pvalue)}
 
 
 def summarize(rows: dict) -> dict:
@@ -279,7 +285,7 @@ def format_readout(rows: dict, diffs: dict, summary: dict | None = None) -> str:
         lines.append("  progress per step at the start / end of the maze's own stage, per run dir: " + "; ".join(
             f"{m} " + ",".join(f"{s[m]:.3f}/{e[m]:.3f}" for s, e in zip(r["stage_start_progress"], r["stage_end_progress"]))
             for m in r["mazes"]))
-    first = next(iter(rows))
+    first = next(iter(rows), None)
     for name, keys in (summary or {}).items():
         lines.append(f"-- {name}, over its own seeds (mean ± 95% t, SD):")
         for k, v in keys.items():
@@ -288,7 +294,7 @@ def format_readout(rows: dict, diffs: dict, summary: dict | None = None) -> str:
             if "variance_ratio_vs_first" in v and np.isfinite(v["variance_ratio_vs_first"]["ratio"]):
                 f = v["variance_ratio_vs_first"]
                 line += (f"; variance {first} / {name} {f['ratio']:.2f} on {f['df'][0]} and {f['df'][1]} df, "
-                         f"one-sided F p {f['p_one_sided']:.4f}")
+                         f"one-sided F p {f['p_one_sided']:.4f}, Brown-Forsythe p {f['brown_forsythe_p']:.4f}")
             lines.append(line)
     for name, d in diffs.items():
         lines.append(f"-- {name}, paired by seed:")

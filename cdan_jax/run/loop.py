@@ -9,7 +9,7 @@ The run directory holds:
                     several seeds, the PPO, discriminator and fall/goal metrics per seed: `iteration_row`);
                     the last iteration of each compiled call also has its env steps/s
                     (runfiles.STEPS_PER_SECOND)
-  events.*          TensorBoard scalars (tensorboardX): the same numbers, for TensorBoard only
+  events.*          TensorBoard scalars (tensorboardX): the same seed means, for TensorBoard only
   eval/stage_<i>.npz   evaluation after stage i (i = 1, 2, ...): per-seed per-maze SD/NSD/success/return and
                        the x-y trajectories the report draws
   results.json / results.csv / results.md   NSD[stage, maze], final per-maze numbers,
@@ -82,8 +82,12 @@ def _gappy(key: str) -> bool:
 
 # metrics whose per-seed values each row of a several-seed run also keeps, under "per_seed": the
 # seed means alone cannot show which seeds a setting moves (results/cdan_probes, forty-third session)
-PER_SEED_PREFIXES = ("ppo/", "disc/", "episode/fell", "episode/success", "env/progress_per_step",
-                     "train/policy_log_std")
+PER_SEED_PREFIXES = ("ppo/", "disc/")
+PER_SEED_KEYS = frozenset({"episode/fell", "episode/success", "env/progress_per_step", "train/policy_log_std"})
+
+
+def _per_seed(key: str) -> bool:
+    return key.startswith(PER_SEED_PREFIXES) or key in PER_SEED_KEYS
 
 
 def iteration_row(m: dict, j: int, head: dict) -> dict:
@@ -91,7 +95,8 @@ def iteration_row(m: dict, j: int, head: dict) -> dict:
     iteration, env steps), then each metric's mean over the seeds (``m[k]``: [S, iterations]; a
     gappy one, `_gappy`, over the seeds that have a value, NaN where none has), the per-seed
     returns (``episode/return_per_seed`` [S], NaN for a seed with no episode ended) and, with S > 1,
-    ``per_seed``: {k: [S]} for the metrics of `PER_SEED_PREFIXES`."""
+    ``per_seed``: {k: [S]} for the metrics of `PER_SEED_PREFIXES` and `PER_SEED_KEYS`, at 7
+    significant digits (float32's; the file stays small and compresses)."""
     row = dict(head)
     for k, v in m.items():
         col = np.asarray(v[:, j], float)
@@ -101,7 +106,8 @@ def iteration_row(m: dict, j: int, head: dict) -> dict:
             row[k] = float(np.mean(col))
     row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
     if np.shape(m["episode/return"])[0] > 1:
-        row["per_seed"] = {k: [float(x) for x in v[:, j]] for k, v in m.items() if k.startswith(PER_SEED_PREFIXES)}
+        row["per_seed"] = {k: [float(f"{x:.7g}") for x in np.asarray(v[:, j], float)] for k, v in m.items()
+                           if _per_seed(k)}
     return row
 
 

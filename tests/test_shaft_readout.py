@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.probes.shaft_readout import (compare, main, read_row, select_seeds, stage_progress, summarize,
-                                            variance_ratio)
+from benchmarks.probes.shaft_readout import (compare, main, read_row, select_seeds, stage_progress, stage_spread,
+                                            summarize, variance_ratio)
 
 MAZES = ["line", "maze1", "maze2"]
 
@@ -323,3 +323,15 @@ def test_the_summary_reaches_the_printed_and_json_read_out(rows, tmp_path, capsy
     text = capsys.readouterr().out
     assert "-- new, over its own seeds (mean ± 95% t, SD):" in text
     assert "variance ref / new" in text and "one-sided F p" in text
+
+
+def test_stage_spread_gives_the_sd_after_each_stage_and_the_last_stages_catch_up():
+    # three seeds, two stages, two mazes; maze averages after stage 1: 10, 20, 30; after stage 2: 40, 40, 46
+    nsd = [[[10, 10], [40, 40]], [[20, 20], [30, 50]], [[25, 35], [46, 46]]]
+    sp = stage_spread(nsd)
+    assert sp["sd_after_stage"] == pytest.approx([10.0, math.sqrt(12.0)])  # [40, 40, 46]: mean 42, SS 24, / 2
+    # gains 30, 20, 16 against 10, 20, 30: x - 20 = -10, 0, 10; gain - 22 = 8, -2, -6; r = -140 / sqrt(200 * 104)
+    assert sp["last_gain_corr"] == pytest.approx(-140 / math.sqrt(200 * 104))
+    assert math.isnan(stage_spread(nsd[:2])["last_gain_corr"])  # two seeds: no correlation
+    assert math.isnan(stage_spread([[[1, 1]], [[2, 2]], [[3, 3]]])["last_gain_corr"])  # one stage
+    assert stage_spread(nsd[:1])["sd_after_stage"][0] != stage_spread(nsd[:1])["sd_after_stage"][0]  # NaN, one seed

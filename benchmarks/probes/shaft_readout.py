@@ -25,7 +25,9 @@ Read-outs, all in % NSD except the progress ones:
 - `summary[row][key]`, for the final average, the goal-cell rate and the forgetting: the row's mean
   over its seeds, the 95% t half-width, the SD (n - 1) and, for every row after the first, the
   one-sided F test that the first row's variance is the larger (`variance_ratio`: ratio first / row
-  on n_first - 1 and n_row - 1 degrees of freedom, unpaired). Descriptive, like the rest.
+  on n_first - 1 and n_row - 1 degrees of freedom, unpaired), with the Brown-Forsythe p beside it;
+  `summary[row]["stage_spread"]`: the SD over seeds after each stage and whether the seeds behind
+  catch up in the last stage (`stage_spread`). Descriptive, like the rest.
 - `stage_start_progress[maze]`: the new maze's `maze/<name>/progress_per_step` (training, all seeds of
   the run directory pooled) over the first `--start-iterations` iterations of its stage: how much of
   what the policy learnt elsewhere it brings to the new maze. `stage_end_progress` is the same over the
@@ -214,9 +216,27 @@ def variance_ratio(ref, row) -> dict:
             "brown_forsythe_p": float(stats.levene(a, b, center="median").pvalue)}
 
 
+def stage_spread(nsd_per_seed) -> dict:
+    """Where a row's seed-to-seed spread arises. nsd_per_seed: [S, stages, mazes] in %.
+    ``sd_after_stage`` [stages]: the SD over seeds (n - 1) of the maze average after each stage;
+    ``last_gain_corr``: the correlation over seeds between the average after the next-to-last stage
+    and its gain in the last (negative: the seeds behind catch up; the evaluation noise of the
+    next-to-last stage pushes it negative in every row alike). NaN under three seeds, one stage or
+    no spread."""
+    a = np.asarray(nsd_per_seed, np.float64).mean(axis=-1)  # [S, stages]
+    sd = a.std(axis=0, ddof=1) if a.shape[0] > 1 else np.full(a.shape[1], np.nan)
+    corr = float("nan")
+    if a.shape[0] >= 3 and a.shape[1] >= 2:
+        x, gain = a[:, -2], a[:, -1] - a[:, -2]
+        if x.std() > 0 and gain.std() > 0:
+            corr = float(np.corrcoef(x, gain)[0, 1])
+    return {"sd_after_stage": sd.tolist(), "last_gain_corr": corr}
+
+
 def summarize(rows: dict) -> dict:
     """{row: {key: mean, 95% t half-width, SD (n - 1), n, and against the first row its
-    `variance_ratio`}} for each of `SUMMARY_KEYS` the row has. Unpaired: over each row's own seeds."""
+    `variance_ratio`}} for each of `SUMMARY_KEYS` the row has, and ``stage_spread``: the row's
+    `stage_spread`. Unpaired: over each row's own seeds."""
     names = list(rows)
     ref = rows[names[0]]
     out = {}
@@ -231,6 +251,8 @@ def summarize(rows: dict) -> dict:
             if name != names[0] and ref.get(key) is not None:
                 s["variance_ratio_vs_first"] = variance_ratio(ref[key], v)
             out[name][key] = s
+        if "nsd_per_seed" in r:
+            out[name]["stage_spread"] = stage_spread(r["nsd_per_seed"])
     return out
 
 
@@ -289,6 +311,12 @@ def format_readout(rows: dict, diffs: dict, summary: dict | None = None) -> str:
     for name, keys in (summary or {}).items():
         lines.append(f"-- {name}, over its own seeds (mean ± 95% t, SD):")
         for k, v in keys.items():
+            if k == "stage_spread":
+                lines.append("  SD over seeds of the average after each stage: "
+                             + " ".join(f"{x:.2f}" for x in v["sd_after_stage"])
+                             + f"; correlation of the average before the last stage with its gain in it "
+                               f"{v['last_gain_corr']:+.2f}")
+                continue
             line = (f"  mean {k}: {v['mean']:.2f} (1 seed: no interval)" if v["n"] < 2 else
                     f"  mean {k}: {v['mean']:.2f} ± {v['ci95']:.2f}, SD {v['sd']:.2f} (n {v['n']})")
             if "variance_ratio_vs_first" in v and np.isfinite(v["variance_ratio_vs_first"]["ratio"]):

@@ -97,17 +97,19 @@ def iteration_row(m: dict, j: int, head: dict) -> dict:
     returns (``episode/return_per_seed`` [S], NaN for a seed with no episode ended) and, with S > 1,
     ``per_seed``: {k: [S]} for the metrics of `PER_SEED_PREFIXES` and `PER_SEED_KEYS`, at 7
     significant digits (float32's; the file stays small and compresses)."""
-    row = dict(head)
+    row, per_seed = dict(head), {}
+    several = np.shape(m["episode/return"])[0] > 1
     for k, v in m.items():
         col = np.asarray(v[:, j], float)
         if _gappy(k):  # mean over the seeds that have a value
             row[k] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
         else:
             row[k] = float(np.mean(col))
+        if several and _per_seed(k):
+            per_seed[k] = [float(f"{x:.7g}") for x in col]
     row["episode/return_per_seed"] = [float(x) for x in m["episode/return"][:, j]]  # NaN: none ended
-    if np.shape(m["episode/return"])[0] > 1:
-        row["per_seed"] = {k: [float(f"{x:.7g}") for x in np.asarray(v[:, j], float)] for k, v in m.items()
-                           if _per_seed(k)}
+    if several:
+        row["per_seed"] = per_seed
     return row
 
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.probes.per_seed_correlates import correlates, main, pearson, per_seed_stage_means
+from benchmarks.probes.per_seed_correlates import correlates, finite_pearson, main, per_seed_stage_means
 
 
 def _rows(values):
@@ -34,13 +34,13 @@ def test_stage_means_reject_bad_rows():
         per_seed_stage_means(_rows({1: [[1.0, 2.0], [1.0, 2.0, 3.0]]}), 3)
 
 
-def test_pearson_hand_values():
-    assert pearson([1, 2, 3], [2, 4, 6]) == pytest.approx(1.0)
-    assert pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+def test_finite_pearson_hand_values():
+    assert finite_pearson([1, 2, 3], [2, 4, 6]) == pytest.approx(1.0)
+    assert finite_pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
     # x = (0, 1, 2, 3), y = (0, 1, 0, 1): sum of cross-deviations 1, Sxx 5, Syy 1, so r = 1 / sqrt(5)
-    assert pearson([0, 1, 2, 3], [0, 1, 0, 1]) == pytest.approx(1 / math.sqrt(5))
-    assert math.isnan(pearson([1, 1, 1], [1, 2, 3]))  # no spread
-    assert math.isnan(pearson([1, 2, math.nan], [1, 2, 3]))  # two finite pairs left
+    assert finite_pearson([0, 1, 2, 3], [0, 1, 0, 1]) == pytest.approx(1 / math.sqrt(5))
+    assert math.isnan(finite_pearson([1, 1, 1], [1, 2, 3]))  # no spread
+    assert math.isnan(finite_pearson([1, 2, math.nan], [1, 2, 3]))  # two finite pairs left
 
 
 def test_correlates_on_a_run_dir(tmp_path):
@@ -56,8 +56,8 @@ def test_correlates_on_a_run_dir(tmp_path):
     x = c["metrics"]["ppo/x"]
     np.testing.assert_allclose(np.asarray(x["stage_means"])[:, 1], [51.0, 31.0, 41.0])
     assert x["r_final"][1] == pytest.approx(1.0)  # stage 2's metric is the final average plus 1
-    assert x["r_final"][0] == pytest.approx(pearson([1, 2, 3], [50, 30, 40]))
-    assert x["r_last_gain"][1] == pytest.approx(pearson([51, 31, 41], [30, 20, 0]))
+    assert x["r_final"][0] == pytest.approx(finite_pearson([1, 2, 3], [50, 30, 40]))
+    assert x["r_last_gain"][1] == pytest.approx(finite_pearson([51, 31, 41], [30, 20, 0]))
     out = main([f"run={tmp_path}", "--stage", "1", "--out", str(tmp_path / "c.json")])
     assert json.loads((tmp_path / "c.json").read_text())["run"]["seeds"] == [7, 8, 9]
     assert out["run"]["metrics"]["ppo/x"]["r_final"][1] == pytest.approx(1.0)

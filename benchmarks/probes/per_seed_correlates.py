@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.probes.shaft_readout import pearson
 from benchmarks.probes.summarize_run import read_metrics
 
 
@@ -61,14 +62,12 @@ def per_seed_stage_means(rows: list[dict], n_stages: int) -> dict[str, np.ndarra
     return out
 
 
-def pearson(x, y) -> float:
-    """Pearson r over the entries where both are finite; NaN with fewer than three or no spread."""
+def finite_pearson(x, y) -> float:
+    """`shaft_readout.pearson` over the seeds where both values are finite (a metric a stage never
+    logged for a seed is NaN there)."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     ok = np.isfinite(x) & np.isfinite(y)
-    x, y = x[ok], y[ok]
-    if x.size < 3 or x.std() == 0 or y.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(x, y)[0, 1])
+    return pearson(x[ok], y[ok])
 
 
 def correlates(run_dir: Path) -> dict:
@@ -89,8 +88,8 @@ def correlates(run_dir: Path) -> dict:
             raise ValueError(f"{run_dir}: per_seed/{key} has {v.shape[0]} seeds, results.json {len(final)}")
         metrics[key] = {
             "stage_means": v.tolist(),
-            "r_final": [pearson(v[:, s], final) for s in range(v.shape[1])],
-            "r_last_gain": [pearson(v[:, s], gain) for s in range(v.shape[1])],
+            "r_final": [finite_pearson(v[:, s], final) for s in range(v.shape[1])],
+            "r_last_gain": [finite_pearson(v[:, s], gain) for s in range(v.shape[1])],
         }
     return {"run_dir": str(run_dir), "seeds": list(res["seeds"]), "final_average": final.tolist(),
             "last_stage_gain": gain.tolist(), "metrics": metrics}

@@ -225,12 +225,17 @@ def stage_spread(nsd_per_seed) -> dict:
     no spread."""
     a = np.asarray(nsd_per_seed, np.float64).mean(axis=-1)  # [S, stages]
     sd = a.std(axis=0, ddof=1) if a.shape[0] > 1 else np.full(a.shape[1], np.nan)
-    corr = float("nan")
-    if a.shape[0] >= 3 and a.shape[1] >= 2:
-        x, gain = a[:, -2], a[:, -1] - a[:, -2]
-        if x.std() > 0 and gain.std() > 0:
-            corr = float(np.corrcoef(x, gain)[0, 1])
+    corr = pearson(a[:, -2], a[:, -1] - a[:, -2]) if a.shape[1] >= 2 else float("nan")
     return {"sd_after_stage": sd.tolist(), "last_gain_corr": corr}
+
+
+def pearson(x, y) -> float:
+    """The Pearson correlation of two [n] arrays; NaN under three entries or where either has no
+    spread (a NaN entry gives NaN)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.size < 3 or not (x.std() > 0 and y.std() > 0):
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
 
 
 def summarize(rows: dict) -> dict:

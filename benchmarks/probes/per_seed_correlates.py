@@ -28,6 +28,7 @@ import numpy as np
 
 from benchmarks.probes.shaft_readout import pearson
 from benchmarks.probes.summarize_run import read_metrics
+from cdan_jax.run.results import continual_metrics
 
 
 def per_seed_stage_means(rows: list[dict], n_stages: int) -> dict[str, np.ndarray]:
@@ -75,9 +76,9 @@ def correlates(run_dir: Path) -> dict:
     and their correlations with the final average and the last-stage gain, per stage."""
     res = json.loads((run_dir / "results.json").read_text())
     m = 100 * np.asarray(res["nsd_matrix_per_seed"], np.float64)  # [S, stages, mazes]
-    avg = m.mean(axis=-1)  # [S, stages]
-    final = avg[:, -1]
-    gain = avg[:, -1] - avg[:, -2] if avg.shape[1] >= 2 else np.full(len(final), np.nan)
+    final = np.array([continual_metrics(ms)["average_nsd"] for ms in m])  # [S], Table 1's final average
+    # the last stage's gain in that average: the same maze mean after the stage before
+    gain = final - m[:, -2].mean(axis=-1) if m.shape[1] >= 2 else np.full(len(final), np.nan)
     means = per_seed_stage_means(read_metrics(run_dir), m.shape[1])
     if not means:
         raise ValueError(f"{run_dir}: no metrics.jsonl row has per_seed (a one-seed run, or one logged "

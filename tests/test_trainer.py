@@ -475,15 +475,14 @@ def test_self_correction_minimax_signs_and_gradient_routing(sc_run):
         head0, dp0 = step(0.0, 0.0)
         head_pol, dp_pol = step(100.0, 0.0)
         head_disc, dp_disc = step(0.0, 100.0)
-        same = _tree_equal
-        assert same(dp_pol, dp0)  # the policy-side term never trains D
-        assert not same(head_pol, head0)
-        assert same(head_disc, head0)  # nor the discriminator-side term the state head
+        assert _tree_equal(dp_pol, dp0)  # the policy-side term never trains D
+        assert not _tree_equal(head_pol, head0)
+        assert _tree_equal(head_disc, head0)  # nor the discriminator-side term the state head
         if sc_loss == "soft_label":
             assert soft_ce(head_pol, dp0) < soft_ce(head0, dp0)  # the policy minimises eq. 5
-            assert not same(dp_disc, dp0) and soft_ce(head0, dp_disc) > soft_ce(head0, dp0)  # D maximises it
+            assert not _tree_equal(dp_disc, dp0) and soft_ce(head0, dp_disc) > soft_ce(head0, dp0)  # D maximises it
         else:
-            assert same(dp_disc, dp0)  # hidden_l2: sc_disc_weight acts on nothing
+            assert _tree_equal(dp_disc, dp0)  # hidden_l2: sc_disc_weight acts on nothing
 
 
 def _adam_moments(opt_state):

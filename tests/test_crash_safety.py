@@ -424,7 +424,7 @@ def test_a_resume_that_goes_on_appends_its_start(tmp_path):
 def test_a_resume_names_the_metrics_rows_the_log_lacks(tmp_path):
     """metrics.jsonl deleted, or without some of the iterations the checkpoint has trained: the
     resume goes on (the checkpoints are the run) but says so in one line; a whole log says nothing."""
-    from cdan_jax.run.loop import _metrics_gap
+    from cdan_jax.run.loop import _metrics_gap, _truncate_metrics
 
     path = tmp_path / "metrics.jsonl"
     assert _metrics_gap(path, 0) is None  # nothing trained yet: nothing missing
@@ -432,8 +432,13 @@ def test_a_resume_names_the_metrics_rows_the_log_lacks(tmp_path):
                                      "(its checkpoint has trained 6); the run goes on from the checkpoint without them")
 
     def gap(iterations, trained):
-        path.write_text("".join(json.dumps({"iteration": g, "loss": 0.5}) + "\n" for g in iterations))
-        return _metrics_gap(path, trained)
+        rows = "".join(json.dumps({"iteration": g, "loss": 0.5}) + "\n" for g in iterations)
+        path.write_text(rows + "{half a row\n" + json.dumps({"iteration": trained + 1}) + "\n")
+        dropped, kept = _truncate_metrics(path, trained)  # the resume's order: truncate, then the gap
+        assert dropped == 2 and path.read_text() == rows and kept == set(iterations)
+        line = _metrics_gap(path, trained, kept)  # the kept iterations, not a second read
+        assert _metrics_gap(path, trained) == line  # the same line from the file itself
+        return line
 
     assert gap(range(1, 7), 6) is None
     assert gap([1, 2, 3], 6) == ("warning: metrics.jsonl lacks iterations 4-6 of this run (3 of the 6 its "

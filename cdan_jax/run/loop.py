@@ -148,12 +148,14 @@ def _restore_compressed_metrics(run_dir: Path) -> str | None:
             f"left as it was: compress {runfiles.METRICS_FILE} again to commit the run)")
 
 
-def _truncate_metrics(path: Path, iteration: int) -> int:
+def _truncate_metrics(path: Path, iteration: int) -> tuple[int, set[int] | None]:
     """Keeps the metrics.jsonl rows up to `iteration` (a resumed run redoes the rest); returns how many
-    rows were dropped. Unreadable lines (a half-written last line) are dropped too."""
+    rows were dropped, and the iterations of the rows kept (None without the file), which
+    `_metrics_gap` takes instead of reading the file again. Unreadable lines (a half-written last
+    line) are dropped too."""
     if not path.is_file():
-        return 0
-    kept, dropped = [], 0
+        return 0, None
+    kept, dropped, have = [], 0, set()
     for line in path.read_text().splitlines():
         try:
             row = json.loads(line)
@@ -162,15 +164,18 @@ def _truncate_metrics(path: Path, iteration: int) -> int:
             ok = False
         if ok:
             kept.append(line)
+            if "iteration" in row:
+                have.add(int(row["iteration"]))
         elif line.strip():
             dropped += 1
     runfiles.write_text_atomic(path, "".join(k + "\n" for k in kept))
-    return dropped
+    return dropped, have
 
 
-def _metrics_gap(path: Path, iteration: int) -> str | None:
+def _metrics_gap(path: Path, iteration: int, have: set[int] | None = None) -> str | None:
     """On resume, after `_truncate_metrics`: the warning line when metrics.jsonl lacks rows of the
     `iteration` iterations the checkpoint has trained (the file deleted, or cut short), else None.
+    `have`: the iterations `_truncate_metrics` kept in the plain file; without it the file is read.
     Without the plain file, the compressed one a finished run keeps is read (`runfiles.metrics_path`).
     The resume goes on: the checkpoints are the run, and the log may have been deleted on purpose;
     but the history is lost, and the run's curves would start late without a word."""
@@ -180,13 +185,14 @@ def _metrics_gap(path: Path, iteration: int) -> str | None:
     if found is None:
         return (f"warning: {path.name} is missing: iterations 1-{iteration} of this run are not in it (its "
                 f"checkpoint has trained {iteration}); the run goes on from the checkpoint without them")
+    if have is None or found != path:
+        have = set()
+        for line in runfiles.read_metrics_text(found.parent).splitlines():
+            try:
+                have.add(int(json.loads(line)["iteration"]))
+            except (ValueError, TypeError, KeyError):  # not a row (`_truncate_metrics` kept only rows)
+                pass
     path = found
-    have = set()
-    for line in runfiles.read_metrics_text(path.parent).splitlines():
-        try:
-            have.add(int(json.loads(line)["iteration"]))
-        except (ValueError, TypeError, KeyError):  # not a row (`_truncate_metrics` kept only rows)
-            pass
     missing = [g for g in range(1, iteration + 1) if g not in have]
     if not missing:
         return None
@@ -421,10 +427,10 @@ def _run_training(config: TrainConfig, run_dir: Path, *, resume: bool, overwrite
             restored = _restore_compressed_metrics(run_dir) if progress["stage"] < trainer.num_stages else None
             if restored:
                 log(restored)
-            dropped = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
+            dropped, kept = _truncate_metrics(run_dir / runfiles.METRICS_FILE, progress["iteration"])
             if dropped:
                 log(f"metrics.jsonl: dropped {dropped} row(s) after iteration {progress['iteration']} (redone now)")
-            gap = _metrics_gap(run_dir / runfiles.METRICS_FILE, progress["iteration"])
+            gap = _metrics_gap(run_dir / runfiles.METRICS_FILE, progress["iteration"], kept)
             if gap:
                 log(gap)
             gone = _drop_outputs_after(run_dir, progress["stage"], trainer.num_stages)

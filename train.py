@@ -178,6 +178,10 @@ def main(argv=None) -> int:
         import jax
 
         jax.distributed.initialize()
+    from cdan_jax.devices import startup_lines
+
+    if not args.print_config:  # --print-config prints the JSON alone
+        print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
     from cdan_jax.config import check_devices
     from cdan_jax.env import mazes as mazes_lib
     from cdan_jax.run.directory import check_run_dir, default_run_dir
@@ -201,11 +205,8 @@ def main(argv=None) -> int:
         mazes_lib.load_curriculum(mazes_lib.curriculum_file(cfg.curriculum))
         check_devices(cfg)
     except (ConfigError, ValueError) as e:  # MazeError is a ValueError
-        print(f"error: {e}", file=sys.stderr)  # a refused flag prints its error alone
+        print(f"error: {e}", file=sys.stderr)
         return 2
-    from cdan_jax.devices import startup_lines
-
-    print("\n".join(startup_lines()))  # the backend and its devices (+ how to get CUDA jax)
     if note:
         print(note)
     print(f"run directory: {run_dir}  algo {cfg.algo}  seeds {list(cfg.seeds)}  "

@@ -54,10 +54,9 @@ REPO = Path(__file__).resolve().parents[1]
 def test_bad_setting_is_one_line_exit_2_and_no_run_dir(args, message, capsys, tmp_path):
     run = tmp_path / "r"
     rc = train_cli.main(["--preset", "smoke", "--run-dir", str(run)] + args)
-    out, err = capsys.readouterr()
+    err = capsys.readouterr().err
     assert rc == 2
     assert err.startswith(message) and err.count("\n") == 1, err
-    assert out == ""  # the device lines come only once the settings are accepted
     assert not run.exists() and list(tmp_path.iterdir()) == []
 
 
